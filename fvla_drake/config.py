@@ -53,3 +53,170 @@ class Rates:
 
 
 RATES = Rates()
+
+
+# --- the station (issue 2) --------------------------------------------------------------
+HOME_Q: tuple[float, ...] = (0.0, -0.69813, 0.0, 1.570796, 0.0, 0.69813, 0.0)
+"""Rizon 4s home pose of Flexiv's ROS 2 description (rad), reference/rizon4s.md."""
+
+GRAVITY = 9.81
+"""m/s^2, Drake's default gravity magnitude."""
+
+
+@dataclass
+class PlantConfig:
+    """The MultibodyPlant's discretisation and contact model.
+
+    Chosen by measurement (results/station_contact_choice.md and benchmarks/sim_speed.py):
+    discrete at the controller's 1 kHz so that every torque sample meets one plant step;
+    point contact with the `lagged` approximation, Drake's recommended discrete model: a first
+    prototype saw SAP give a 76 N impact spike with point contact where lagged gave 14 N, and
+    hydroelastic contact would need compliant meshes on every object for no accuracy we need at
+    this resolution (and is not replayed in Meshcat HTML).
+    """
+
+    time_step: float = RATES.time_step
+    contact_model: str = "point"
+    discrete_contact_approximation: str = "lagged"
+    penetration_allowance: float = 1e-3
+    """m; Drake's default (sets the point-contact stiffness from the bodies' masses)."""
+    stiction_tolerance: float = 1e-4
+    """m/s; the regularised-friction slip speed at which friction saturates."""
+
+
+@dataclass
+class FTSensorConfig:
+    """The 6-axis F/T sensor between flange and gripper (paper: 300 Hz)."""
+
+    rate_hz: float = RATES.ft_sensor_hz
+    noise_std: tuple[float, ...] = (0.05, 0.05, 0.05, 0.002, 0.002, 0.002)
+    """Gaussian noise per axis, N and Nm: the order of an Axia80-class sensor's resolution."""
+    bias: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    """Constant offset added to every reading, N and Nm (a real sensor drifts; tare = 0)."""
+    cutoff_hz: float = 60.0
+    """First-order low-pass cut-off applied to the sampled signal; <= 0 disables the filter."""
+    seed: int = 0
+
+
+@dataclass
+class CameraConfig:
+    """One RGB camera. FOVs: D455 colour 90 x 65 deg, D435 colour 69 x 42 deg (rizon4s.md)."""
+
+    name: str
+    width: int = 96
+    height: int = 96
+    fov_y_deg: float = 65.0
+    """Vertical FOV. The policy's square 96 x 96 crop keeps the vertical FOV of the sensor."""
+    X_PC_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Camera position in its parent frame (world or the `gripper_base` body), m."""
+    X_PC_target: tuple[float, float, float] | None = None
+    """For static cameras: a world point the camera looks at (the camera's +z)."""
+    X_PC_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """For body-mounted cameras: the camera's orientation in its parent, rad."""
+    parent: str = "world"
+    """`world` or a body name of the robot model."""
+    rate_hz: float = RATES.frame_hz
+    clipping_near: float = 0.02
+    clipping_far: float = 5.0
+
+
+def default_cameras() -> list[CameraConfig]:
+    """Two static third-person D455 views and one wrist D435 view, as in the paper."""
+    return [
+        CameraConfig(name="left", fov_y_deg=65.0, X_PC_xyz=(0.55, 0.75, 0.65), X_PC_target=(0.55, 0.0, 0.05)),
+        CameraConfig(name="right", fov_y_deg=65.0, X_PC_xyz=(1.25, -0.45, 0.60), X_PC_target=(0.55, 0.0, 0.05)),
+        CameraConfig(name="wrist", fov_y_deg=42.0, parent="gripper_base",
+                     X_PC_xyz=(0.07, 0.0, 0.02), X_PC_rpy=(0.0, -0.35, 1.5707963267948966)),
+    ]
+
+
+@dataclass
+class ControllerConfig:
+    """Torque-level hybrid force-position controller (1 kHz). Gains in the task frame T.
+
+    Position axes: task-space impedance F = K e - D v (the Franka cartesian-impedance form).
+    Force axes: F = f_d + Kp_f (f_d - f) + Ki_f int(f_d - f) - D_f v, with f the applied wrench.
+    """
+
+    rate_hz: float = RATES.plant_hz
+    kp_pose: tuple[float, ...] = (1200.0, 1200.0, 1200.0, 60.0, 60.0, 60.0)
+    """Task-space stiffness, N/m and Nm/rad (between IndustReal's 300/50 and a stiff Rizon)."""
+    kd_pose: tuple[float, ...] = (80.0, 80.0, 80.0, 3.0, 3.0, 3.0)
+    """Task-space damping, N s/m and Nm s/rad (about 0.7 of critical for a 3 kg / 0.05 kg m^2 TCP)."""
+    kp_force: tuple[float, ...] = (0.3, 0.3, 0.3, 0.3, 0.3, 0.3)
+    """Proportional gain on the force error (dimensionless)."""
+    ki_force: tuple[float, ...] = (8.0, 8.0, 8.0, 8.0, 8.0, 8.0)
+    """Integral gain on the force error, 1/s."""
+    kd_force: tuple[float, ...] = (120.0, 120.0, 120.0, 3.0, 3.0, 3.0)
+    """Velocity damping on force-controlled axes, N s/m and Nm s/rad: bounds the approach speed
+    in free space to |f_d| / kd (10 N -> 8 cm/s)."""
+    force_integral_limit: tuple[float, ...] = (40.0, 40.0, 40.0, 4.0, 4.0, 4.0)
+    """Anti-windup bound of the integrator's contribution, N and Nm."""
+    force_slew_rate: tuple[float, ...] = (100.0, 100.0, 100.0, 10.0, 10.0, 10.0)
+    """Maximum rate of change of the force set-point, N/s and Nm/s: bumpless axis switching."""
+    force_axis_threshold_N: float = 2.0
+    """Paper's rule: a force axis whose |target| exceeds this is force-controlled."""
+    force_axis_threshold_Nm: float = 0.3
+    """The same rule for torque axes."""
+    kp_null: float = 10.0
+    """Null-space posture stiffness, Nm/rad (Isaac Lab Factory's 10)."""
+    kd_null: float = 2.0
+    """Null-space joint damping, Nm s/rad."""
+    overload_force_N: float = 60.0
+    """Contact force magnitude that latches the fault (robosuite Wipe's 60 N limit)."""
+    overload_torque_Nm: float = 8.0
+    """Contact torque magnitude that latches the fault."""
+    fault_gain_scale: float = 0.3
+    """After a fault the arm holds its pose with the position gains scaled by this."""
+    max_position_error_m: float = 0.05
+    """Position error clamp: a far target moves the arm at bounded force, not a jump."""
+    max_rotation_error_rad: float = 0.3
+    """Rotation error clamp."""
+    nominal_posture: tuple[float, ...] = HOME_Q
+
+
+@dataclass
+class GripperConfig:
+    """AG-95-like parallel gripper: a position target with a grip-force limit."""
+
+    grip_force_N: float = 80.0
+    """Force limit of each finger's drive, N; the AG-95 range is 45-160 N."""
+    kp: float = 4000.0
+    """Finger position gain, N/m (plant-side PD: implicit in SAP/lagged, unconditionally stable)."""
+    kd: float = 40.0
+    """Finger velocity gain, N s/m."""
+    max_speed: float = 0.1
+    """Finger target slew rate, m/s per finger (AG-95 opens fully in about 0.7 s)."""
+    rate_hz: float = 100.0
+    """Command update rate (the real gripper's Modbus loop is slower than the arm's)."""
+
+
+GRIP_FORCE_RANGE_N = (45.0, 160.0)
+"""AG-95 grip-force range (DH Robotics)."""
+
+
+@dataclass
+class StationConfig:
+    plant: PlantConfig = None  # type: ignore[assignment]
+    ft_sensor: FTSensorConfig = None  # type: ignore[assignment]
+    controller: ControllerConfig = None  # type: ignore[assignment]
+    gripper: GripperConfig = None  # type: ignore[assignment]
+    cameras: list[CameraConfig] | None = None
+    """None: the default three cameras; []: no cameras (fast, for tests and benchmarks)."""
+    initial_q: tuple[float, ...] = HOME_Q
+    initial_gripper_opening: float = 0.06
+    robot_base_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The robot's base on the table top, m."""
+    table_size: tuple[float, float, float] = (1.4, 1.2, 0.05)
+    table_center_xy: tuple[float, float] = (0.45, 0.0)
+    meshcat: bool = False
+    """Add a MeshcatVisualizer and contact-force arrows (for HTML replays)."""
+    visualizer_period: float = 1.0 / 30.0
+
+    def __post_init__(self) -> None:
+        self.plant = self.plant or PlantConfig()
+        self.ft_sensor = self.ft_sensor or FTSensorConfig()
+        self.controller = self.controller or ControllerConfig()
+        self.gripper = self.gripper or GripperConfig()
+        if self.cameras is None:
+            self.cameras = default_cameras()
