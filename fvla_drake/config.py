@@ -109,10 +109,10 @@ class CameraConfig:
     """Vertical FOV. The policy's square 96 x 96 crop keeps the vertical FOV of the sensor."""
     X_PC_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Camera position in its parent frame (world or the `gripper_base` body), m."""
-    X_PC_target: tuple[float, float, float] | None = None
-    """For static cameras: a world point the camera looks at (the camera's +z)."""
-    X_PC_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """For body-mounted cameras: the camera's orientation in its parent, rad."""
+    look_at: tuple[float, float, float] = (0.55, 0.0, 0.05)
+    """The point, in the parent frame, that the camera's optical axis (+z) passes through, m."""
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    """A direction in the parent frame that appears upwards in the image."""
     parent: str = "world"
     """`world` or a body name of the robot model."""
     rate_hz: float = RATES.frame_hz
@@ -123,10 +123,11 @@ class CameraConfig:
 def default_cameras() -> list[CameraConfig]:
     """Two static third-person D455 views and one wrist D435 view, as in the paper."""
     return [
-        CameraConfig(name="left", fov_y_deg=65.0, X_PC_xyz=(0.55, 0.75, 0.65), X_PC_target=(0.55, 0.0, 0.05)),
-        CameraConfig(name="right", fov_y_deg=65.0, X_PC_xyz=(1.25, -0.45, 0.60), X_PC_target=(0.55, 0.0, 0.05)),
+        CameraConfig(name="left", fov_y_deg=65.0, X_PC_xyz=(0.55, 0.75, 0.65), look_at=(0.55, 0.0, 0.05)),
+        CameraConfig(name="right", fov_y_deg=65.0, X_PC_xyz=(1.25, -0.45, 0.60), look_at=(0.55, 0.0, 0.05)),
+        # On the gripper's +x side of S, looking along the tool axis past the finger tips.
         CameraConfig(name="wrist", fov_y_deg=42.0, parent="gripper_base",
-                     X_PC_xyz=(0.07, 0.0, 0.02), X_PC_rpy=(0.0, -0.35, 1.5707963267948966)),
+                     X_PC_xyz=(0.075, 0.0, 0.03), look_at=(0.0, 0.0, 0.30), up=(1.0, 0.0, 0.0)),
     ]
 
 

@@ -1,0 +1,750 @@
+"""Writer of the LeRobotDataset v3.0 layout, crash-safe and parallel by episode.
+
+Layout under the dataset root (LeRobot v3.0 names; one episode per data and per video file so
+that worker processes write independently):
+
+    meta/info.json                                  codebase_version "v3.0", features, totals, paths
+    meta/stats.json                                 per feature: min max mean std count q01 q10 q50 q90 q99
+    meta/tasks.parquet                              task prompt (pandas index "task") -> task_index
+    meta/episodes/chunk-000/file-000.parquet        one row per episode: frame range, file locations
+    data/chunk-{c:03d}/file-{f:03d}.parquet         the frames of episode c * chunks_size + f
+    videos/observation.images.{cam}/chunk-{c:03d}/file-{f:03d}.mp4
+    .fvla/                                          the writer's journal (spec, episode records)
+
+Commit protocol (crash safety and resume):
+1. `write_episode` builds every file of the episode in `.fvla/staging/<episode>-<pid>-<token>/`.
+2. It moves the videos, then the data file, into place with `os.replace` (atomic on one
+   filesystem, so no reader ever sees a truncated file).
+3. It writes the episode's record `.fvla/episodes/episode_XXXXXX.json` (atomically, last): the
+   record is the commit point. Files of an episode without a record are leftovers of an
+   interrupted write; a rerun overwrites them and `finalize` deletes any that remain.
+4. `finalize()` rebuilds `meta/` from the records alone and fills the dataset-wide columns
+   (`index`, `task_index`) of each data file. It is idempotent, so an interrupted finalize is
+   simply run again.
+
+Each episode's files depend only on its content and its pre-assigned episode index
+(`episode_index_for`), and `finalize` only on the set of records, so any split of the episodes
+over worker processes, in any order, with any number of kills and resumes, gives the same bytes
+as one serial run (same pyarrow and PyAV/FFmpeg builds).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import re
+import shutil
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from fvla_drake.config import (
+    ACTION_DIM,
+    CAMERA_NAMES,
+    FORCE_DIM,
+    RATES,
+    STATE_DIM,
+)
+from fvla_drake.data.episode import Episode
+from fvla_drake.data.video import VideoConfig, encode_video, video_info
+
+CODEBASE_VERSION = "v3.0"
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+JOURNAL_DIR = ".fvla"
+RECORD_FORMAT = 1
+
+DEFAULT_CHUNKS_SIZE = 1000
+"""Files per chunk directory (LeRobot's default); at most 1000 so `file-{:03d}` stays sortable."""
+DATA_FILES_SIZE_IN_MB = 100
+VIDEO_FILES_SIZE_IN_MB = 500
+"""LeRobot's size caps per file, reported in info.json (our files hold one episode, far below)."""
+
+STAT_QUANTILES: dict[str, float] = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+
+STATE_NAMES = ["x", "y", "z", "qw", "qx", "qy", "qz", "gripper"]
+WRENCH_NAMES = ["fx", "fy", "fz", "tx", "ty", "tz"]
+ACTION_NAMES = [
+    "dx", "dy", "dz", "dqw", "dqx", "dqy", "dqz",
+    "f_fx", "f_fy", "f_fz", "f_tx", "f_ty", "f_tz", "gripper",
+]
+
+# per-frame numeric columns of the data files: name -> (dtype, shape)
+NUMERIC_FEATURES: dict[str, tuple[str, tuple[int, ...]]] = {
+    "observation.state": ("float32", (STATE_DIM,)),
+    "observation.force": ("float32", (FORCE_DIM,)),
+    "observation.force_history": ("float32", (RATES.force_samples_per_frame, FORCE_DIM)),
+    "action": ("float32", (ACTION_DIM,)),
+    "transition": ("float32", (1,)),
+    "subtask_index": ("int64", (1,)),
+    "timestamp": ("float32", (1,)),
+    "frame_index": ("int64", (1,)),
+    "episode_index": ("int64", (1,)),
+    "index": ("int64", (1,)),
+    "task_index": ("int64", (1,)),
+}
+STRING_FEATURES = ("force_prompt",)
+DATA_COLUMNS = (
+    "observation.state", "observation.force", "observation.force_history", "action",
+    "transition", "subtask_index", "force_prompt",
+    "timestamp", "frame_index", "episode_index", "index", "task_index",
+)
+
+
+class DatasetError(RuntimeError):
+    """A dataset file is missing, corrupt or inconsistent; names the episode and the file."""
+
+    def __init__(self, message: str, episode_index: int | None = None, path: str | Path | None = None):
+        parts = []
+        if episode_index is not None:
+            parts.append(f"episode {episode_index}")
+        if path is not None:
+            parts.append(f"file {path}")
+        prefix = (", ".join(parts) + ": ") if parts else ""
+        super().__init__(prefix + message)
+        self.episode_index = episode_index
+        self.path = None if path is None else Path(path)
+
+
+def image_key(camera: str) -> str:
+    """The LeRobot feature key of a camera, `observation.images.<camera>`."""
+    return f"observation.images.{camera}"
+
+
+def episode_index_for(task_position: int, episode_in_task: int, episodes_per_task: int) -> int:
+    """The episode index of the `episode_in_task`-th episode of the task at `task_position`.
+
+    `task_position * episodes_per_task + episode_in_task`: a deterministic function of
+    (task, episode within task), so that workers can be handed any subset of episodes.
+    """
+    if not 0 <= episode_in_task < episodes_per_task:
+        raise ValueError(f"episode_in_task {episode_in_task} not in [0, {episodes_per_task})")
+    if task_position < 0:
+        raise ValueError(f"task_position {task_position} < 0")
+    return task_position * episodes_per_task + episode_in_task
+
+
+def episode_location(episode_index: int, chunks_size: int = DEFAULT_CHUNKS_SIZE) -> tuple[int, int]:
+    """(chunk_index, file_index) of an episode's data and video files."""
+    return divmod(int(episode_index), int(chunks_size))
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """What every episode of a dataset shares: rates, cameras, image size, robot, encoding."""
+
+    image_shape: tuple[int, int] = (96, 96)
+    """(H, W) of every camera's frames, pixels (the policy's resolution)."""
+    fps: float = RATES.frame_hz
+    """Frame rate, Hz (docs/conventions.md: 10 Hz frames, so a chunk of 30 spans 3 s)."""
+    cameras: tuple[str, ...] = CAMERA_NAMES
+    robot_type: str = "flexiv_rizon4s"
+    chunks_size: int = DEFAULT_CHUNKS_SIZE
+    video: VideoConfig = field(default_factory=VideoConfig)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.chunks_size <= 1000:
+            raise ValueError(f"chunks_size must be in [1, 1000], got {self.chunks_size}")
+        H, W = self.image_shape
+        if H % 2 or W % 2 or H < 2 or W < 2:
+            raise ValueError(f"image_shape must be even and >= 2, got {self.image_shape}")
+
+    @property
+    def video_keys(self) -> list[str]:
+        return [image_key(c) for c in self.cameras]
+
+    def features(self) -> dict[str, dict]:
+        """The `features` block of meta/info.json (insertion order = column order)."""
+        H, W = self.image_shape
+        feats: dict[str, dict] = {}
+        for key in self.video_keys:
+            feats[key] = {
+                "dtype": "video",
+                "shape": [H, W, 3],
+                "names": ["height", "width", "channels"],
+                "info": video_info(self.video, H, W, self.fps),
+            }
+        names = {
+            "observation.state": STATE_NAMES,
+            "observation.force": WRENCH_NAMES,
+            "observation.force_history": ["sample", "axis"],
+            "action": ACTION_NAMES,
+        }
+        for name in DATA_COLUMNS:
+            if name in STRING_FEATURES:
+                feats[name] = {"dtype": "string", "shape": [1], "names": None}
+            else:
+                dtype, shape = NUMERIC_FEATURES[name]
+                feats[name] = {"dtype": dtype, "shape": list(shape), "names": names.get(name)}
+        return feats
+
+    def to_json(self) -> dict:
+        return {
+            "image_shape": list(self.image_shape),
+            "fps": self.fps,
+            "cameras": list(self.cameras),
+            "robot_type": self.robot_type,
+            "chunks_size": self.chunks_size,
+            "video": self.video.to_json(),
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> "DatasetSpec":
+        v = dict(d["video"])
+        return cls(
+            image_shape=tuple(d["image_shape"]),
+            fps=float(d["fps"]),
+            cameras=tuple(d["cameras"]),
+            robot_type=d["robot_type"],
+            chunks_size=int(d["chunks_size"]),
+            video=VideoConfig(
+                codec=v["codec"], pix_fmt=v["pix_fmt"], crf=int(v["crf"]), qscale=int(v["qscale"]),
+                gop=int(v["gop"]), preset=v["preset"], extra_options=dict(v["extra_options"]),
+            ),
+        )
+
+
+# ---------------------------------------------------------------------------- file helpers
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    """Write `data` to `path` and flush it to disk (no atomicity: used inside staging)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Replace `path` by a file holding `data`, atomically (temporary file + os.replace)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+    _write_file(tmp, data)
+    os.replace(tmp, path)
+
+
+def _json_bytes(obj: Any) -> bytes:
+    return (json.dumps(obj, indent=2, sort_keys=False, ensure_ascii=False) + "\n").encode()
+
+
+def _publish(src: Path, dst: Path) -> None:
+    """Move a finished staging file into the dataset layout, atomically."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(src, dst)
+
+
+def _table_bytes(table: pa.Table) -> bytes:
+    buf = io.BytesIO()
+    pq.write_table(table, buf, compression="snappy")
+    return buf.getvalue()
+
+
+def _data_schema() -> pa.schema:
+    """Arrow schema of a data file (the types HF `datasets` gives LeRobot's features)."""
+    fields = []
+    for name in DATA_COLUMNS:
+        if name in STRING_FEATURES:
+            fields.append(pa.field(name, pa.string()))
+            continue
+        dtype, shape = NUMERIC_FEATURES[name]
+        t = pa.from_numpy_dtype(np.dtype(dtype))
+        if shape == (1,):
+            fields.append(pa.field(name, t))
+        elif len(shape) == 1:
+            fields.append(pa.field(name, pa.list_(t, shape[0])))  # datasets.Sequence(length=n)
+        else:
+            fields.append(pa.field(name, pa.list_(pa.list_(t))))  # datasets.Array2D storage
+    return pa.schema(fields)
+
+
+DATA_SCHEMA = _data_schema()
+
+
+def _arrow_column(name: str, values: np.ndarray) -> pa.Array:
+    """An Arrow array for one numeric feature from its [T, *shape] numpy values."""
+    typ = DATA_SCHEMA.field(name).type
+    values = np.ascontiguousarray(values)
+    T = values.shape[0]
+    if pa.types.is_fixed_size_list(typ):
+        return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), typ.list_size)
+    if pa.types.is_list(typ):  # [T, A, B] as list<list<>>
+        _, A, B = values.shape
+        inner = pa.ListArray.from_arrays(
+            pa.array(np.arange(0, T * A * B + 1, B, dtype=np.int32)), pa.array(values.reshape(-1))
+        )
+        return pa.ListArray.from_arrays(pa.array(np.arange(0, T * A + 1, A, dtype=np.int32)), inner)
+    return pa.array(values.reshape(T), type=typ)
+
+
+def column_to_numpy(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...], dtype: str) -> np.ndarray:
+    """The [T, *shape] numpy values of a numeric data column (inverse of the writer's layout)."""
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    arr = column
+    while pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) or pa.types.is_large_list(arr.type):
+        arr = arr.flatten()
+    values = arr.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
+    if shape == (1,):
+        return values.reshape(len(column))
+    return values.reshape((len(column),) + tuple(shape))
+
+
+def episode_table(
+    episode: Episode, episode_index: int, first_index: int, task_index: int
+) -> pa.Table:
+    """The data-file table of an episode (columns `DATA_COLUMNS`, schema `DATA_SCHEMA`).
+
+    Args:
+        episode: validated episode.
+        episode_index: its index in the dataset.
+        first_index: dataset-wide index of its first frame (`index` column starts here).
+        task_index: row of its task prompt in meta/tasks.parquet.
+    """
+    T = episode.length
+    frame_index = np.arange(T, dtype=np.int64)
+    cols = {
+        "observation.state": episode.state,
+        "observation.force": episode.force,
+        "observation.force_history": episode.force_history,
+        "action": episode.action,
+        "transition": episode.transition,
+        "subtask_index": episode.subtask_index,
+        "timestamp": episode.timestamp,
+        "frame_index": frame_index,
+        "episode_index": np.full(T, episode_index, dtype=np.int64),
+        "index": frame_index + int(first_index),
+        "task_index": np.full(T, task_index, dtype=np.int64),
+    }
+    arrays = []
+    for name in DATA_COLUMNS:
+        if name == "force_prompt":
+            arrays.append(pa.array(list(episode.force_prompt), type=pa.string()))
+        else:
+            arrays.append(_arrow_column(name, cols[name]))
+    return pa.Table.from_arrays(arrays, schema=DATA_SCHEMA)
+
+
+# ---------------------------------------------------------------------------- statistics
+def numeric_stats(values: np.ndarray) -> dict[str, list]:
+    """LeRobot statistics of a feature from its [N, *shape] values, reduced over axis 0.
+
+    Returns lists shaped like the feature: min, max, mean, std (population, float64 maths),
+    count ([N]) and the quantiles of `STAT_QUANTILES` (numpy's linear interpolation).
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim == 1:
+        v = v[:, None]
+    out: dict[str, list] = {
+        "min": v.min(axis=0).tolist(),
+        "max": v.max(axis=0).tolist(),
+        "mean": v.mean(axis=0).tolist(),
+        "std": v.std(axis=0).tolist(),
+        "count": [int(v.shape[0])],
+    }
+    qs = np.quantile(v, list(STAT_QUANTILES.values()), axis=0)
+    for i, name in enumerate(STAT_QUANTILES):
+        out[name] = qs[i].tolist()
+    return out
+
+
+def image_histogram(frames: np.ndarray) -> np.ndarray:
+    """Per-channel 256-bin histogram [3, 256] (int64) of [T, H, W, 3] uint8 frames."""
+    flat = frames.reshape(-1, 3)
+    return np.stack([np.bincount(flat[:, c], minlength=256) for c in range(3)]).astype(np.int64)
+
+
+def image_stats_from_histogram(hist: np.ndarray, n_frames: int) -> dict[str, list]:
+    """LeRobot image statistics, per channel in [0, 1], shaped [3, 1, 1], from [3, 256] counts.
+
+    The histogram makes every statistic exact: quantiles are the inverted-CDF order statistics
+    (numpy `method="inverted_cdf"`) of all pixel values. `count` is the number of frames.
+    """
+    hist = np.asarray(hist, dtype=np.int64)
+    levels = np.arange(256, dtype=np.float64) / 255.0
+    total = hist.sum(axis=1).astype(np.float64)
+    mean = (hist * levels).sum(axis=1) / total
+    var = (hist * (levels[None, :] - mean[:, None]) ** 2).sum(axis=1) / total
+    nz = hist > 0
+    vmin = np.array([levels[np.argmax(nz[c])] for c in range(3)])
+    vmax = np.array([levels[255 - np.argmax(nz[c][::-1])] for c in range(3)])
+    cdf = np.cumsum(hist, axis=1)
+
+    def shaped(x: np.ndarray) -> list:
+        return np.asarray(x, dtype=np.float64).reshape(3, 1, 1).tolist()
+
+    out = {
+        "min": shaped(vmin),
+        "max": shaped(vmax),
+        "mean": shaped(mean),
+        "std": shaped(np.sqrt(var)),
+        "count": [int(n_frames)],
+    }
+    for name, q in STAT_QUANTILES.items():
+        idx = [int(np.searchsorted(cdf[c], q * total[c], side="left")) for c in range(3)]
+        out[name] = shaped(levels[idx])
+    return out
+
+
+# ---------------------------------------------------------------------------- the writer
+class LeRobotV3Writer:
+    """Writes episodes of one dataset; many instances (processes) may write one root at once.
+
+    Typical use (the generation CLI): every worker makes a writer on the same root and spec,
+    skips `is_complete(i)` episodes when resuming, writes its episodes with their pre-assigned
+    indices (`episode_index_for`), and the parent calls `finalize()` once all workers are done.
+    """
+
+    def __init__(self, root: str | Path, spec: DatasetSpec | None = None):
+        """Open (or create) the dataset at `root`.
+
+        Args:
+            root: dataset directory.
+            spec: the dataset's spec. Required for a new dataset; for an existing one it must
+                equal the recorded spec (None adopts it).
+
+        Raises:
+            DatasetError: the spec differs from the one the dataset was started with.
+        """
+        self.root = Path(root)
+        self.journal = self.root / JOURNAL_DIR
+        self.records_dir = self.journal / "episodes"
+        self.staging_dir = self.journal / "staging"
+        spec_path = self.journal / "spec.json"
+        if spec_path.exists():
+            recorded = DatasetSpec.from_json(json.loads(spec_path.read_text()))
+            if spec is not None and spec.to_json() != recorded.to_json():
+                raise DatasetError(
+                    f"spec {spec.to_json()} differs from the dataset's {recorded.to_json()}",
+                    path=spec_path,
+                )
+            self.spec = recorded
+        else:
+            if spec is None:
+                raise DatasetError("new dataset: a DatasetSpec is required", path=spec_path)
+            self.journal.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(spec_path, _json_bytes(spec.to_json()))
+            self.spec = spec
+        self.records_dir.mkdir(parents=True, exist_ok=True)
+        self.staging_dir.mkdir(parents=True, exist_ok=True)
+
+    # -------------------------------------------------------------- paths
+    def record_path(self, episode_index: int) -> Path:
+        return self.records_dir / f"episode_{episode_index:06d}.json"
+
+    def data_relpath(self, episode_index: int) -> str:
+        c, f = episode_location(episode_index, self.spec.chunks_size)
+        return DATA_PATH.format(chunk_index=c, file_index=f)
+
+    def video_relpath(self, episode_index: int, video_key: str) -> str:
+        c, f = episode_location(episode_index, self.spec.chunks_size)
+        return VIDEO_PATH.format(video_key=video_key, chunk_index=c, file_index=f)
+
+    # -------------------------------------------------------------- status
+    def is_complete(self, episode_index: int) -> bool:
+        """Whether the episode was committed (its record exists)."""
+        return self.record_path(episode_index).exists()
+
+    def completed(self) -> list[int]:
+        """Indices of the committed episodes, sorted."""
+        out = []
+        for p in self.records_dir.glob("episode_*.json"):
+            m = re.fullmatch(r"episode_(\d{6})\.json", p.name)
+            if m:
+                out.append(int(m.group(1)))
+        return sorted(out)
+
+    def read_record(self, episode_index: int) -> dict:
+        path = self.record_path(episode_index)
+        try:
+            return json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise DatasetError(f"unreadable episode record ({exc})", episode_index, path) from exc
+
+    # -------------------------------------------------------------- writing
+    def write_episode(self, episode: Episode, episode_index: int, overwrite: bool = False) -> dict:
+        """Validate and write one episode; return its record.
+
+        Args:
+            episode: the demonstration (validated against the spec here).
+            episode_index: its pre-assigned dataset index (`episode_index_for`).
+            overwrite: replace an already committed episode (otherwise that is an error).
+
+        Raises:
+            ValueError: the episode breaks the data contract (names the field).
+            DatasetError: the episode is already committed and `overwrite` is False.
+        """
+        spec = self.spec
+        if episode_index < 0:
+            raise ValueError(f"episode_index {episode_index} < 0")
+        episode.validate(
+            fps=spec.fps,
+            cameras=spec.cameras,
+            image_shapes={c: spec.image_shape for c in spec.cameras},
+        )
+        record_path = self.record_path(episode_index)
+        if record_path.exists():
+            if not overwrite:
+                raise DatasetError("already written (pass overwrite=True to replace it)",
+                                   episode_index, record_path)
+            record_path.unlink()  # un-commit first: a crash below leaves the episode absent
+
+        prefix = f"{episode_index:06d}-"
+        for stale in self.staging_dir.glob(prefix + "*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        stage = self.staging_dir / f"{prefix}{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        stage.mkdir(parents=True)
+        try:
+            videos: dict[str, dict] = {}
+            histograms: dict[str, list] = {}
+            staged: list[tuple[Path, Path]] = []
+            for cam in spec.cameras:
+                key = image_key(cam)
+                frames = episode.images[cam]
+                data = encode_video(frames, spec.fps, spec.video)
+                rel = self.video_relpath(episode_index, key)
+                src = stage / f"{cam}.mp4"
+                _write_file(src, data)
+                staged.append((src, self.root / rel))
+                videos[key] = {"path": rel, "sha256": _sha256(data), "bytes": len(data)}
+                histograms[key] = image_histogram(frames).tolist()
+            # dataset-wide columns are provisional until finalize(): index from 0, task_index -1
+            table = episode_table(episode, episode_index, first_index=0, task_index=-1)
+            data_rel = self.data_relpath(episode_index)
+            src = stage / "data.parquet"
+            _write_file(src, _table_bytes(table))
+            staged.append((src, self.root / data_rel))
+
+            record = {
+                "format": RECORD_FORMAT,
+                "episode_index": int(episode_index),
+                "length": episode.length,
+                "task": episode.task,
+                "task_name": episode.task_name,
+                "seed": int(episode.seed),
+                "success": bool(episode.success),
+                "metadata": dict(sorted(episode.metadata.items())),
+                "data_path": data_rel,
+                "videos": videos,
+                "image_histograms": histograms,
+            }
+            for src, dst in staged:
+                _publish(src, dst)
+            atomic_write_bytes(record_path, _json_bytes(record))
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+        return record
+
+    # -------------------------------------------------------------- finalize
+    def finalize(self, expected_episodes: int | None = None) -> dict:
+        """Build meta/ from the committed episodes and fill the dataset-wide data columns.
+
+        Args:
+            expected_episodes: the number of episodes the dataset must hold (indices
+                0 .. expected_episodes - 1). None: the committed indices must be contiguous
+                from 0.
+
+        Returns:
+            the info.json dict.
+
+        Raises:
+            DatasetError: an episode is missing, or a committed file is missing or corrupt.
+        """
+        spec = self.spec
+        done = self.completed()
+        n = expected_episodes if expected_episodes is not None else (done[-1] + 1 if done else 0)
+        if n == 0:
+            raise DatasetError("no committed episodes to finalize", path=self.records_dir)
+        missing = sorted(set(range(n)) - set(done))
+        if missing:
+            shown = ", ".join(map(str, missing[:20])) + (" ..." if len(missing) > 20 else "")
+            raise DatasetError(f"{len(missing)} episodes not written yet: {shown} (resume the run)",
+                               path=self.records_dir)
+        extra = [i for i in done if i >= n]
+        if extra:
+            raise DatasetError(f"records beyond the expected {n} episodes: {extra[:20]}",
+                               path=self.records_dir)
+        records = [self.read_record(i) for i in range(n)]
+
+        # tasks: unique prompts in order of first appearance
+        task_index: dict[str, int] = {}
+        for r in records:
+            task_index.setdefault(r["task"], len(task_index))
+
+        referenced: set[Path] = set()
+        per_feature: dict[str, list[np.ndarray]] = {k: [] for k in NUMERIC_FEATURES}
+        episode_rows: list[dict[str, Any]] = []
+        hist_total = {k: np.zeros((3, 256), dtype=np.int64) for k in spec.video_keys}
+        first = 0
+        for r in records:
+            i, T = r["episode_index"], r["length"]
+            for key, v in r["videos"].items():
+                path = self.root / v["path"]
+                referenced.add(path.resolve())
+                if not path.exists():
+                    raise DatasetError(f"video {key} is missing", i, path)
+                if path.stat().st_size != v["bytes"] or sha256_file(path) != v["sha256"]:
+                    raise DatasetError(f"video {key} does not match its record (corrupt)", i, path)
+            data_path = self.root / r["data_path"]
+            referenced.add(data_path.resolve())
+            table = _read_data_table(data_path, i, T)
+            new = table.set_column(
+                DATA_COLUMNS.index("index"), "index",
+                _arrow_column("index", np.arange(first, first + T, dtype=np.int64)),
+            ).set_column(
+                DATA_COLUMNS.index("task_index"), "task_index",
+                _arrow_column("task_index", np.full(T, task_index[r["task"]], dtype=np.int64)),
+            )
+            new_bytes = _table_bytes(new)
+            if data_path.read_bytes() != new_bytes:
+                atomic_write_bytes(data_path, new_bytes)
+
+            row: dict[str, Any] = {
+                "episode_index": i,
+                "tasks": [r["task"]],
+                "length": T,
+                "data/chunk_index": episode_location(i, spec.chunks_size)[0],
+                "data/file_index": episode_location(i, spec.chunks_size)[1],
+                "dataset_from_index": first,
+                "dataset_to_index": first + T,
+            }
+            for key in spec.video_keys:
+                c, f = episode_location(i, spec.chunks_size)
+                row[f"videos/{key}/chunk_index"] = c
+                row[f"videos/{key}/file_index"] = f
+                row[f"videos/{key}/from_timestamp"] = 0.0
+                row[f"videos/{key}/to_timestamp"] = T / spec.fps
+            row["meta/episodes/chunk_index"] = 0
+            row["meta/episodes/file_index"] = 0
+            for name, (dtype, shape) in NUMERIC_FEATURES.items():
+                values = column_to_numpy(new.column(name), shape, dtype)
+                per_feature[name].append(values)
+                for stat, val in numeric_stats(values).items():
+                    row[f"stats/{name}/{stat}"] = val
+            for key in spec.video_keys:
+                hist = np.asarray(r["image_histograms"][key], dtype=np.int64)
+                hist_total[key] += hist
+                for stat, val in image_stats_from_histogram(hist, T).items():
+                    row[f"stats/{key}/{stat}"] = val
+            row["fvla/task_name"] = r["task_name"]
+            row["fvla/seed"] = r["seed"]
+            row["fvla/success"] = r["success"]
+            row["fvla/metadata"] = json.dumps(r["metadata"], sort_keys=True)
+            for key in spec.video_keys:
+                row[f"fvla/video_sha256/{key}"] = r["videos"][key]["sha256"]
+            episode_rows.append(row)
+            first += T
+        total_frames = first
+
+        self._remove_orphans(referenced)
+
+        stats: dict[str, dict] = {}
+        for key in spec.video_keys:
+            stats[key] = image_stats_from_histogram(hist_total[key], total_frames)
+        for name, chunks in per_feature.items():
+            stats[name] = numeric_stats(np.concatenate(chunks, axis=0))
+            per_feature[name] = []  # free as we go
+
+        meta = self.root / "meta"
+        (meta / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(self.root / TASKS_PATH, _tasks_parquet_bytes(list(task_index)))
+        atomic_write_bytes(
+            self.root / EPISODES_PATH.format(chunk_index=0, file_index=0),
+            _table_bytes(pa.Table.from_pylist(episode_rows)),
+        )
+        atomic_write_bytes(self.root / STATS_PATH, _json_bytes(stats))
+        info = {
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": spec.robot_type,
+            "total_episodes": n,
+            "total_frames": total_frames,
+            "total_tasks": len(task_index),
+            "chunks_size": spec.chunks_size,
+            "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
+            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
+            "fps": int(spec.fps) if float(spec.fps).is_integer() else spec.fps,
+            "splits": {"train": f"0:{n}"},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH,
+            "features": spec.features(),
+        }
+        atomic_write_bytes(self.root / INFO_PATH, _json_bytes(info))
+        shutil.rmtree(self.staging_dir, ignore_errors=True)
+        self.staging_dir.mkdir(parents=True, exist_ok=True)
+        return info
+
+    def _remove_orphans(self, referenced: set[Path]) -> None:
+        """Delete files under data/ and videos/ that no committed episode owns."""
+        for top in ("data", "videos"):
+            base = self.root / top
+            if not base.exists():
+                continue
+            for p in sorted(base.rglob("*")):
+                if p.is_file() and p.resolve() not in referenced:
+                    p.unlink()
+
+
+def _read_data_table(path: Path, episode_index: int, length: int) -> pa.Table:
+    """Read and check one episode's data file."""
+    if not path.exists():
+        raise DatasetError("data file is missing", episode_index, path)
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:
+        raise DatasetError(f"data file is corrupt ({exc})", episode_index, path) from exc
+    if table.schema.remove_metadata() != DATA_SCHEMA:
+        raise DatasetError(f"data file has schema {table.schema}, expected {DATA_SCHEMA}",
+                           episode_index, path)
+    if table.num_rows != length:
+        raise DatasetError(f"data file has {table.num_rows} rows, expected {length}",
+                           episode_index, path)
+    return table
+
+
+def _tasks_parquet_bytes(tasks: list[str]) -> bytes:
+    """meta/tasks.parquet as pandas writes `DataFrame({"task_index"}, index=Index(tasks, name="task"))`.
+
+    The pandas metadata makes `pd.read_parquet` restore "task" as the index (LeRobot looks
+    tasks up by `tasks.loc[prompt]` and `tasks.iloc[i].name`); pyarrow readers see two columns.
+    """
+    table = pa.table({
+        "task_index": pa.array(np.arange(len(tasks), dtype=np.int64)),
+        "task": pa.array(tasks, type=pa.string()),
+    })
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
+                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": None},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode",
+             "numpy_type": "object", "metadata": None},
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.0",
+    }
+    table = table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+    return _table_bytes(table)

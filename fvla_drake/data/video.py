@@ -1,0 +1,171 @@
+"""Deterministic mp4 encoding and whole-file decoding of uint8 RGB frame stacks (PyAV).
+
+Determinism: the encoder runs single-threaded (x264's output depends on its thread count, and
+the thread count is written into the stream's SEI) with fixed options and the container's
+`bitexact` flag, so the same frames give the same bytes with the same PyAV/FFmpeg build on any
+machine. `tests/test_data_lerobot_v3.py` checks it.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+
+
+class VideoDecodeError(RuntimeError):
+    """A video file could not be decoded, or holds other frames than expected."""
+
+
+@dataclass(frozen=True)
+class VideoConfig:
+    """Encoder settings of the dataset's videos.
+
+    The defaults are near-lossless H.264 without chroma subsampling: at the policy's 96 x 96,
+    4:2:0 would keep only 48 x 48 colour samples, and CRF 10 keeps smooth rendered images above
+    about 45 dB PSNR at a few KB per frame. `mpeg4` is the fallback when the FFmpeg build has no
+    libx264.
+    """
+
+    codec: str = "libx264"
+    """`libx264` (preferred) or `mpeg4`; `"auto"` picks libx264 when available."""
+    pix_fmt: str = "yuv444p"
+    """Pixel format of the stream: `yuv444p` (no chroma subsampling) or `yuv420p` (widest
+    player support)."""
+    crf: int = 10
+    """x264 constant rate factor, 0 (lossless in YUV) .. 51; ignored by mpeg4."""
+    qscale: int = 2
+    """mpeg4 fixed quantiser, 1 (best) .. 31; ignored by libx264."""
+    gop: int = 10
+    """Keyframe interval, frames (1 s at 10 Hz): bounds a seeking reader's decode cost."""
+    preset: str = "medium"
+    """x264 speed/size preset; does not change quality at fixed CRF much."""
+    extra_options: dict[str, str] = field(default_factory=dict)
+    """Further codec options, passed as they are."""
+
+    def resolved_codec(self) -> str:
+        """The codec that will be used: `codec`, or for "auto" libx264 if present else mpeg4."""
+        if self.codec == "auto":
+            return "libx264" if "libx264" in av.codecs_available else "mpeg4"
+        if self.codec not in av.codecs_available:
+            raise ValueError(f"video codec {self.codec!r} is not in this FFmpeg build")
+        return self.codec
+
+    def codec_options(self) -> dict[str, str]:
+        """The options dict handed to the encoder."""
+        codec = self.resolved_codec()
+        opts = {"g": str(self.gop), "threads": "1"}
+        if codec == "libx264":
+            opts.update({"crf": str(self.crf), "preset": self.preset})
+        else:
+            opts.update({"qscale": str(self.qscale), "flags": "+bitexact+qscale"})
+        opts.update(self.extra_options)
+        return opts
+
+    def to_json(self) -> dict:
+        return {
+            "codec": self.resolved_codec(),
+            "pix_fmt": self.pix_fmt,
+            "crf": self.crf,
+            "qscale": self.qscale,
+            "gop": self.gop,
+            "preset": self.preset,
+            "extra_options": dict(sorted(self.extra_options.items())),
+        }
+
+
+def encode_video(frames: np.ndarray, fps: float, config: VideoConfig) -> bytes:
+    """Encode `frames` [T, H, W, 3] uint8 RGB at `fps` (Hz) into mp4 bytes.
+
+    Frame i gets the presentation time i / fps (s). H and W must be even.
+    """
+    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"encode_video: expected [T, H, W, 3] uint8, got {frames.shape} {frames.dtype}")
+    T, H, W, _ = frames.shape
+    rate = Fraction(fps).limit_denominator(1000)
+    buf = io.BytesIO()
+    with av.open(buf, "w", format="mp4", options={"fflags": "+bitexact"}) as container:
+        codec = config.resolved_codec()
+        stream = container.add_stream(codec, rate=rate, options=config.codec_options())
+        stream.width, stream.height = W, H
+        stream.pix_fmt = config.pix_fmt
+        stream.codec_context.thread_count = 1
+        stream.codec_context.time_base = 1 / rate
+        for i in range(T):
+            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
+            vf.pts = i
+            vf.time_base = 1 / rate
+            for packet in stream.encode(vf):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return buf.getvalue()
+
+
+def video_info(config: VideoConfig, height: int, width: int, fps: float) -> dict:
+    """The `info` block of a video feature in meta/info.json, as LeRobot v3 writes it."""
+    return {
+        "video.height": int(height),
+        "video.width": int(width),
+        "video.codec": "h264" if config.resolved_codec() == "libx264" else "mpeg4",
+        "video.pix_fmt": config.pix_fmt,
+        "video.is_depth_map": False,
+        "video.fps": float(fps) if float(fps) != int(fps) else int(fps),
+        "video.channels": 3,
+        "has_audio": False,
+    }
+
+
+def decode_video(
+    path: str | os.PathLike,
+    expected_frames: int | None = None,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """Decode every frame of an mp4 file into a [T, H, W, 3] uint8 RGB array.
+
+    Args:
+        path: the mp4 file.
+        expected_frames: if given, the file must hold exactly this many frames.
+        out: optional preallocated [T, H, W, 3] uint8 array (e.g. a memmap slice) to fill.
+
+    Raises:
+        VideoDecodeError: the file is unreadable, or its frame count or size is not the expected.
+    """
+    path = Path(path)
+    frames: list[np.ndarray] = []
+    n = 0
+    try:
+        with av.open(str(path), "r") as container:
+            if not container.streams.video:
+                raise VideoDecodeError(f"{path}: no video stream")
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            for frame in container.decode(stream):
+                rgb = frame.to_ndarray(format="rgb24")
+                if out is not None:
+                    if n >= out.shape[0]:
+                        raise VideoDecodeError(f"{path}: more than {out.shape[0]} frames")
+                    if rgb.shape != out.shape[1:]:
+                        raise VideoDecodeError(
+                            f"{path}: frame {n} is {rgb.shape}, expected {out.shape[1:]}"
+                        )
+                    out[n] = rgb
+                else:
+                    frames.append(rgb)
+                n += 1
+    except VideoDecodeError:
+        raise
+    except (av.error.FFmpegError, OSError, ValueError) as exc:  # corrupt or truncated file
+        raise VideoDecodeError(f"{path}: cannot decode ({type(exc).__name__}: {exc})") from exc
+    if expected_frames is not None and n != expected_frames:
+        raise VideoDecodeError(f"{path}: decoded {n} frames, expected {expected_frames}")
+    if out is not None:
+        return out[:n]
+    if not frames:
+        raise VideoDecodeError(f"{path}: no frames")
+    return np.stack(frames)

@@ -1,0 +1,256 @@
+"""Supervision labels and action conversions, in NumPy (usable from the data pipeline).
+
+- `orientation_alignment(q, q_target)`: the paper's Theta (section 3.2.2) from two quaternions.
+- `transition_label(theta, l, f, n, m)`: the paper's transition label s_hat_t (eq. 10).
+- `acp_stiffness_label`, `acp_targets_from_actions`: ACP's labels (anchors.md).
+- `chunk_to_absolute`, `acp_command`: a predicted chunk (relative to the chunk's first state,
+  docs/conventions.md) back to absolute targets in W, for the controller.
+
+Quaternions are [w, x, y, z] (Drake's order). Nothing here imports torch or pydrake.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from fvla_drake.policy.configuration import ACP_ACTION_DIM
+
+ArrayLike = Any
+
+PAPER_ALPHA = 2.0
+"""Exponent of Theta in s_hat_t (section 3.2.2: alpha = 2)."""
+PAPER_LAMBDA = 2.0
+"""Rate of the distance term in s_hat_t (section 3.2.2: lambda = 2), in 1/(unit of l)."""
+
+
+# --- quaternion helpers ([w, x, y, z]) --------------------------------------------------
+def quat_multiply(q1: ArrayLike, q2: ArrayLike) -> np.ndarray:
+    """Hamilton product q1 * q2 of [..., 4] arrays (w, x, y, z)."""
+    q1 = np.asarray(q1, dtype=np.float64)
+    q2 = np.asarray(q2, dtype=np.float64)
+    w1, x1, y1, z1 = np.moveaxis(q1, -1, 0)
+    w2, x2, y2, z2 = np.moveaxis(q2, -1, 0)
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conjugate(q: ArrayLike) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_normalize(q: ArrayLike, eps: float = 1e-12) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), eps)
+
+
+def quat_to_rotation_matrix(q: ArrayLike) -> np.ndarray:
+    """R [..., 3, 3] of unit quaternions [..., 4] (w, x, y, z); normalises first."""
+    w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=-2,
+    )
+
+
+# --- the transition label (section 3.2.2) -----------------------------------------------
+def orientation_alignment(q: ArrayLike, q_target: ArrayLike, align_hemisphere: bool = True) -> np.ndarray:
+    """The paper's Theta = (cos_sim(E, E_t) + 1) / 2 of two quaternions, in [0, 1].
+
+    Args:
+        q: current EE orientation, [..., 4] (w, x, y, z); need not be unit.
+        q_target: the subtask's target orientation, [..., 4].
+        align_hemisphere: q and -q are the same rotation. With True (default), q_target is
+            flipped into q's hemisphere first, so the same rotation always gives Theta = 1 and
+            Theta falls to 0.5 at 180 deg apart. The paper's formula assumes this implicitly;
+            without it the w >= 0 storage convention (docs/conventions.md) flips the sign of a
+            downward-pointing tool's quaternion (w ~ 0) at random and the label drops to 0 for
+            aligned poses. False is the formula verbatim on the raw 4-vectors.
+
+    Returns:
+        Theta, [...] float64; 1 = aligned, 0 = opposite 4-vectors.
+    """
+    a = np.asarray(q, dtype=np.float64)
+    b = np.asarray(q_target, dtype=np.float64)
+    cos = np.sum(a * b, axis=-1) / np.maximum(
+        np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-12
+    )
+    if align_hemisphere:
+        cos = np.abs(cos)
+    return 0.5 * (np.clip(cos, -1.0, 1.0) + 1.0)
+
+
+def transition_label(
+    theta: ArrayLike,
+    l: ArrayLike,  # noqa: E741 - the paper's name
+    f: ArrayLike,
+    n: float,
+    m: float,
+    alpha: float = PAPER_ALPHA,
+    lam: float = PAPER_LAMBDA,
+) -> np.ndarray:
+    """The paper's subtask-transition label s_hat_t = theta^alpha * exp(-lam * l) * (f - n) / (m - n).
+
+    Section 3.2.2: with Theta ~ Beta(alpha, 1), L ~ Exponential(lam), F ~ Uniform(n, m),
+    s_hat = P(Theta <= theta, L >= l, F <= f); the Gamma factor
+    Gamma(alpha + 1) / (alpha Gamma(alpha)) is exactly 1.
+
+    Args:
+        theta: orientation alignment with the subtask's target, in [0, 1]
+            (`orientation_alignment`); clipped to [0, 1].
+        l: remaining distance to the subtask's target position, >= 0, in the unit that `lam`
+            is the inverse of (metres for the default lam = 2 / m); negative values are
+            clipped to 0.
+        f: contact-force magnitude |f|, N; clipped to [n, m].
+        n, m: the force normalisation limits, N, with m > n (the force at which the force
+            term starts to rise and where it saturates at 1).
+        alpha, lam: the paper's alpha = 2 and lambda = 2.
+
+    Returns:
+        s_hat in [0, 1], broadcast shape of the inputs, float64.
+    """
+    if not m > n:
+        raise ValueError(f"transition_label needs m > n, got n={n}, m={m}")
+    theta = np.clip(np.asarray(theta, dtype=np.float64), 0.0, 1.0)
+    l = np.maximum(np.asarray(l, dtype=np.float64), 0.0)  # noqa: E741
+    f = np.clip(np.asarray(f, dtype=np.float64), n, m)
+    return theta**alpha * np.exp(-lam * l) * (f - n) / (m - n)
+
+
+def transition_label_from_poses(
+    p_WE: ArrayLike,
+    q_WE: ArrayLike,
+    p_WT: ArrayLike,
+    q_WT: ArrayLike,
+    f_contact: ArrayLike,
+    n: float,
+    m: float,
+    alpha: float = PAPER_ALPHA,
+    lam: float = PAPER_LAMBDA,
+    align_hemisphere: bool = True,
+) -> np.ndarray:
+    """s_hat_t from the EE pose, the subtask's target pose and the contact wrench.
+
+    Args:
+        p_WE, q_WE: current EE position (m) [..., 3] and orientation [..., 4] (wxyz).
+        p_WT, q_WT: the subtask's target position (m) and orientation.
+        f_contact: contact wrench [..., 6] (or force [..., 3]), N; its force norm is used.
+        n, m, alpha, lam, align_hemisphere: see `transition_label`, `orientation_alignment`.
+    """
+    theta = orientation_alignment(q_WE, q_WT, align_hemisphere=align_hemisphere)
+    dist = np.linalg.norm(np.asarray(p_WT, np.float64) - np.asarray(p_WE, np.float64), axis=-1)
+    force = np.linalg.norm(np.asarray(f_contact, np.float64)[..., :3], axis=-1)
+    return transition_label(theta, dist, force, n, m, alpha=alpha, lam=lam)
+
+
+# --- ACP (Adaptive Compliance Policy) labels --------------------------------------------
+def acp_stiffness_label(
+    force_magnitude: ArrayLike, k_min: float, k_max: float, f_low: float, f_high: float
+) -> np.ndarray:
+    """ACP's stiffness label, N/m: k_max below f_low, k_min above f_high, linear between.
+
+    Args:
+        force_magnitude: |f| of the contact force, N.
+        k_min, k_max: stiffness in firm contact / free space, N/m (ACP: 200 / 5000).
+        f_low, f_high: the force magnitudes, N, of the two plateaus (ACP: 0.5 / 5).
+    """
+    frac = np.clip((np.asarray(force_magnitude, np.float64) - f_low) / (f_high - f_low), 0.0, 1.0)
+    return k_max + frac * (k_min - k_max)
+
+
+def acp_targets_from_actions(
+    action: ArrayLike, k_min: float, k_max: float, f_low: float, f_high: float
+) -> np.ndarray:
+    """ACP's per-step target [ref dp (7); offset p_S (3, m); stiffness (1, N/m); gripper (1, m)].
+
+    The action chunk of the data contract [..., 14] = [dp (7); f (6); gripper (1)] carries the
+    recorded contact wrench f of every step, in S, in the sensor's convention (the wrench that
+    the tool exerts on the sensor). ACP's labels per step:
+
+    - reference pose = the recorded motion dp (relative to the chunk's first state);
+    - stiffness k from |f[0:3]| (`acp_stiffness_label`);
+    - virtual-target offset = F_robot / k in the tool frame, where F_robot = -f[0:3] is the
+      force that the robot applies through the tool to the world (conventions.md: pressing
+      down reads f_z < 0 in S, the robot pushes along +z_S). A spring of stiffness k stretched
+      from the reference to the virtual target then presses with F_robot. S and E are parallel.
+
+    Returns:
+        [..., 12] float64 (ACP_ACTION_DIM).
+    """
+    a = np.asarray(action, dtype=np.float64)
+    force_S = a[..., 7:10]
+    k = acp_stiffness_label(np.linalg.norm(force_S, axis=-1), k_min, k_max, f_low, f_high)
+    offset_S = -force_S / k[..., None]
+    out = np.concatenate([a[..., 0:7], offset_S, k[..., None], a[..., 13:14]], axis=-1)
+    assert out.shape[-1] == ACP_ACTION_DIM
+    return out
+
+
+# --- relative chunk -> absolute targets -------------------------------------------------
+def chunk_to_absolute(action: ArrayLike, state: ArrayLike) -> dict[str, np.ndarray]:
+    """Absolute targets of a predicted chunk (actions relative to the chunk's first state).
+
+    Args:
+        action: [..., H, 14] = [dp (7); f (6); gripper (1)] (docs/conventions.md):
+            dp[0:3] = p_target - p (m, in W), dp[3:7] = q_target * conj(q) (wxyz).
+        state: the state at the chunk's first frame, [..., 8] = [p_WE (3); q_WE (4); opening].
+
+    Returns:
+        dict with p_WE [..., H, 3] (m), q_WE [..., H, 4] (unit, w >= 0), wrench_S [..., H, 6]
+        (target contact wrench, N / Nm, frame S), gripper [..., H] (m).
+    """
+    a = np.asarray(action, dtype=np.float64)
+    s = np.asarray(state, dtype=np.float64)[..., None, :]
+    p = s[..., 0:3] + a[..., 0:3]
+    q = quat_normalize(quat_multiply(quat_normalize(a[..., 3:7]), quat_normalize(s[..., 3:7])))
+    q = np.where(q[..., :1] < 0, -q, q)
+    return {"p_WE": p, "q_WE": q, "wrench_S": a[..., 7:13], "gripper": a[..., 13]}
+
+
+def acp_command(prediction: ArrayLike, state: ArrayLike) -> dict[str, np.ndarray]:
+    """An executable admittance command from ACP's predicted chunk.
+
+    Args:
+        prediction: [..., H, 12] = [ref dp (7); offset p_S (3, m); stiffness (1, N/m);
+            gripper (1, m)], unnormalised (the policy's ``acp`` output).
+        state: [..., 8], the state at the chunk's first frame.
+
+    Returns:
+        dict, per step of the chunk:
+        - ``p_WE_ref`` [..., H, 3], ``q_WE_ref`` [..., H, 4]: the reference pose in W;
+        - ``p_WE_virtual`` [..., H, 3]: the virtual target = p_ref + R_WE_ref @ offset_S
+          (orientation of the virtual target = the reference's);
+        - ``stiffness`` [..., H]: N/m, the spring the admittance controller renders between the
+          EE and the virtual target along the offset direction (ACP keeps k_max orthogonal);
+        - ``gripper`` [..., H]: target opening, m.
+
+        The admittance law M x'' + D x' + k (x - x_virtual) = F_ext then tracks the reference
+        in free space (offset 0, stiff) and presses with k * |offset| in contact.
+    """
+    pred = np.asarray(prediction, dtype=np.float64)
+    if pred.shape[-1] != ACP_ACTION_DIM:
+        raise ValueError(f"ACP prediction must end in {ACP_ACTION_DIM} features, got {pred.shape}")
+    ref_action = np.concatenate([pred[..., 0:7], np.zeros(pred.shape[:-1] + (6,)), pred[..., 11:12]], -1)
+    ref = chunk_to_absolute(ref_action, state)
+    R_WE = quat_to_rotation_matrix(ref["q_WE"])
+    offset_W = np.einsum("...ij,...j->...i", R_WE, pred[..., 7:10])
+    return {
+        "p_WE_ref": ref["p_WE"],
+        "q_WE_ref": ref["q_WE"],
+        "p_WE_virtual": ref["p_WE"] + offset_W,
+        "stiffness": pred[..., 10],
+        "gripper": pred[..., 11],
+    }

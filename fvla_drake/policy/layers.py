@@ -1,0 +1,347 @@
+"""Building blocks of the policy network (pure PyTorch).
+
+Shapes: B batch, N tokens, D width. Attention masks are boolean, True = may attend, and
+broadcast to [B, heads, N_query, N_key] (torch's scaled_dot_product_attention convention).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+INIT_STD = 0.02
+"""Std of the normal init of embeddings and position tables (GPT-2 / ViT convention)."""
+
+
+def sinusoidal_embedding(t: Tensor, dim: int, min_period: float, max_period: float) -> Tensor:
+    """openpi's sine-cosine embedding of a scalar per sample.
+
+    Args:
+        t: [B] flow time in [0, 1].
+        dim: even embedding width.
+        min_period, max_period: the shortest and longest period (openpi: 4e-3 and 4.0).
+
+    Returns:
+        [B, dim] = [sin(2 pi t / period_i); cos(2 pi t / period_i)], periods geometric.
+    """
+    if dim % 2:
+        raise ValueError(f"sinusoidal embedding needs an even width, got {dim}")
+    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=t.device)
+    period = min_period * (max_period / min_period) ** fraction
+    angle = t.to(torch.float64)[:, None] * (2.0 * math.pi / period)[None, :]
+    return torch.cat([torch.sin(angle), torch.cos(angle)], dim=-1).to(torch.float32)
+
+
+class MLP(nn.Module):
+    """Linear -> GELU (tanh) -> Linear."""
+
+    def __init__(self, dim: int, hidden: int, out_dim: int | None = None):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, out_dim or dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention with a fused QKV projection."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        b, n, d = x.shape
+        q, k, v = self.qkv(x).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.out(y.transpose(1, 2).reshape(b, n, d))
+
+
+class CrossAttention(nn.Module):
+    """Multi-head attention of query tokens onto a context; K/V can be computed once."""
+
+    def __init__(self, dim: int, heads: int, context_dim: int | None = None):
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(context_dim or dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def project_kv(self, context: Tensor) -> tuple[Tensor, Tensor]:
+        """K, V [B, heads, N_ctx, D / heads] of `context` [B, N_ctx, D_ctx]."""
+        b, n, _ = context.shape
+        d = self.q.out_features
+        k, v = self.kv(context).view(b, n, 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor], mask: Tensor | None = None) -> Tensor:
+        b, n, d = x.shape
+        q = self.q(x).view(b, n, self.heads, d // self.heads).transpose(1, 2)
+        y = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask)
+        return self.out(y.transpose(1, 2).reshape(b, n, d))
+
+
+class TransformerBlock(nn.Module):
+    """Pre-norm bidirectional transformer layer (the VLM's token-to-token attention)."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, eps: float):
+        super().__init__()
+        self.norm1 = nn.RMSNorm(dim, eps=eps)
+        self.attn = SelfAttention(dim, heads)
+        self.norm2 = nn.RMSNorm(dim, eps=eps)
+        self.mlp = MLP(dim, int(dim * mlp_ratio))
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        x = x + self.attn(self.norm1(x), mask)
+        return x + self.mlp(self.norm2(x))
+
+
+class CrossAttentionBlock(nn.Module):
+    """Pre-norm cross-attention + MLP: the multimodal encoder's E'_state = CrossAttn(E_state, E)."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, eps: float):
+        super().__init__()
+        self.norm_q = nn.RMSNorm(dim, eps=eps)
+        self.norm_kv = nn.RMSNorm(dim, eps=eps)
+        self.attn = CrossAttention(dim, heads)
+        self.norm2 = nn.RMSNorm(dim, eps=eps)
+        self.mlp = MLP(dim, int(dim * mlp_ratio))
+
+    def forward(self, x: Tensor, context: Tensor, mask: Tensor | None = None) -> Tensor:
+        x = x + self.attn(self.norm_q(x), self.attn.project_kv(self.norm_kv(context)), mask)
+        return x + self.mlp(self.norm2(x))
+
+
+class AdaRMSNorm(nn.Module):
+    """pi0.5's adaptive RMSNorm: normed * (1 + scale) + shift, and a gate for the residual.
+
+    The modulation is a zero-initialised linear map of the conditioning (the flow-time
+    embedding), so at initialisation the norm is a plain RMSNorm and every gated residual
+    branch is closed (adaLN-Zero).
+    """
+
+    def __init__(self, dim: int, cond_dim: int, eps: float):
+        super().__init__()
+        self.eps = eps
+        self.modulation = nn.Linear(cond_dim, 3 * dim)
+        nn.init.zeros_(self.modulation.weight)
+        nn.init.zeros_(self.modulation.bias)
+
+    def forward(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
+        scale, shift, gate = self.modulation(cond)[:, None, :].chunk(3, dim=-1)
+        normed = F.rms_norm(x, (x.shape[-1],), eps=self.eps)
+        return normed * (1.0 + scale) + shift, gate
+
+
+class ActionExpertBlock(nn.Module):
+    """One action-expert layer: self-attention over the suffix, cross-attention onto the
+    (cached) conditioning, MLP. With ``adaptive`` every norm is an `AdaRMSNorm` of the time
+    embedding and every residual is gated (pi0.5); otherwise plain pre-norm (pi0)."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, eps: float, adaptive: bool):
+        super().__init__()
+        self.adaptive = adaptive
+        if adaptive:
+            self.norm1 = AdaRMSNorm(dim, dim, eps)
+            self.norm2 = AdaRMSNorm(dim, dim, eps)
+            self.norm3 = AdaRMSNorm(dim, dim, eps)
+        else:
+            self.norm1 = nn.RMSNorm(dim, eps=eps)
+            self.norm2 = nn.RMSNorm(dim, eps=eps)
+            self.norm3 = nn.RMSNorm(dim, eps=eps)
+        self.self_attn = SelfAttention(dim, heads)
+        self.cross_attn = CrossAttention(dim, heads)
+        self.mlp = MLP(dim, int(dim * mlp_ratio))
+
+    def _norm(self, norm: nn.Module, x: Tensor, time_cond: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        if self.adaptive:
+            return norm(x, time_cond)
+        return norm(x), None
+
+    def forward(
+        self,
+        x: Tensor,
+        kv: tuple[Tensor, Tensor],
+        self_mask: Tensor | None,
+        cond_mask: Tensor | None,
+        time_cond: Tensor | None = None,
+    ) -> Tensor:
+        h, g = self._norm(self.norm1, x, time_cond)
+        y = self.self_attn(h, self_mask)
+        x = x + (y if g is None else y * g)
+        h, g = self._norm(self.norm2, x, time_cond)
+        y = self.cross_attn(h, kv, cond_mask)
+        x = x + (y if g is None else y * g)
+        h, g = self._norm(self.norm3, x, time_cond)
+        y = self.mlp(h)
+        return x + (y if g is None else y * g)
+
+
+class ConvVisionEncoder(nn.Module):
+    """Small convolutional encoder whose last feature map becomes the view's tokens.
+
+    A `patch` x `patch` stride-`patch` stem (ViT-like patchify) to channels[0], then one 3x3
+    stride-2 conv per further channel count, GroupNorm + GELU after each, and a 1x1
+    projection to the token width. 96 px, patch 4, channels (32, 64, 128): 24 -> 12 -> 6, a
+    6 x 6 grid of 16 px patches. Input [B, 3, S, S] in [-1, 1]; output [B, grid^2, width].
+    """
+
+    def __init__(self, channels: tuple[int, ...], patch: int, width: int, groups: int = 8):
+        super().__init__()
+        layers: list[nn.Module] = []
+        in_ch = 3
+        for i, ch in enumerate(channels):
+            if i == 0:
+                layers.append(nn.Conv2d(in_ch, ch, kernel_size=patch, stride=patch))
+            else:
+                layers.append(nn.Conv2d(in_ch, ch, kernel_size=3, stride=2, padding=1))
+            layers.append(nn.GroupNorm(math.gcd(groups, ch), ch))
+            layers.append(nn.GELU(approximate="tanh"))
+            in_ch = ch
+        self.features = nn.Sequential(*layers)
+        self.proj = nn.Conv2d(in_ch, width, kernel_size=1)
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.proj(self.features(images)).flatten(2).transpose(1, 2)
+
+
+class CrossScaleMoE(nn.Module):
+    """The cross-scale MoE of eq. 6: E_MoE = sum_m w_m * Expert_m(E_cond), m in {V, S, F}.
+
+    Three expert MLPs (visual, state, force) and a token-wise gate on the RMS-normed tokens.
+    The gate logits get a learnable prior per (token group, expert), initialised to
+    ``prior`` on the matching pair (E -> visual, E'_state -> state, E_F -> force).
+
+    Gating: ``"softmax"`` (dense: w = softmax(logits)); ``"topk"`` with k = 1 (w = softmax
+    probability of the arg-max expert, 0 elsewhere, as in the Switch Transformer, so the gate
+    keeps a gradient) or k > 1 (softmax over the k largest logits). All experts are computed
+    on all tokens and weighted (identical to dispatching for k < 3, and cheaper on a CPU at
+    this size).
+    """
+
+    num_experts = 3
+
+    def __init__(self, dim: int, hidden: int, gating: str, top_k: int, prior: float, eps: float):
+        super().__init__()
+        self.gating = gating
+        self.top_k = top_k
+        self.norm = nn.RMSNorm(dim, eps=eps)
+        self.experts = nn.ModuleList([MLP(dim, hidden, dim) for _ in range(self.num_experts)])
+        self.gate = nn.Linear(dim, self.num_experts)
+        self.group_prior = nn.Parameter(prior * torch.eye(self.num_experts))
+
+    def forward(self, x: Tensor, groups: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """
+        Args:
+            x: [B, N, D] E_cond.
+            groups: [N] long, the group (0 visual, 1 state, 2 force) of each token.
+            valid: [B, N] bool, False for padding tokens.
+
+        Returns:
+            E_MoE [B, N, D]; routing weights w [B, N, 3]; the load-balancing loss (scalar).
+        """
+        h = self.norm(x)
+        logits = self.gate(h) + self.group_prior[groups][None]
+        probs = logits.softmax(dim=-1)
+        if self.gating == "softmax":
+            weights = probs
+        elif self.top_k == 1:
+            weights = probs * F.one_hot(probs.argmax(dim=-1), self.num_experts).to(probs.dtype)
+        else:
+            top_val, top_idx = logits.topk(self.top_k, dim=-1)
+            weights = torch.zeros_like(probs).scatter(-1, top_idx, top_val.softmax(dim=-1))
+        out = sum(weights[..., m : m + 1] * expert(h) for m, expert in enumerate(self.experts))
+        return out, weights, load_balancing_loss(probs, valid)
+
+
+def load_balancing_loss(probs: Tensor, valid: Tensor) -> Tensor:
+    """Switch Transformer auxiliary loss E * sum_e f_e * P_e over the valid tokens (1 = balanced).
+
+    f_e is the fraction of tokens whose arg-max expert is e, P_e the mean router probability.
+    """
+    n_exp = probs.shape[-1]
+    w = valid.to(probs.dtype)[..., None]
+    count = w.sum().clamp_min(1.0)
+    frac = (F.one_hot(probs.argmax(-1), n_exp).to(probs.dtype) * w).sum((0, 1)) / count
+    mean_prob = (probs * w).sum((0, 1)) / count
+    return n_exp * (frac * mean_prob).sum()
+
+
+class ForceVLAFusion(nn.Module):
+    """ForceVLA's force fusion after the VLM (its "LIMoE").
+
+    One force token Linear(6 -> D) is appended to the VLM outputs; a pre-norm self-attention
+    block runs over [E; force token]; then a top-k MoE of ``num_experts`` MLPs with a
+    residual (router jitter: multiplicative uniform noise on the router input in training;
+    capacity: at most ceil(capacity_factor * k * N / experts) tokens per expert and sample,
+    the overflow keeps only its residual); then a projection to the action-expert width. The
+    last H tokens are returned, to be ADDED to the action expert's outputs.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        heads: int,
+        mlp_ratio: float,
+        eps: float,
+        force_dim: int,
+        out_dim: int,
+        num_experts: int,
+        top_k: int,
+        jitter: float,
+        capacity_factor: float,
+    ):
+        super().__init__()
+        self.top_k = top_k
+        self.jitter = jitter
+        self.capacity_factor = capacity_factor
+        self.force_token = nn.Linear(force_dim, dim)
+        self.norm1 = nn.RMSNorm(dim, eps=eps)
+        self.attn = SelfAttention(dim, heads)
+        self.norm2 = nn.RMSNorm(dim, eps=eps)
+        self.router = nn.Linear(dim, num_experts)
+        self.experts = nn.ModuleList([MLP(dim, int(dim * mlp_ratio)) for _ in range(num_experts)])
+        self.out_norm = nn.RMSNorm(dim, eps=eps)
+        self.proj = nn.Linear(dim, out_dim)
+
+    def forward(
+        self, E: Tensor, valid: Tensor, force: Tensor, horizon: int, train: bool
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """
+        Args:
+            E: [B, N, D] VLM outputs; valid: [B, N] bool; force: [B, 6] normalised wrench.
+            horizon: H, how many trailing tokens to return.
+            train: apply the router jitter.
+
+        Returns:
+            [B, H, out_dim] to add to the action expert outputs; the expert load [E]
+            (fraction of valid tokens per expert); the load-balancing loss (logged).
+        """
+        x = torch.cat([E, self.force_token(force)[:, None, :]], dim=1)
+        valid = torch.cat([valid, torch.ones_like(valid[:, :1])], dim=1)
+        x = x + self.attn(self.norm1(x), valid[:, None, None, :])
+        h = self.norm2(x)
+        router_in = h
+        if train and self.jitter > 0:
+            router_in = h * torch.empty_like(h).uniform_(1.0 - self.jitter, 1.0 + self.jitter)
+        probs = self.router(router_in).softmax(dim=-1)
+        n_exp = probs.shape[-1]
+        top_val, top_idx = probs.topk(self.top_k, dim=-1)
+        if self.top_k > 1:
+            top_val = top_val / top_val.sum(-1, keepdim=True)
+        weights = torch.zeros_like(probs).scatter(-1, top_idx, top_val)
+        chosen = (weights > 0).to(probs.dtype)
+        capacity = math.ceil(self.capacity_factor * self.top_k * x.shape[1] / n_exp)
+        position = torch.cumsum(chosen, dim=1) * chosen
+        weights = weights * (position <= capacity).to(probs.dtype)
+        y = x + sum(weights[..., e : e + 1] * expert(h) for e, expert in enumerate(self.experts))
+        out = self.proj(self.out_norm(y[:, -horizon:]))
+        w = valid.to(probs.dtype)[..., None]
+        load = (chosen * w).sum((0, 1)) / w.sum().clamp_min(1.0)
+        return out, load, load_balancing_loss(probs, valid)

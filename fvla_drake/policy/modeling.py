@@ -1,0 +1,493 @@
+"""The ForceVLA2 policy network, its baselines and ablations (paper section 3, eqs. 1-9).
+
+`FlowMatchingVLA` is the network; `ForceVLA2Policy` wraps it with its processor
+(normalisation + tokenizer) and exposes the API that training and the Drake PolicySystem
+call:
+
+- ``forward(batch) -> (loss, info)``: flow-matching loss (+ transition loss, + MoE
+  load-balancing loss), info = floats to log;
+- ``predict_action_chunk(batch, generator=None) -> {"action": [B, H, 14], "transition": [B],
+  "gates": {"visual", "state", "force"} each [B]}`` (ACP adds ``"acp"`` [B, H, 12]);
+- ``save_pretrained(dir)`` / `load_pretrained(dir)` (see checkpoint.py).
+
+Data flow (ForceVLA2, the default):
+
+1. VLM expert. Each view -> conv encoder -> 6 x 6 tokens (+ 2-D position and camera
+   embeddings) = Z_v; the tokens of [task; SEP; force prompt] -> embedding + position = Z_l;
+   a bidirectional transformer over E_in = [Z_v; Z_l] gives E (eq. 1).
+2. Multimodal encoder. E_P = phi_P(p), E_F = phi_F(f_raw) (eqs. 2-3); E_state = [E_P; E_F];
+   E'_state = CrossAttn(E_state, E) (eq. 4); E_cond = [E; E'_state; E_F] (eq. 5).
+3. Cross-scale MoE: E_MoE = sum_m w_m Expert_m(E_cond), m in {visual, state, force} (eq. 6),
+   projected to the action expert's width. This is the conditioning, computed once per
+   inference together with each action-expert layer's cross-attention K/V (openpi's
+   KV cache of the prefix).
+4. Flow-matching action expert (eqs. 7-8): H action tokens (+ time) with self-attention,
+   cross-attention onto the conditioning and MLPs predict the velocity; 10 Euler steps
+   from t = 1 (noise) to t = 0 give the chunk a = [dp; f; gripper].
+5. Transition head: s_t = sigmoid(MLP(mean of the conditioning tokens)) (section 3.2.2).
+
+The baselines reuse the same modules; `configuration.VARIANTS` says which pathway each uses.
+Only the modules that a variant uses are built, so e.g. pi0 has no force parameters at all.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from fvla_drake.policy.configuration import COND_GROUPS, PolicyConfig
+from fvla_drake.policy.layers import (
+    INIT_STD,
+    ActionExpertBlock,
+    AdaRMSNorm,
+    ConvVisionEncoder,
+    CrossAttentionBlock,
+    CrossScaleMoE,
+    ForceVLAFusion,
+    TransformerBlock,
+    sinusoidal_embedding,
+)
+from fvla_drake.policy.normalize import Stats
+from fvla_drake.policy.processor import PolicyInputs, PolicyProcessor
+from fvla_drake.policy.tokenizer import WordTokenizer
+
+GATE_NAMES: tuple[str, ...] = COND_GROUPS
+"""Names of the cross-scale MoE experts, in order: visual, state, force."""
+
+
+@dataclass
+class Conditioning:
+    """Everything the flow steps need, computed once per inference."""
+
+    kv: list[tuple[Tensor, Tensor]]
+    """Cross-attention K, V of the conditioning for each action-expert layer."""
+    cond_mask: Tensor | None
+    """[B, 1, 1, N_cond] bool key mask, None when no token is padding."""
+    state_token: Tensor | None
+    """[B, 1, W] pi0's state token (suffix_token variants), else None."""
+    fused_add: Tensor | None
+    """[B, H, W] ForceVLA's fusion output added to the action expert outputs, else None."""
+    transition_logit: Tensor | None
+    """[B] logit of s_t, None for variants without the transition head."""
+    gates: Tensor | None
+    """[B, 3] mean routing weight of each expert over the valid tokens, None without CM."""
+    aux_loss: Tensor | None
+    """Load-balancing loss of the (cross-scale or ForceVLA) MoE."""
+    limoe_load: Tensor | None = None
+    """[experts] fraction of tokens routed to each ForceVLA expert."""
+
+
+class FlowMatchingVLA(nn.Module):
+    """The network of one variant; see the module docstring for the data flow."""
+
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        cfg = self.config = config.validate()
+        if cfg.vocab_size < 1:
+            raise ValueError("config.vocab_size is not set: build the policy with its tokenizer")
+        d, w = cfg.vlm_width, cfg.expert_width
+        n_views, grid = len(cfg.camera_names), cfg.vision_grid
+
+        # VLM expert (eq. 1)
+        self.vision = ConvVisionEncoder(cfg.vision_channels, cfg.vision_stem_patch, d)
+        self.vision_pos = nn.Parameter(torch.randn(1, grid * grid, d) * INIT_STD)
+        self.camera_embed = nn.Parameter(torch.randn(n_views, 1, d) * INIT_STD)
+        self.text_embed = nn.Embedding(cfg.vocab_size, d)
+        nn.init.normal_(self.text_embed.weight, std=INIT_STD)
+        self.text_pos = nn.Parameter(torch.randn(1, cfg.max_text_tokens, d) * INIT_STD)
+        if cfg.vlm_force_tokens > 0:
+            # phi_F into the VLM pathway (one token), or ACP's wrench-history tokens.
+            self.vlm_force_in = nn.Linear(cfg.force_dim, d)
+            self.vlm_force_pos = nn.Parameter(torch.randn(1, cfg.vlm_force_tokens, d) * INIT_STD)
+        self.vlm = nn.ModuleList(
+            TransformerBlock(d, cfg.vlm_heads, cfg.mlp_ratio, cfg.norm_eps) for _ in range(cfg.vlm_depth)
+        )
+        self.vlm_norm = nn.RMSNorm(d, eps=cfg.norm_eps)
+
+        # Multimodal encoder (eqs. 2-5)
+        self.uses_encoder = cfg.state_encoding == "multimodal_encoder"
+        if self.uses_encoder:
+            if "state" in cfg.cond_tokens:
+                self.phi_P = nn.Linear(cfg.state_dim, d)
+                self.encoder = nn.ModuleList(
+                    CrossAttentionBlock(d, cfg.vlm_heads, cfg.mlp_ratio, cfg.norm_eps) for _ in range(cfg.encoder_depth)
+                )
+            if (cfg.force_in_encoder_state and "state" in cfg.cond_tokens) or "force" in cfg.cond_tokens:
+                self.phi_F = nn.Linear(cfg.force_dim, d)
+        # Cross-scale MoE (eq. 6)
+        if cfg.cross_moe:
+            self.moe = CrossScaleMoE(
+                d, int(d * cfg.moe_hidden_mult), cfg.moe_gating, cfg.moe_top_k, cfg.moe_modality_prior, cfg.norm_eps
+            )
+        self.cond_proj = nn.Sequential(nn.RMSNorm(d, eps=cfg.norm_eps), nn.Linear(d, w))
+        # ForceVLA's fusion
+        if cfg.force_fusion == "limoe":
+            self.limoe = ForceVLAFusion(
+                d,
+                cfg.vlm_heads,
+                cfg.mlp_ratio,
+                cfg.norm_eps,
+                cfg.force_dim,
+                w,
+                cfg.limoe_num_experts,
+                cfg.limoe_top_k,
+                cfg.limoe_router_jitter,
+                cfg.limoe_capacity_factor,
+            )
+        # Transition head (section 3.2.2)
+        if cfg.predict_transition:
+            self.transition_head = nn.Sequential(
+                nn.RMSNorm(w, eps=cfg.norm_eps), nn.Linear(w, w), nn.GELU(approximate="tanh"), nn.Linear(w, 1)
+            )
+
+        # Action expert (eqs. 7-8)
+        a_dim = cfg.model_action_dim
+        self.action_in = nn.Linear(a_dim, w)
+        self.action_pos = nn.Parameter(torch.randn(1, cfg.chunk_size, w) * INIT_STD)
+        if cfg.time_conditioning == "mlp":
+            self.action_time_mlp = nn.Sequential(nn.Linear(2 * w, w), nn.SiLU(), nn.Linear(w, w))
+        else:
+            self.time_mlp = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, w), nn.SiLU())
+        if cfg.state_encoding == "suffix_token":
+            self.state_in = nn.Linear(cfg.state_input_dim, w)
+        self.expert = nn.ModuleList(
+            ActionExpertBlock(w, cfg.expert_heads, cfg.mlp_ratio, cfg.norm_eps, cfg.time_conditioning == "adarms")
+            for _ in range(cfg.expert_depth)
+        )
+        if cfg.time_conditioning == "adarms":
+            self.expert_norm = AdaRMSNorm(w, w, cfg.norm_eps)
+        else:
+            self.expert_norm = nn.RMSNorm(w, eps=cfg.norm_eps)
+        self.action_out = nn.Linear(w, a_dim)
+
+    # --- conditioning (once per inference) -------------------------------------------------
+    def embed_prefix(self, inputs: PolicyInputs) -> tuple[Tensor, Tensor]:
+        """E_in = [Z_v; Z_l; (force tokens)] [B, N, D] and its validity [B, N]."""
+        cfg = self.config
+        b, v = inputs.images.shape[:2]
+        z_v = self.vision(inputs.images.flatten(0, 1)).view(b, v, -1, cfg.vlm_width)
+        z_v = (z_v + self.vision_pos[:, None] + self.camera_embed[None]).flatten(1, 2)
+        z_l = self.text_embed(inputs.tokens) + self.text_pos[:, : inputs.tokens.shape[1]]
+        parts = [z_v, z_l]
+        valid = [torch.ones(z_v.shape[:2], dtype=torch.bool, device=z_v.device), inputs.text_valid]
+        if cfg.vlm_force_tokens > 0:
+            forces = inputs.force_history if cfg.uses_force_history else inputs.force[:, None, :]
+            parts.append(self.vlm_force_in(forces) + self.vlm_force_pos)
+            valid.append(torch.ones(forces.shape[:2], dtype=torch.bool, device=z_v.device))
+        return torch.cat(parts, dim=1), torch.cat(valid, dim=1)
+
+    def run_vlm(self, inputs: PolicyInputs) -> tuple[Tensor, Tensor]:
+        """E = VLM(E_in) [B, N, D] and its validity [B, N] (eq. 1)."""
+        x, valid = self.embed_prefix(inputs)
+        mask = None if bool(valid.all()) else valid[:, None, None, :]
+        for block in self.vlm:
+            x = block(x, mask)
+        return self.vlm_norm(x), valid
+
+    def encode(self, inputs: PolicyInputs, train: bool = False) -> Conditioning:
+        """The conditioning of the flow: VLM, multimodal encoder, MoE, K/V, transition."""
+        cfg = self.config
+        E, valid = self.run_vlm(inputs)
+        bsz = E.shape[0]
+        groups_of = {name: i for i, name in enumerate(COND_GROUPS)}
+        parts, part_valid, part_groups = [], [], []
+        if self.uses_encoder:
+            e_f = self.phi_F(inputs.force)[:, None, :] if hasattr(self, "phi_F") else None
+            for name in cfg.cond_tokens:
+                if name == "visual":
+                    tokens, tok_valid = E, valid
+                elif name == "state":
+                    e_p = self.phi_P(inputs.state[:, : cfg.state_dim])[:, None, :]
+                    e_state = torch.cat([e_p, e_f], dim=1) if cfg.force_in_encoder_state else e_p
+                    mask = None if bool(valid.all()) else valid[:, None, None, :]
+                    for block in self.encoder:
+                        e_state = block(e_state, E, mask)
+                    tokens, tok_valid = e_state, torch.ones(e_state.shape[:2], dtype=torch.bool, device=E.device)
+                else:
+                    tokens, tok_valid = e_f, torch.ones(bsz, 1, dtype=torch.bool, device=E.device)
+                parts.append(tokens)
+                part_valid.append(tok_valid)
+                part_groups.append(torch.full((tokens.shape[1],), groups_of[name], dtype=torch.long, device=E.device))
+            cond, cond_valid = torch.cat(parts, dim=1), torch.cat(part_valid, dim=1)
+            groups = torch.cat(part_groups)
+        else:
+            cond, cond_valid = E, valid
+            groups = torch.zeros(E.shape[1], dtype=torch.long, device=E.device)
+
+        gates = aux = None
+        if cfg.cross_moe:
+            cond, weights, aux = self.moe(cond, groups, cond_valid)
+            vw = cond_valid.to(weights.dtype)[..., None]
+            gates = (weights * vw).sum(1) / vw.sum(1).clamp_min(1.0)
+        cond = self.cond_proj(cond)
+
+        transition_logit = None
+        if cfg.predict_transition:
+            vw = cond_valid.to(cond.dtype)[..., None]
+            pooled = (cond * vw).sum(1) / vw.sum(1).clamp_min(1.0)
+            transition_logit = self.transition_head(pooled).squeeze(-1)
+
+        fused_add = limoe_load = None
+        if cfg.force_fusion == "limoe":
+            fused_add, limoe_load, aux = self.limoe(E, valid, inputs.force, cfg.chunk_size, train)
+
+        state_token = self.state_in(inputs.state)[:, None, :] if cfg.state_encoding == "suffix_token" else None
+        cond_mask = None if bool(cond_valid.all()) else cond_valid[:, None, None, :]
+        kv = [block.cross_attn.project_kv(cond) for block in self.expert]
+        return Conditioning(kv, cond_mask, state_token, fused_add, transition_logit, gates, aux, limoe_load)
+
+    # --- one flow step ------------------------------------------------------------------------
+    def velocity(self, x_t: Tensor, t: Tensor, cond: Conditioning) -> Tensor:
+        """v_theta(x_t, t | conditioning) [B, H, A]; `t` [B] flow time (1 = noise)."""
+        cfg = self.config
+        w = cfg.expert_width
+        t_emb = sinusoidal_embedding(t, w, cfg.time_min_period, cfg.time_max_period)
+        a_emb = self.action_in(x_t)
+        time_cond = None
+        if cfg.time_conditioning == "mlp":
+            t_tok = t_emb[:, None, :].expand(-1, a_emb.shape[1], -1)
+            tokens = self.action_time_mlp(torch.cat([a_emb, t_tok], dim=-1))
+        else:
+            time_cond = self.time_mlp(t_emb)
+            tokens = a_emb
+        tokens = tokens + self.action_pos[:, : tokens.shape[1]]
+        self_mask = None
+        n_prefix = 0
+        if cond.state_token is not None:
+            tokens = torch.cat([cond.state_token, tokens], dim=1)
+            n_prefix = 1
+            n = tokens.shape[1]
+            # pi0: the state token attends only to itself; actions attend to all suffix tokens.
+            self_mask = torch.ones(n, n, dtype=torch.bool, device=tokens.device)
+            self_mask[0, 1:] = False
+        for block, kv in zip(self.expert, cond.kv):
+            tokens = block(tokens, kv, self_mask, cond.cond_mask, time_cond)
+        if cfg.time_conditioning == "adarms":
+            out, _ = self.expert_norm(tokens, time_cond)
+        else:
+            out = self.expert_norm(tokens)
+        out = out[:, n_prefix:]
+        if cond.fused_add is not None:
+            out = out + cond.fused_add
+        return self.action_out(out)
+
+
+class ForceVLA2Policy(nn.Module):
+    """A policy of one variant: processor (normalisation, tokenizer) + `FlowMatchingVLA`.
+
+    Build with `build_policy(...)` or `ForceVLA2Policy(config, tokenizer, stats)`; load with
+    `load_pretrained(dir)`. Call ``.eval()`` before inference, ``.train()`` for training.
+    """
+
+    def __init__(self, config: PolicyConfig, tokenizer: WordTokenizer, stats: Stats | None = None):
+        super().__init__()
+        if config.vocab_size == 0:
+            config = PolicyConfig.from_dict({**config.to_dict(), "vocab_size": tokenizer.vocab_size})
+        if config.vocab_size != tokenizer.vocab_size:
+            raise ValueError(
+                f"config.vocab_size={config.vocab_size} but the tokenizer has {tokenizer.vocab_size} tokens"
+            )
+        self.config = config.validate()
+        self.processor = PolicyProcessor(self.config, tokenizer, stats)
+        self.model = FlowMatchingVLA(self.config)
+
+    @property
+    def tokenizer(self) -> WordTokenizer:
+        return self.processor.tokenizer
+
+    @property
+    def stats(self) -> Stats:
+        return self.processor.stats
+
+    # --- training -------------------------------------------------------------------------
+    def sample_time(self, batch_size: int, generator: torch.Generator | None = None) -> Tensor:
+        """t ~ Beta(1.5, 1) * 0.999 + 0.001 (openpi), [B]."""
+        cfg = self.config
+        device = self.processor.device
+        # Beta(a, b) = X / (X + Y) with X ~ Gamma(a), Y ~ Gamma(b); torch's Beta takes no generator.
+        if generator is None:
+            t = torch.distributions.Beta(cfg.time_beta_alpha, cfg.time_beta_beta).sample((batch_size,))
+        else:
+            x = torch._standard_gamma(torch.full((batch_size,), cfg.time_beta_alpha), generator=generator)
+            y = torch._standard_gamma(torch.full((batch_size,), cfg.time_beta_beta), generator=generator)
+            t = x / (x + y)
+        return (t * cfg.time_scale + cfg.time_offset).to(device)
+
+    def forward(
+        self, batch: Mapping[str, Any], noise: Tensor | None = None, time: Tensor | None = None
+    ) -> tuple[Tensor, dict[str, float]]:
+        """Training loss of one batch of the data contract.
+
+        Flow matching (openpi): x_t = t * noise + (1 - t) * a, target u = noise - a, loss =
+        mean over valid steps and features of (v_theta(x_t, t) - u)^2, in normalised units.
+        Plus ``transition_loss_weight`` * the s_t loss (KL for "bce", or MSE) and
+        ``moe_aux_loss_weight`` * the cross-scale MoE load-balancing loss.
+
+        Args:
+            batch: see processor.py.
+            noise: [B, H, A] optional fixed noise; time: [B] optional fixed flow time.
+
+        Returns:
+            (loss, info) with info values as Python floats.
+        """
+        cfg = self.config
+        inputs = self.processor.prepare_inputs(batch)
+        target, valid = self.processor.prepare_targets(batch)
+        cond = self.model.encode(inputs, train=self.training)
+        bsz = target.shape[0]
+        if noise is None:
+            noise = torch.randn_like(target)
+        if time is None:
+            time = self.sample_time(bsz)
+        t = time.to(target)[:, None, None]
+        x_t = t * noise + (1.0 - t) * target
+        u = noise - target
+        v = self.model.velocity(x_t, time.to(target), cond)
+        err = (v - u).square().mean(-1)
+        vw = valid.to(err.dtype)
+        flow_loss = (err * vw).sum() / vw.sum().clamp_min(1.0)
+        loss = flow_loss
+        info: dict[str, float] = {"flow_loss": float(flow_loss.detach())}
+        if cfg.predict_transition:
+            label = self.processor.transition_target(batch)
+            logit = cond.transition_logit
+            if cfg.transition_loss == "bce":
+                bce = F.binary_cross_entropy_with_logits(logit, label, reduction="none")
+                p = label.clamp(1e-7, 1 - 1e-7)
+                entropy = -(p * p.log() + (1 - p) * (1 - p).log())
+                tr_loss = (bce - entropy).mean()
+            else:
+                tr_loss = F.mse_loss(torch.sigmoid(logit), label)
+            loss = loss + cfg.transition_loss_weight * tr_loss
+            info["transition_loss"] = float(tr_loss.detach())
+            info["transition_mae"] = float((torch.sigmoid(logit) - label).abs().mean().detach())
+        if cond.aux_loss is not None:
+            info["moe_aux_loss"] = float(cond.aux_loss.detach())
+            if cfg.cross_moe and cfg.moe_aux_loss_weight > 0:
+                loss = loss + cfg.moe_aux_loss_weight * cond.aux_loss
+        if cond.gates is not None:
+            mean_gates = cond.gates.detach().mean(0)
+            for name, value in zip(GATE_NAMES, mean_gates.tolist()):
+                info[f"gate_{name}"] = value
+        if cond.limoe_load is not None:
+            for i, value in enumerate(cond.limoe_load.detach().tolist()):
+                info[f"limoe_load_{i}"] = value
+        info["loss"] = float(loss.detach())
+        return loss, info
+
+    # --- inference ------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_action_chunk(
+        self, batch: Mapping[str, Any], generator: torch.Generator | None = None, noise: Tensor | None = None
+    ) -> dict[str, Any]:
+        """One chunk of H actions for each sample of `batch` (observation keys only).
+
+        The conditioning is computed once; ``num_inference_steps`` Euler steps integrate the
+        velocity from t = 1 (x = noise) to t = 0.
+
+        Args:
+            batch: observation keys of the data contract (processor.py).
+            generator: torch.Generator for the initial noise (reproducible sampling).
+            noise: [B, H, A] optional initial noise (overrides `generator`).
+
+        Returns:
+            dict with ``action`` [B, H, 14] in the contract's units, relative to the current
+            state (dp, f in S, gripper; f = 0 for position-only variants); ``transition``
+            [B] s_t in [0, 1] (zeros for variants without the head); ``gates`` dict
+            visual / state / force -> [B] mean routing weight over the tokens (NaN for
+            variants without the cross-scale MoE); for ACP also ``acp`` [B, H, 12] =
+            [ref dp (7); virtual offset p_S (3, m); stiffness (N/m); gripper (m)].
+        """
+        cfg = self.config
+        inputs = self.processor.prepare_inputs(batch)
+        cond = self.model.encode(inputs, train=False)
+        bsz = inputs.images.shape[0]
+        shape = (bsz, cfg.chunk_size, cfg.model_action_dim)
+        device = self.processor.device
+        if noise is None:
+            noise = torch.randn(shape, generator=generator, device=device)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise must be {shape}, got {tuple(noise.shape)}")
+        x = noise.to(device=device, dtype=torch.float32)
+        steps = cfg.num_inference_steps
+        dt = -1.0 / steps
+        for k in range(steps):
+            t = torch.full((bsz,), 1.0 - k / steps, device=device)
+            x = x + dt * self.model.velocity(x, t, cond)
+        out = self.processor.postprocess_actions(x)
+        if cond.transition_logit is not None:
+            out["transition"] = torch.sigmoid(cond.transition_logit)
+        else:
+            out["transition"] = torch.zeros(bsz, device=device)
+        if cond.gates is not None:
+            out["gates"] = {name: cond.gates[:, i] for i, name in enumerate(GATE_NAMES)}
+        else:
+            out["gates"] = {name: torch.full((bsz,), float("nan"), device=device) for name in GATE_NAMES}
+        return out
+
+    # --- parameters and checkpoints ---------------------------------------------------------
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def get_optim_params(self) -> list[dict[str, Any]]:
+        """AdamW parameter groups: no weight decay on norms, biases, embeddings and tables."""
+        decay, no_decay = [], []
+        for name, p in self.named_parameters():
+            if not p.requires_grad:
+                continue
+            (decay if p.ndim >= 2 and "embed" not in name and not name.endswith("_pos") else no_decay).append(p)
+        return [
+            {"params": decay, "weight_decay": self.config.optimizer_weight_decay},
+            {"params": no_decay, "weight_decay": 0.0},
+        ]
+
+    def make_optimizer(self) -> torch.optim.Optimizer:
+        """AdamW with the config's lr, betas and weight decay."""
+        cfg = self.config
+        return torch.optim.AdamW(self.get_optim_params(), lr=cfg.optimizer_lr, betas=cfg.optimizer_betas)
+
+    def save_pretrained(self, directory: str | Path, dtype: torch.dtype = torch.float32) -> Path:
+        """Write the checkpoint directory atomically (see checkpoint.py)."""
+        from fvla_drake.policy.checkpoint import save_pretrained
+
+        return save_pretrained(self, directory, dtype=dtype)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, variant: str | None = None) -> "ForceVLA2Policy":
+        from fvla_drake.policy.checkpoint import load_pretrained
+
+        return load_pretrained(directory, variant=variant)
+
+
+def build_policy(
+    config: PolicyConfig | str,
+    prompts: list[str] | tuple[str, ...] | None = None,
+    stats: Stats | None = None,
+    tokenizer: WordTokenizer | None = None,
+    **overrides: Any,
+) -> ForceVLA2Policy:
+    """A fresh policy.
+
+    Args:
+        config: a PolicyConfig, or a variant name (then `overrides` go to `make_config`).
+        prompts: every task and force prompt of the dataset (builds the tokenizer) ...
+        tokenizer: ... or an existing tokenizer.
+        stats: normalisation statistics (`normalize.compute_stats`); None = fallbacks.
+    """
+    from fvla_drake.policy.configuration import make_config
+
+    if isinstance(config, str):
+        config = make_config(config, **overrides)
+    elif overrides:
+        raise ValueError("overrides are only accepted with a variant name")
+    if tokenizer is None:
+        if prompts is None:
+            raise ValueError("pass the dataset's prompts or a tokenizer")
+        tokenizer = WordTokenizer.build(prompts, state_bins=config.state_bins)
+    return ForceVLA2Policy(config, tokenizer, stats)
