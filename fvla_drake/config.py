@@ -148,9 +148,14 @@ class ControllerConfig:
     """Proportional gain on the force error (dimensionless)."""
     ki_force: tuple[float, ...] = (8.0, 8.0, 8.0, 8.0, 8.0, 8.0)
     """Integral gain on the force error, 1/s."""
-    kd_force: tuple[float, ...] = (120.0, 120.0, 120.0, 3.0, 3.0, 3.0)
+    kd_force: tuple[float, ...] = (400.0, 400.0, 400.0, 3.0, 3.0, 3.0)
     """Velocity damping on force-controlled axes, N s/m and Nm s/rad: bounds the approach speed
-    in free space to |f_d| / kd (10 N -> 8 cm/s)."""
+    in free space to |f_d| / kd (10 N -> 2.5 cm/s) so that first contact stays gentle."""
+    integrate_above_N: float = 1.0
+    """The force integrator runs only while the measured force on its axis exceeds this (N):
+    in free space it would wind up and slam the tool into the surface on contact."""
+    integrate_above_Nm: float = 0.05
+    """The same for torque axes, Nm."""
     force_integral_limit: tuple[float, ...] = (40.0, 40.0, 40.0, 4.0, 4.0, 4.0)
     """Anti-windup bound of the integrator's contribution, N and Nm."""
     force_slew_rate: tuple[float, ...] = (100.0, 100.0, 100.0, 10.0, 10.0, 10.0)

@@ -141,7 +141,7 @@ def validate_controller_config(config: ControllerConfig) -> None:
             raise ValueError(f"ControllerConfig.{name} must have 6 entries [x, y, z, rx, ry, rz], got {v.shape[0] if v.ndim else v}")
         if not np.all(np.isfinite(v)) or np.any(v < 0):
             raise ValueError(f"ControllerConfig.{name} must be finite and >= 0, got {tuple(v)}")
-    scalars = ("rate_hz", "force_axis_threshold_N", "force_axis_threshold_Nm", "kp_null", "kd_null",
+    scalars = ("rate_hz", "integrate_above_N", "integrate_above_Nm", "force_axis_threshold_N", "force_axis_threshold_Nm", "kp_null", "kd_null",
                "overload_force_N", "overload_torque_Nm", "fault_gain_scale", "max_position_error_m",
                "max_rotation_error_rad")
     for name in scalars:

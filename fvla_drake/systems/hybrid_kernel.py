@@ -30,7 +30,8 @@ MEM_SIZE = 26
 G_KP, G_KD, G_KPF, G_KIF, G_KDF, G_ILIM, G_SLEW = 0, 6, 12, 18, 24, 30, 36
 G_Q0, G_TAUMAX, G_PSE = 42, 49, 56
 G_KNULL, G_DNULL, G_MAXP, G_MAXR, G_FAULTGAIN, G_OVF2, G_OVT2, G_THRESH = 59, 60, 61, 62, 63, 64, 65, 66
-G_SIZE = 72
+G_ICONTACT = 72
+G_SIZE = 78
 
 
 @njit(cache=True)
@@ -251,7 +252,9 @@ def hybrid_step(q, v, J, Minv, nle, R_WE, p_WE, R_WS, reading, target, wrench_cm
             lim = g[G_SLEW + i]
             sp += min(lim, max(-lim, step))
             err = sp - f_meas[i]
-            ii = mem[MEM_INTEGRAL + i] + g[G_KIF + i] * err
+            ii = mem[MEM_INTEGRAL + i]
+            if abs(f_meas[i]) > g[G_ICONTACT + i]:
+                ii += g[G_KIF + i] * err             # integrate in contact only: no free-space wind-up
             ilim = g[G_ILIM + i]
             ii = min(ilim, max(-ilim, ii))
             mem[MEM_INTEGRAL + i] = ii
@@ -303,4 +306,6 @@ def pack_gains(config, p_SE: np.ndarray, tau_max: np.ndarray, dt: float) -> np.n
     g[G_OVT2] = config.overload_torque_Nm ** 2
     g[G_THRESH:G_THRESH + 3] = config.force_axis_threshold_N
     g[G_THRESH + 3:G_THRESH + 6] = config.force_axis_threshold_Nm
+    g[G_ICONTACT:G_ICONTACT + 3] = config.integrate_above_N
+    g[G_ICONTACT + 3:G_ICONTACT + 6] = config.integrate_above_Nm
     return g

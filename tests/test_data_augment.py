@@ -1,0 +1,90 @@
+"""Image augmentations (anchors.md): seeded, shape/dtype preserving, wrist views not warped."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from fvla_drake.data.augment import ImageAugmentation, augment_images
+
+
+def _images(b: int = 2, h: int = 32, w: int = 32) -> torch.Tensor:
+    yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    img = torch.stack([xx * 255 // w, yy * 255 // h, (xx + yy) * 127 // (h + w)]).to(torch.uint8)
+    return img.expand(b, 3, h, w).clone()
+
+
+def _sample() -> dict:
+    imgs = _images(1)[0]
+    return {f"observation.images.{c}": imgs.clone() for c in ("left", "right", "wrist")} | {
+        "observation.state": torch.zeros(8)}
+
+
+def test_same_seed_same_output_and_dtype_kept():
+    s = _sample()
+    a = ImageAugmentation()(s, generator=torch.Generator().manual_seed(7))
+    b = ImageAugmentation()(s, generator=torch.Generator().manual_seed(7))
+    c = ImageAugmentation()(s, generator=torch.Generator().manual_seed(8))
+    for k in ("observation.images.left", "observation.images.wrist"):
+        assert a[k].dtype == torch.uint8 and a[k].shape == s[k].shape
+        assert torch.equal(a[k], b[k])
+        assert not torch.equal(a[k], c[k])
+    assert torch.equal(a["observation.state"], s["observation.state"])
+    # the internal generator is seeded too
+    assert torch.equal(ImageAugmentation(seed=1)(s)["observation.images.left"],
+                       ImageAugmentation(seed=1)(s)["observation.images.left"])
+
+
+def test_wrist_gets_colour_jitter_only():
+    s = _sample()
+    no_colour = ImageAugmentation(brightness=0.0, contrast=0.0, saturation=0.0)
+    out = no_colour(s, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out["observation.images.wrist"], s["observation.images.wrist"])
+    assert not torch.equal(out["observation.images.left"], s["observation.images.left"])
+
+
+def test_identity_parameters_are_identity():
+    x = _images(3)
+    y = augment_images(x, torch.Generator().manual_seed(0), crop_fraction=1.0, max_rotation_deg=0.0,
+                       brightness=0.0, contrast=0.0, saturation=0.0)
+    assert torch.equal(x, y)
+
+
+def test_crop_rotation_bounds():
+    """A bright centre dot moves by at most the crop offset plus the rotation about the centre."""
+    h = w = 64
+    x = torch.zeros(64, 3, h, w)
+    x[:, :, 31:33, 31:33] = 1.0
+    y = augment_images(x, torch.Generator().manual_seed(1), brightness=0, contrast=0, saturation=0)
+    assert y.dtype == torch.float32 and y.shape == x.shape
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                            indexing="ij")
+    m = y[:, 0]
+    cy = (m * ys).sum((1, 2)) / m.sum((1, 2))
+    cx = (m * xs).sum((1, 2)) / m.sum((1, 2))
+    # crop offset <= (1 - 0.95) * 64 / 2 = 1.6 px in the source, scaled by 1 / 0.95 in the output
+    limit = 1.6 / 0.95 + 1.0
+    assert float((cx - 31.5).abs().max()) <= limit and float((cy - 31.5).abs().max()) <= limit
+    assert float((cx - 31.5).abs().max()) > 0.2  # it does move
+
+
+def test_colour_jitter_ranges():
+    x = torch.full((256, 3, 4, 4), 0.5)
+    y = augment_images(x, torch.Generator().manual_seed(2), geometric=False, contrast=0, saturation=0)
+    ratio = y[:, 0, 0, 0] / 0.5
+    assert 0.7 - 1e-6 <= float(ratio.min()) and float(ratio.max()) <= 1.3 + 1e-6
+    assert float(ratio.max() - ratio.min()) > 0.4  # spans most of U(0.7, 1.3)
+
+
+def test_rejects_bad_shape():
+    with pytest.raises(ValueError, match=r"\[3, H, W\]"):
+        augment_images(torch.zeros(4, 4), torch.Generator())
+
+
+def test_batch_draws_differ_per_image():
+    x = _images(4)
+    y = augment_images(x, torch.Generator().manual_seed(3))
+    assert not torch.equal(y[0], y[1])
+    assert math.isfinite(float(y.float().mean()))
