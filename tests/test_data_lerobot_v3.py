@@ -395,3 +395,22 @@ def test_missing_meta_is_reported(copy_of):
 def test_numeric_stats_shapes():
     s = numeric_stats(np.arange(12, dtype=np.float32).reshape(4, 3))
     assert s["min"] == [0, 1, 2] and s["count"] == [4] and len(s["q99"]) == 3
+
+
+def test_small_chunks_and_mpeg4_fallback(tmp_path):
+    """Episodes spill into chunk-001 when chunks_size is small; mpeg4 is a working codec."""
+    spec = DatasetSpec(image_shape=IMAGE, chunks_size=2, video=VideoConfig(codec="mpeg4"))
+    w = LeRobotV3Writer(tmp_path / "d", spec)
+    eps = [make_synthetic_episode("t", seed=i, length=12, image_shape=IMAGE) for i in range(3)]
+    for i, ep in enumerate(eps):
+        w.write_episode(ep, i)
+    info = w.finalize()
+    assert info["features"]["observation.images.left"]["info"]["video.codec"] == "mpeg4"
+    assert (tmp_path / "d/data/chunk-001/file-000.parquet").exists()
+    assert (tmp_path / "d/videos/observation.images.wrist/chunk-001/file-000.mp4").exists()
+    ds = LeRobotV3Dataset(tmp_path / "d", frame_cache="lru")
+    got = ds.read_episode(2)
+    np.testing.assert_array_equal(got.action, eps[2].action)
+    assert psnr(got.images["left"], eps[2].images["left"]) > 30.0  # 4:2:0 limits mpeg4 here
+    assert encode_video(eps[0].images["left"], 10.0, spec.video) == encode_video(
+        eps[0].images["left"], 10.0, spec.video)

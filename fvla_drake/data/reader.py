@@ -396,7 +396,11 @@ class LeRobotV3Dataset(Dataset):
 
         Decodes every video once (file lock held, so concurrent processes build it once).
         """
-        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.cache_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise DatasetError(f"cannot create the frame cache ({exc}); pass cache_dir= a writable "
+                               "folder, or frame_cache='lru'", path=self.cache_dir) from exc
         manifest_path = self.cache_dir / "manifest.json"
         fingerprint = self._fingerprint()
 

@@ -36,7 +36,7 @@ class VideoConfig:
     """`libx264` (preferred) or `mpeg4`; `"auto"` picks libx264 when available."""
     pix_fmt: str = "yuv444p"
     """Pixel format of the stream: `yuv444p` (no chroma subsampling) or `yuv420p` (widest
-    player support)."""
+    player support). mpeg4 supports only yuv420p, which it then uses."""
     crf: int = 10
     """x264 constant rate factor, 0 (lossless in YUV) .. 51; ignored by mpeg4."""
     qscale: int = 2
@@ -56,6 +56,10 @@ class VideoConfig:
             raise ValueError(f"video codec {self.codec!r} is not in this FFmpeg build")
         return self.codec
 
+    def resolved_pix_fmt(self) -> str:
+        """The pixel format that will be used (mpeg4 knows only yuv420p)."""
+        return "yuv420p" if self.resolved_codec() == "mpeg4" else self.pix_fmt
+
     def codec_options(self) -> dict[str, str]:
         """The options dict handed to the encoder."""
         codec = self.resolved_codec()
@@ -63,14 +67,14 @@ class VideoConfig:
         if codec == "libx264":
             opts.update({"crf": str(self.crf), "preset": self.preset})
         else:
-            opts.update({"qscale": str(self.qscale), "flags": "+bitexact+qscale"})
+            opts.update({"flags": "+bitexact"})  # the fixed quantiser is set in encode_video
         opts.update(self.extra_options)
         return opts
 
     def to_json(self) -> dict:
         return {
             "codec": self.resolved_codec(),
-            "pix_fmt": self.pix_fmt,
+            "pix_fmt": self.resolved_pix_fmt(),
             "crf": self.crf,
             "qscale": self.qscale,
             "gop": self.gop,
@@ -93,9 +97,12 @@ def encode_video(frames: np.ndarray, fps: float, config: VideoConfig) -> bytes:
         codec = config.resolved_codec()
         stream = container.add_stream(codec, rate=rate, options=config.codec_options())
         stream.width, stream.height = W, H
-        stream.pix_fmt = config.pix_fmt
+        stream.pix_fmt = config.resolved_pix_fmt()
         stream.codec_context.thread_count = 1
         stream.codec_context.time_base = 1 / rate
+        if codec == "mpeg4":  # fixed quantiser: the rate control may only pick qscale
+            stream.codec_context.qmin = config.qscale
+            stream.codec_context.qmax = config.qscale
         for i in range(T):
             vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
             vf.pts = i
@@ -113,7 +120,7 @@ def video_info(config: VideoConfig, height: int, width: int, fps: float) -> dict
         "video.height": int(height),
         "video.width": int(width),
         "video.codec": "h264" if config.resolved_codec() == "libx264" else "mpeg4",
-        "video.pix_fmt": config.pix_fmt,
+        "video.pix_fmt": config.resolved_pix_fmt(),
         "video.is_depth_map": False,
         "video.fps": float(fps) if float(fps) != int(fps) else int(fps),
         "video.channels": 3,

@@ -148,6 +148,9 @@ class PolicyConfig:
     """Hidden width of every transformer MLP, in multiples of its width."""
     encoder_depth: int = 1
     """Cross-attention layers of the multimodal encoder (eq. 4)."""
+    norm_type: Literal["layernorm", "rmsnorm"] = "layernorm"
+    """Kind of every pre-norm (and of pi0.5's adaptive norm). openpi's Gemma uses RMSNorm;
+    LayerNorm is the default because torch fuses it on the CPU (layers.make_norm)."""
     norm_eps: float = 1e-6
 
     # --- cross-scale MoE (eq. 6) --------------------------------------------------------
@@ -328,6 +331,8 @@ class PolicyConfig:
             errors.append("need 0 < acp_k_min < acp_k_max")
         if self.action_space == "acp" and not (0 <= self.acp_f_low < self.acp_f_high):
             errors.append("need 0 <= acp_f_low < acp_f_high")
+        if self.norm_type not in ("layernorm", "rmsnorm"):
+            errors.append(f"norm_type must be 'layernorm' or 'rmsnorm', got {self.norm_type!r}")
         if self.num_inference_steps < 1:
             errors.append("num_inference_steps must be >= 1")
         if not 0 < self.time_scale + self.time_offset <= 1 + 1e-9 or self.time_offset < 0:

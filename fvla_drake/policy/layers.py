@@ -16,6 +16,27 @@ INIT_STD = 0.02
 """Std of the normal init of embeddings and position tables (GPT-2 / ViT convention)."""
 
 
+def make_norm(dim: int, eps: float, kind: str) -> nn.Module:
+    """Pre-norm of width `dim`: ``"layernorm"`` or ``"rmsnorm"`` (pi0's Gemma norm).
+
+    LayerNorm is the default because torch runs it as one fused CPU kernel: forward +
+    backward on [32, 148, 128] take about 0.8 ms against 2.9 ms for the composite RMSNorm
+    on our 2-core machine; the two train alike from scratch.
+    """
+    if kind == "layernorm":
+        return nn.LayerNorm(dim, eps=eps)
+    if kind == "rmsnorm":
+        return nn.RMSNorm(dim, eps=eps)
+    raise ValueError(f"unknown norm kind {kind!r}")
+
+
+def plain_norm(x: Tensor, eps: float, kind: str) -> Tensor:
+    """The norm of `make_norm` without learnable affine parameters."""
+    if kind == "layernorm":
+        return F.layer_norm(x, (x.shape[-1],), eps=eps)
+    return F.rms_norm(x, (x.shape[-1],), eps=eps)
+
+
 def sinusoidal_embedding(t: Tensor, dim: int, min_period: float, max_period: float) -> Tensor:
     """openpi's sine-cosine embedding of a scalar per sample.
 
@@ -90,11 +111,11 @@ class CrossAttention(nn.Module):
 class TransformerBlock(nn.Module):
     """Pre-norm bidirectional transformer layer (the VLM's token-to-token attention)."""
 
-    def __init__(self, dim: int, heads: int, mlp_ratio: float, eps: float):
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, eps: float, norm: str):
         super().__init__()
-        self.norm1 = nn.RMSNorm(dim, eps=eps)
+        self.norm1 = make_norm(dim, eps, norm)
         self.attn = SelfAttention(dim, heads)
-        self.norm2 = nn.RMSNorm(dim, eps=eps)
+        self.norm2 = make_norm(dim, eps, norm)
         self.mlp = MLP(dim, int(dim * mlp_ratio))
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -105,12 +126,12 @@ class TransformerBlock(nn.Module):
 class CrossAttentionBlock(nn.Module):
     """Pre-norm cross-attention + MLP: the multimodal encoder's E'_state = CrossAttn(E_state, E)."""
 
-    def __init__(self, dim: int, heads: int, mlp_ratio: float, eps: float):
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, eps: float, norm: str):
         super().__init__()
-        self.norm_q = nn.RMSNorm(dim, eps=eps)
-        self.norm_kv = nn.RMSNorm(dim, eps=eps)
+        self.norm_q = make_norm(dim, eps, norm)
+        self.norm_kv = make_norm(dim, eps, norm)
         self.attn = CrossAttention(dim, heads)
-        self.norm2 = nn.RMSNorm(dim, eps=eps)
+        self.norm2 = make_norm(dim, eps, norm)
         self.mlp = MLP(dim, int(dim * mlp_ratio))
 
     def forward(self, x: Tensor, context: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -118,43 +139,45 @@ class CrossAttentionBlock(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
-class AdaRMSNorm(nn.Module):
-    """pi0.5's adaptive RMSNorm: normed * (1 + scale) + shift, and a gate for the residual.
+class AdaptiveNorm(nn.Module):
+    """pi0.5's adaptive norm: normed * (1 + scale) + shift, and a gate for the residual.
 
     The modulation is a zero-initialised linear map of the conditioning (the flow-time
-    embedding), so at initialisation the norm is a plain RMSNorm and every gated residual
-    branch is closed (adaLN-Zero).
+    embedding), so at initialisation the norm is a plain norm and every gated residual
+    branch is closed (adaLN-Zero). With ``norm="rmsnorm"`` this is exactly pi0.5's adaptive
+    RMSNorm; the default LayerNorm differs only by also removing the mean (see `make_norm`).
     """
 
-    def __init__(self, dim: int, cond_dim: int, eps: float):
+    def __init__(self, dim: int, cond_dim: int, eps: float, norm: str):
         super().__init__()
         self.eps = eps
+        self.kind = norm
         self.modulation = nn.Linear(cond_dim, 3 * dim)
         nn.init.zeros_(self.modulation.weight)
         nn.init.zeros_(self.modulation.bias)
 
     def forward(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
         scale, shift, gate = self.modulation(cond)[:, None, :].chunk(3, dim=-1)
-        normed = F.rms_norm(x, (x.shape[-1],), eps=self.eps)
+        normed = plain_norm(x, self.eps, self.kind)
         return normed * (1.0 + scale) + shift, gate
 
 
 class ActionExpertBlock(nn.Module):
     """One action-expert layer: self-attention over the suffix, cross-attention onto the
-    (cached) conditioning, MLP. With ``adaptive`` every norm is an `AdaRMSNorm` of the time
+    (cached) conditioning, MLP. With ``adaptive`` every norm is an `AdaptiveNorm` of the time
     embedding and every residual is gated (pi0.5); otherwise plain pre-norm (pi0)."""
 
-    def __init__(self, dim: int, heads: int, mlp_ratio: float, eps: float, adaptive: bool):
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, eps: float, norm: str, adaptive: bool):
         super().__init__()
         self.adaptive = adaptive
         if adaptive:
-            self.norm1 = AdaRMSNorm(dim, dim, eps)
-            self.norm2 = AdaRMSNorm(dim, dim, eps)
-            self.norm3 = AdaRMSNorm(dim, dim, eps)
+            self.norm1 = AdaptiveNorm(dim, dim, eps, norm)
+            self.norm2 = AdaptiveNorm(dim, dim, eps, norm)
+            self.norm3 = AdaptiveNorm(dim, dim, eps, norm)
         else:
-            self.norm1 = nn.RMSNorm(dim, eps=eps)
-            self.norm2 = nn.RMSNorm(dim, eps=eps)
-            self.norm3 = nn.RMSNorm(dim, eps=eps)
+            self.norm1 = make_norm(dim, eps, norm)
+            self.norm2 = make_norm(dim, eps, norm)
+            self.norm3 = make_norm(dim, eps, norm)
         self.self_attn = SelfAttention(dim, heads)
         self.cross_attn = CrossAttention(dim, heads)
         self.mlp = MLP(dim, int(dim * mlp_ratio))
@@ -214,7 +237,7 @@ class ConvVisionEncoder(nn.Module):
 class CrossScaleMoE(nn.Module):
     """The cross-scale MoE of eq. 6: E_MoE = sum_m w_m * Expert_m(E_cond), m in {V, S, F}.
 
-    Three expert MLPs (visual, state, force) and a token-wise gate on the RMS-normed tokens.
+    Three expert MLPs (visual, state, force) and a token-wise gate on the normed tokens.
     The gate logits get a learnable prior per (token group, expert), initialised to
     ``prior`` on the matching pair (E -> visual, E'_state -> state, E_F -> force).
 
@@ -227,11 +250,11 @@ class CrossScaleMoE(nn.Module):
 
     num_experts = 3
 
-    def __init__(self, dim: int, hidden: int, gating: str, top_k: int, prior: float, eps: float):
+    def __init__(self, dim: int, hidden: int, gating: str, top_k: int, prior: float, eps: float, norm: str):
         super().__init__()
         self.gating = gating
         self.top_k = top_k
-        self.norm = nn.RMSNorm(dim, eps=eps)
+        self.norm = make_norm(dim, eps, norm)
         self.experts = nn.ModuleList([MLP(dim, hidden, dim) for _ in range(self.num_experts)])
         self.gate = nn.Linear(dim, self.num_experts)
         self.group_prior = nn.Parameter(prior * torch.eye(self.num_experts))
@@ -290,6 +313,7 @@ class ForceVLAFusion(nn.Module):
         heads: int,
         mlp_ratio: float,
         eps: float,
+        norm: str,
         force_dim: int,
         out_dim: int,
         num_experts: int,
@@ -302,12 +326,12 @@ class ForceVLAFusion(nn.Module):
         self.jitter = jitter
         self.capacity_factor = capacity_factor
         self.force_token = nn.Linear(force_dim, dim)
-        self.norm1 = nn.RMSNorm(dim, eps=eps)
+        self.norm1 = make_norm(dim, eps, norm)
         self.attn = SelfAttention(dim, heads)
-        self.norm2 = nn.RMSNorm(dim, eps=eps)
+        self.norm2 = make_norm(dim, eps, norm)
         self.router = nn.Linear(dim, num_experts)
         self.experts = nn.ModuleList([MLP(dim, int(dim * mlp_ratio)) for _ in range(num_experts)])
-        self.out_norm = nn.RMSNorm(dim, eps=eps)
+        self.out_norm = make_norm(dim, eps, norm)
         self.proj = nn.Linear(dim, out_dim)
 
     def forward(

@@ -45,12 +45,13 @@ from fvla_drake.policy.configuration import COND_GROUPS, PolicyConfig
 from fvla_drake.policy.layers import (
     INIT_STD,
     ActionExpertBlock,
-    AdaRMSNorm,
+    AdaptiveNorm,
     ConvVisionEncoder,
     CrossAttentionBlock,
     CrossScaleMoE,
     ForceVLAFusion,
     TransformerBlock,
+    make_norm,
     sinusoidal_embedding,
 )
 from fvla_drake.policy.normalize import Stats
@@ -106,9 +107,9 @@ class FlowMatchingVLA(nn.Module):
             self.vlm_force_in = nn.Linear(cfg.force_dim, d)
             self.vlm_force_pos = nn.Parameter(torch.randn(1, cfg.vlm_force_tokens, d) * INIT_STD)
         self.vlm = nn.ModuleList(
-            TransformerBlock(d, cfg.vlm_heads, cfg.mlp_ratio, cfg.norm_eps) for _ in range(cfg.vlm_depth)
+            TransformerBlock(d, cfg.vlm_heads, cfg.mlp_ratio, cfg.norm_eps, cfg.norm_type) for _ in range(cfg.vlm_depth)
         )
-        self.vlm_norm = nn.RMSNorm(d, eps=cfg.norm_eps)
+        self.vlm_norm = make_norm(d, cfg.norm_eps, cfg.norm_type)
 
         # Multimodal encoder (eqs. 2-5)
         self.uses_encoder = cfg.state_encoding == "multimodal_encoder"
@@ -116,16 +117,22 @@ class FlowMatchingVLA(nn.Module):
             if "state" in cfg.cond_tokens:
                 self.phi_P = nn.Linear(cfg.state_dim, d)
                 self.encoder = nn.ModuleList(
-                    CrossAttentionBlock(d, cfg.vlm_heads, cfg.mlp_ratio, cfg.norm_eps) for _ in range(cfg.encoder_depth)
+                    CrossAttentionBlock(d, cfg.vlm_heads, cfg.mlp_ratio, cfg.norm_eps, cfg.norm_type) for _ in range(cfg.encoder_depth)
                 )
             if (cfg.force_in_encoder_state and "state" in cfg.cond_tokens) or "force" in cfg.cond_tokens:
                 self.phi_F = nn.Linear(cfg.force_dim, d)
         # Cross-scale MoE (eq. 6)
         if cfg.cross_moe:
             self.moe = CrossScaleMoE(
-                d, int(d * cfg.moe_hidden_mult), cfg.moe_gating, cfg.moe_top_k, cfg.moe_modality_prior, cfg.norm_eps
+                d,
+                int(d * cfg.moe_hidden_mult),
+                cfg.moe_gating,
+                cfg.moe_top_k,
+                cfg.moe_modality_prior,
+                cfg.norm_eps,
+                cfg.norm_type,
             )
-        self.cond_proj = nn.Sequential(nn.RMSNorm(d, eps=cfg.norm_eps), nn.Linear(d, w))
+        self.cond_proj = nn.Sequential(make_norm(d, cfg.norm_eps, cfg.norm_type), nn.Linear(d, w))
         # ForceVLA's fusion
         if cfg.force_fusion == "limoe":
             self.limoe = ForceVLAFusion(
@@ -133,6 +140,7 @@ class FlowMatchingVLA(nn.Module):
                 cfg.vlm_heads,
                 cfg.mlp_ratio,
                 cfg.norm_eps,
+                cfg.norm_type,
                 cfg.force_dim,
                 w,
                 cfg.limoe_num_experts,
@@ -143,7 +151,7 @@ class FlowMatchingVLA(nn.Module):
         # Transition head (section 3.2.2)
         if cfg.predict_transition:
             self.transition_head = nn.Sequential(
-                nn.RMSNorm(w, eps=cfg.norm_eps), nn.Linear(w, w), nn.GELU(approximate="tanh"), nn.Linear(w, 1)
+                make_norm(w, cfg.norm_eps, cfg.norm_type), nn.Linear(w, w), nn.GELU(approximate="tanh"), nn.Linear(w, 1)
             )
 
         # Action expert (eqs. 7-8)
@@ -157,13 +165,15 @@ class FlowMatchingVLA(nn.Module):
         if cfg.state_encoding == "suffix_token":
             self.state_in = nn.Linear(cfg.state_input_dim, w)
         self.expert = nn.ModuleList(
-            ActionExpertBlock(w, cfg.expert_heads, cfg.mlp_ratio, cfg.norm_eps, cfg.time_conditioning == "adarms")
+            ActionExpertBlock(
+                w, cfg.expert_heads, cfg.mlp_ratio, cfg.norm_eps, cfg.norm_type, cfg.time_conditioning == "adarms"
+            )
             for _ in range(cfg.expert_depth)
         )
         if cfg.time_conditioning == "adarms":
-            self.expert_norm = AdaRMSNorm(w, w, cfg.norm_eps)
+            self.expert_norm = AdaptiveNorm(w, w, cfg.norm_eps, cfg.norm_type)
         else:
-            self.expert_norm = nn.RMSNorm(w, eps=cfg.norm_eps)
+            self.expert_norm = make_norm(w, cfg.norm_eps, cfg.norm_type)
         self.action_out = nn.Linear(w, a_dim)
 
     # --- conditioning (once per inference) -------------------------------------------------

@@ -1,0 +1,48 @@
+"""Meshcat recordings exported as self-contained HTML replays."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from pydrake.geometry import Meshcat
+
+
+class Recorder:
+    """Records everything the station's Meshcat shows during a simulation, then writes HTML.
+
+    `MeshcatVisualizer.StartRecording` records the scene graph's poses as an animation; the
+    contact-force arrows and any task overlays (dirt markers, prompt labels) set properties on
+    the same Meshcat while it records, so they are in the replay too.
+    """
+
+    def __init__(self, meshcat: Meshcat, visualizer, frames_per_second: float = 30.0):
+        if meshcat is None or visualizer is None:
+            raise ValueError("Recorder needs a station built with meshcat=True")
+        self.meshcat = meshcat
+        self.visualizer = visualizer
+        self._fps = frames_per_second
+        self._recording = False
+
+    def start(self) -> None:
+        self.visualizer.StartRecording(set_transforms_while_recording=False)
+        self._recording = True
+
+    def stop(self) -> None:
+        if self._recording:
+            self.visualizer.StopRecording()
+            self.visualizer.PublishRecording()
+            self._recording = False
+
+    def write_html(self, path: str | os.PathLike) -> Path:
+        """Stops the recording and writes the replay atomically; returns the path."""
+        self.stop()
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        html = self.meshcat.StaticHtml()
+        fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".part", dir=path.parent)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(html)
+        os.replace(tmp, path)
+        return path
