@@ -86,6 +86,7 @@ def main() -> None:
         t_finalize = time.perf_counter() - t0
         del episodes
 
+        mem_before = _rss_mb()
         t0 = time.perf_counter()
         ds = LeRobotV3Dataset(root, frame_cache="memmap", cache_dir=tmp / "cache")
         t_open_memmap = time.perf_counter() - t0
@@ -122,6 +123,8 @@ def main() -> None:
             "frame_cache_bytes_per_frame": cache_bytes // n_frames,
             "numeric_bytes_per_frame": numeric_bytes // n_frames,
             "rss_anon_mb": round(mem.get("RssAnon", float("nan")), 1),
+            "reader_rss_anon_delta_mb": round(mem.get("RssAnon", float("nan"))
+                                              - mem_before.get("RssAnon", float("nan")), 1),
             "rss_file_mb": round(mem.get("RssFile", float("nan")), 1),
             "full_dataset_estimate": {
                 "frames": full_frames,

@@ -142,8 +142,9 @@ class ControllerConfig:
     rate_hz: float = RATES.plant_hz
     kp_pose: tuple[float, ...] = (1200.0, 1200.0, 1200.0, 60.0, 60.0, 60.0)
     """Task-space stiffness, N/m and Nm/rad (between IndustReal's 300/50 and a stiff Rizon)."""
-    kd_pose: tuple[float, ...] = (80.0, 80.0, 80.0, 3.0, 3.0, 3.0)
-    """Task-space damping, N s/m and Nm s/rad (about 0.7 of critical for a 3 kg / 0.05 kg m^2 TCP)."""
+    kd_pose: tuple[float, ...] = (110.0, 110.0, 110.0, 3.5, 3.5, 3.5)
+    """Task-space damping, N s/m and Nm s/rad: about critical for the ~2.5 kg / 0.05 kg m^2 that the
+    TCP feels near the home pose, so that a position step does not overshoot into a surface."""
     kp_force: tuple[float, ...] = (0.3, 0.3, 0.3, 0.3, 0.3, 0.3)
     """Proportional gain on the force error (dimensionless)."""
     ki_force: tuple[float, ...] = (8.0, 8.0, 8.0, 8.0, 8.0, 8.0)

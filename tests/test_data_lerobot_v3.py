@@ -292,13 +292,18 @@ def test_resume_after_kill_equals_uninterrupted_run(reference, tmp_path):
     root = tmp_path / "killed"
     ids = [i for i, _, _ in all_jobs()]
     proc = run_worker(root, ids, pause_on="file-002.mp4")  # pause inside episode 2's publication
-    deadline = time.monotonic() + 120
-    while not (root / "PAUSED").exists():
-        assert proc.poll() is None, "worker ended before reaching the kill point"
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait(timeout=30)
+    try:
+        deadline = time.monotonic() + 120
+        while not (root / "PAUSED").exists():
+            assert proc.poll() is None, "worker ended before reaching the kill point"
+            assert time.monotonic() < deadline, "worker never reached the kill point"
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        if proc.poll() is None and proc.returncode is None:
+            proc.kill()
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
     (root / "PAUSED").unlink()
 
     w = LeRobotV3Writer(root)

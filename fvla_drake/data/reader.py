@@ -556,7 +556,8 @@ class LeRobotV3Dataset(Dataset):
 
     # ------------------------------------------------------------------ whole episodes
     def read_episode(self, episode_index: int) -> Episode:
-        """The stored episode as an `Episode` (frames decoded from the videos)."""
+        """The stored episode as an `Episode` (frames decoded from the videos; with
+        `load_frames=False` its `images` dict is empty)."""
         ep = self.episodes[episode_index]
         sl = slice(ep.from_index, ep.from_index + ep.length)
         frames = self.decode_episode(episode_index) if self.load_frames else {}

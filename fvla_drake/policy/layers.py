@@ -243,9 +243,8 @@ class CrossScaleMoE(nn.Module):
 
     Gating: ``"softmax"`` (dense: w = softmax(logits)); ``"topk"`` with k = 1 (w = softmax
     probability of the arg-max expert, 0 elsewhere, as in the Switch Transformer, so the gate
-    keeps a gradient) or k > 1 (softmax over the k largest logits). All experts are computed
-    on all tokens and weighted (identical to dispatching for k < 3, and cheaper on a CPU at
-    this size).
+    keeps a gradient) or k > 1 (softmax over the k largest logits). Dense gating runs every
+    expert on every token; top-k runs each expert only on the tokens that selected it.
     """
 
     num_experts = 3
@@ -279,8 +278,33 @@ class CrossScaleMoE(nn.Module):
         else:
             top_val, top_idx = logits.topk(self.top_k, dim=-1)
             weights = torch.zeros_like(probs).scatter(-1, top_idx, top_val.softmax(dim=-1))
-        out = sum(weights[..., m : m + 1] * expert(h) for m, expert in enumerate(self.experts))
+        if self.gating == "softmax":
+            out = sum(weights[..., m : m + 1] * expert(h) for m, expert in enumerate(self.experts))
+        else:
+            out = dispatch_experts(h, weights, self.experts)
         return out, weights, load_balancing_loss(probs, valid)
+
+
+def dispatch_experts(h: Tensor, weights: Tensor, experts: nn.ModuleList) -> Tensor:
+    """sum_e weights[..., e] * experts[e](h), running each expert only on its tokens.
+
+    Args:
+        h: [B, N, D] expert input; weights: [B, N, E], zero for unselected experts.
+
+    Returns:
+        [B, N, D_out]. Equal to the dense sum; an expert that no token selected still takes
+        part (on no rows), so every expert keeps a (zero) gradient.
+    """
+    flat = h.reshape(-1, h.shape[-1])
+    w = weights.reshape(-1, weights.shape[-1])
+    out = None
+    for e, expert in enumerate(experts):
+        rows = torch.nonzero(w[:, e] > 0, as_tuple=True)[0]
+        y = expert(flat.index_select(0, rows)) * w.index_select(0, rows)[:, e : e + 1]
+        if out is None:
+            out = flat.new_zeros(flat.shape[0], y.shape[-1])
+        out = out.index_add(0, rows, y)
+    return out.view(*h.shape[:-1], -1)
 
 
 def load_balancing_loss(probs: Tensor, valid: Tensor) -> Tensor:
@@ -364,7 +388,7 @@ class ForceVLAFusion(nn.Module):
         capacity = math.ceil(self.capacity_factor * self.top_k * x.shape[1] / n_exp)
         position = torch.cumsum(chosen, dim=1) * chosen
         weights = weights * (position <= capacity).to(probs.dtype)
-        y = x + sum(weights[..., e : e + 1] * expert(h) for e, expert in enumerate(self.experts))
+        y = x + dispatch_experts(h, weights, self.experts)
         out = self.proj(self.out_norm(y[:, -horizon:]))
         w = valid.to(probs.dtype)[..., None]
         load = (chosen * w).sum((0, 1)) / w.sum().clamp_min(1.0)
