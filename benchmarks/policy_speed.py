@@ -25,9 +25,9 @@ import warnings
 
 import torch
 
-from fvla_drake.config import CAMERA_NAMES
 from fvla_drake.policy.configuration import DEFAULT_VARIANT, make_config
 from fvla_drake.policy.modeling import build_policy
+from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
 
 THREADS = 2
 """CPU threads (the project's machines have 2 cores)."""
@@ -35,49 +35,23 @@ TRAIN_BATCH = 32
 """Training batch size (paper appendix C and openpi: 32)."""
 TARGET_CHUNK_S = 0.030
 TARGET_TRAIN_STEP_S = 0.4
-PROMPTS = (
-    "wipe the whiteboard with the sponge",
-    "press the bottle down until it clicks",
-    "approach the board",
-    "press down on the board with 10 N and wipe from left to right",
-)
-
-
-def random_batch(cfg, batch_size: int, generator: torch.Generator) -> dict:
-    """A batch of the data contract with random content."""
-    s = cfg.image_size
-    b: dict = {
-        f"observation.images.{cam}": torch.randint(0, 256, (batch_size, 3, s, s), dtype=torch.uint8, generator=generator)
-        for cam in CAMERA_NAMES
-    }
-    b["observation.state"] = torch.randn(batch_size, cfg.state_dim, generator=generator)
-    b["observation.force"] = torch.randn(batch_size, cfg.force_dim, generator=generator)
-    b["observation.force_history"] = torch.randn(batch_size, cfg.force_history_len, cfg.force_dim, generator=generator)
-    b["task"] = [PROMPTS[i % 2] for i in range(batch_size)]
-    b["force_prompt"] = [PROMPTS[2 + i % 2] for i in range(batch_size)]
-    b["action"] = 0.05 * torch.randn(batch_size, cfg.chunk_size, cfg.action_dim, generator=generator)
-    b["action_is_pad"] = torch.zeros(batch_size, cfg.chunk_size, dtype=torch.bool)
-    b["transition"] = torch.rand(batch_size, generator=generator)
-    return b
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variant", default=DEFAULT_VARIANT)
     parser.add_argument("--repeats", type=int, default=30, help="timed chunk inferences")
-    parser.add_argument("--train-repeats", type=int, default=6, help="timed training steps")
-    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--train-repeats", type=int, default=10, help="timed training steps")
+    parser.add_argument("--warmup", type=int, default=4, help="untimed runs first (page faults)")
     args = parser.parse_args()
 
     torch.set_num_threads(THREADS)
     torch.manual_seed(0)
     warnings.simplefilter("ignore")  # the fallback-normalisation warnings of a stats-less policy
     cfg = make_config(args.variant)
-    policy = build_policy(cfg, list(PROMPTS))
+    policy = build_policy(cfg, list(SYNTHETIC_PROMPTS))
     gen = torch.Generator().manual_seed(0)
 
     policy.eval()
-    obs = random_batch(cfg, 1, gen)
+    obs = synthetic_batch(cfg, 1, gen)
     for _ in range(args.warmup):
         policy.predict_action_chunk(obs, generator=gen)
     chunk_times = []
@@ -88,7 +62,7 @@ def main() -> None:
 
     policy.train()
     opt = policy.make_optimizer()
-    batch = random_batch(cfg, TRAIN_BATCH, gen)
+    batch = synthetic_batch(cfg, TRAIN_BATCH, gen)
     step_times = []
     for i in range(args.warmup + args.train_repeats):
         t0 = time.perf_counter()
@@ -107,7 +81,7 @@ def main() -> None:
         "params": policy.num_parameters(),
         "threads": THREADS,
         "image_size": cfg.image_size,
-        "views": len(CAMERA_NAMES),
+        "views": len(cfg.camera_names),
         "chunk_size": cfg.chunk_size,
         "flow_steps": cfg.num_inference_steps,
         "vlm": f"{cfg.vlm_width}x{cfg.vlm_depth}",

@@ -188,12 +188,13 @@ class GripperConfig:
 
     grip_force_N: float = 80.0
     """Force limit of each finger's drive, N; the AG-95 range is 45-160 N."""
-    kp: float = 4000.0
-    """Finger position gain, N/m (plant-side PD: implicit in SAP/lagged, unconditionally stable)."""
-    kd: float = 40.0
+    kp: float = 10000.0
+    """Finger position gain, N/m (plant-side PD: implicit in SAP/lagged, unconditionally stable).
+    Stiff enough that 1.6 cm of squeeze reaches the AG-95's maximum 160 N."""
+    kd: float = 100.0
     """Finger velocity gain, N s/m."""
-    max_speed: float = 0.1
-    """Finger target slew rate, m/s per finger (AG-95 opens fully in about 0.7 s)."""
+    max_speed: float = 0.068
+    """Finger target slew rate, m/s per finger (AG-95: full 95 mm stroke in about 0.7 s)."""
     rate_hz: float = 100.0
     """Command update rate (the real gripper's Modbus loop is slower than the arm's)."""
 

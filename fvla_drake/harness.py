@@ -46,7 +46,11 @@ class StationHarness:
             if name not in self._sources:
                 raise ValueError(f"unknown command '{name}'; have {sorted(self._sources)}")
             src = self._sources[name]
-            src.get_mutable_source_value(src.GetMyContextFromRoot(self.context)).set_value(np.asarray(value, dtype=float))
+            value = np.asarray(value, dtype=float).reshape(-1)
+            size = src.get_output_port().size()
+            if value.size != size:
+                raise ValueError(f"{name} must have {size} values, got {value.size}")
+            src.get_mutable_source_value(src.GetMyContextFromRoot(self.context)).set_value(value)
 
     def move_to(self, pose, duration: float, rate_hz: float = 100.0) -> None:
         """Moves the pose target from the current EE pose to `pose` along a straight line (and a

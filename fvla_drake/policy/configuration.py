@@ -107,7 +107,7 @@ class PolicyConfig:
     """Samples in observation.force_history (300 Hz over the last 0.1 s = 30)."""
 
     # --- text ----------------------------------------------------------------------------
-    max_text_tokens: int = 40
+    max_text_tokens: int = 32
     """Length every prompt is padded (or truncated) to: [task; SEP; force prompt; SEP; state
     bins]. Fixed so that a sample's output never depends on the other prompts in its batch
     (ForceVLA's fusion reads the last H tokens of the sequence)."""
@@ -144,8 +144,9 @@ class PolicyConfig:
     """Width of the action expert (the flow-matching head)."""
     expert_depth: int = 4
     expert_heads: int = 4
-    mlp_ratio: float = 4.0
-    """Hidden width of every transformer MLP, in multiples of its width."""
+    mlp_ratio: float = 3.0
+    """Hidden width of every transformer MLP, in multiples of its width (3 instead of the
+    usual 4 keeps the training step under 0.4 s: the MLPs' activations dominate on a CPU)."""
     encoder_depth: int = 1
     """Cross-attention layers of the multimodal encoder (eq. 4)."""
     norm_type: Literal["layernorm", "rmsnorm"] = "layernorm"
