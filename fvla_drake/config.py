@@ -147,8 +147,9 @@ class ControllerConfig:
     TCP feels near the home pose, so that a position step does not overshoot into a surface."""
     kp_force: tuple[float, ...] = (0.3, 0.3, 0.3, 0.3, 0.3, 0.3)
     """Proportional gain on the force error (dimensionless)."""
-    ki_force: tuple[float, ...] = (8.0, 8.0, 8.0, 8.0, 8.0, 8.0)
-    """Integral gain on the force error, 1/s."""
+    ki_force: tuple[float, ...] = (2.5, 2.5, 2.5, 2.5, 2.5, 2.5)
+    """Integral gain on the force error, 1/s: the feed-forward carries the target; the integrator
+    only trims model error, so it is slow enough not to wind up during a ramp on a soft object."""
     kd_force: tuple[float, ...] = (400.0, 400.0, 400.0, 3.0, 3.0, 3.0)
     """Velocity damping on force-controlled axes, N s/m and Nm s/rad: bounds the approach speed
     in free space to |f_d| / kd (10 N -> 2.5 cm/s) so that first contact stays gentle."""

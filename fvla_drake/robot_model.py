@@ -148,3 +148,25 @@ def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
 def rotation_error(R_WT: np.ndarray, R_WE: np.ndarray) -> np.ndarray:
     """Axis-angle vector (in W) that rotates E onto the target T: log(R_WT R_WE^T)."""
     return pin.log3(R_WT @ R_WE.T)
+
+
+def inverse_kinematics(model: "RizonModel", pose: np.ndarray, q_seed: np.ndarray, iterations: int = 200,
+                       tol: float = 1e-7) -> np.ndarray:
+    """Joint angles putting the TCP at `pose` [p, q wxyz]: damped least squares from `q_seed`,
+    kept inside the joint limits. Raises ValueError if the pose is not reached (unreachable)."""
+    q = np.asarray(q_seed, dtype=float).copy()
+    target = pin.SE3(quat_wxyz_to_matrix(pose[3:]), np.asarray(pose[:3], dtype=float))
+    err = np.inf
+    for _ in range(iterations):
+        X = model.frame_pose(q, EE_FRAME)
+        e = np.concatenate([target.translation - X.translation, pin.log3(target.rotation @ X.rotation.T)])
+        err = float(np.linalg.norm(e))
+        if err < tol:
+            return q
+        J = model.frame_jacobian(q, EE_FRAME)          # [w; v]
+        Jva = np.vstack([J[3:], J[:3]])
+        dq = Jva.T @ np.linalg.solve(Jva @ Jva.T + 1e-6 * np.eye(6), e)
+        q = np.clip(q + dq, model.lower + 1e-3, model.upper - 1e-3)
+    if err > 1e-4:
+        raise ValueError(f"inverse kinematics did not reach the pose {np.round(pose, 4)} (error {err:.2e})")
+    return q

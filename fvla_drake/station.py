@@ -51,9 +51,9 @@ gripper's target opening (1, m). `target_wrench` and `selection` may be left unc
 
 OUTPUTS_FIXED = ("robot_state", "ee_pose", "wrench", "contact_wrench", "gripper_opening",
                  "controller_fault", "active_selection", "joint_torques", "body_poses",
-                 "plant_state", "reaction_forces")
+                 "plant_state", "reaction_forces", "contact_results")
 """Exported outputs; cameras add `camera_<name>` (ImageRgba8U). `body_poses`, `plant_state` and
-`reaction_forces` are privileged simulator state: for the scripted demonstrator, success checks
+`reaction_forces`, `contact_results` are privileged simulator state: for the scripted demonstrator, success checks
 and metrics only, never for a controller or a policy."""
 
 
@@ -216,6 +216,7 @@ def build_station(config: StationConfig | None = None,
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
     builder.ExportOutput(plant.get_state_output_port(), "plant_state")
     builder.ExportOutput(plant.get_reaction_forces_output_port(), "reaction_forces")
+    builder.ExportOutput(plant.get_contact_results_output_port(), "contact_results")
     for name, port in cameras.items():
         builder.ExportOutput(port, f"camera_{name}")
     diagram = builder.Build()

@@ -14,6 +14,7 @@ from fvla_drake.config import FORCE_SCALE
 from fvla_drake.policy.configuration import VARIANTS, make_config, variant_table_markdown
 from fvla_drake.policy.labels import (
     acp_command,
+    acp_labels_from_batch,
     acp_stiffness_label,
     acp_targets_from_actions,
     chunk_to_absolute,
@@ -106,6 +107,8 @@ def test_acp_targets_and_command():
     np.testing.assert_allclose(targets[0, 7:11], [0.0, 0.0, 10.0 / 200.0, 200.0])  # offset +z_S, k_min
     np.testing.assert_allclose(targets[1, 7:11], [0.0, 0.0, 0.0, 5000.0])  # free space: k_max, no offset
     assert targets[1, 11] == pytest.approx(0.05)
+
+    np.testing.assert_array_equal(acp_labels_from_batch({"action": action[None]}, cfg)[0], targets)
 
     state = np.concatenate([[0.4, 0.0, 0.2], TOOL_DOWN, [0.08]])
     cmd = acp_command(targets, state)

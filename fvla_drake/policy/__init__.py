@@ -30,6 +30,7 @@ from fvla_drake.policy.configuration import (
 )
 from fvla_drake.policy.labels import (
     acp_command,
+    acp_labels_from_batch,
     acp_stiffness_label,
     acp_targets_from_actions,
     chunk_to_absolute,
@@ -58,6 +59,7 @@ __all__ = [
     "tiny_config",
     "variant_table_markdown",
     "acp_command",
+    "acp_labels_from_batch",
     "acp_stiffness_label",
     "acp_targets_from_actions",
     "chunk_to_absolute",

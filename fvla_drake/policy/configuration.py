@@ -391,12 +391,12 @@ _POSITION_BASELINE: dict[str, Any] = dict(
 )
 _FULL: dict[str, Any] = {}
 _ALL_VARIANTS: tuple[Variant, ...] = (
-    Variant("forcevla2", "Tab. 1-4", "full model: FP + ME (force fused with state, E_F bypass) + CM", _FULL),
+    Variant("forcevla2", "Tab. 1-3, App. C", "full model: FP + ME (force fused with state, E_F bypass) + CM", _FULL),
     Variant("pi0", "Tab. 1", "no force anywhere; position-only actions", dict(_POSITION_BASELINE)),
     Variant(
         "pi05",
         "Tab. 1",
-        "pi0 + state as 256 prompt bins, adaRMSNorm time conditioning, quantile norm; no force",
+        "pi0 + state as 256 prompt bins, adaptive-norm (adaRMSNorm) time conditioning, quantile norm; no force",
         dict(
             _POSITION_BASELINE,
             state_encoding="prompt_bins",
@@ -458,19 +458,19 @@ _ALL_VARIANTS: tuple[Variant, ...] = (
     Variant("moe_vm_fm", "Tab. 3 row 3", "MoE input visual + force: E_cond = [E; E'_state; E_F] (= forcevla2)", _FULL),
     Variant(
         "inject_vlm",
-        "Tab. 4 row 1",
+        "App. C row 1",
         "force injected into the VLM pathway: E_in = [Z_v; Z_l; E_F]; E_state = [E_P]",
         dict(vlm_force_tokens=1, force_in_encoder_state=False, cond_tokens=("visual", "state")),
     ),
     Variant(
         "inject_me",
-        "Tab. 4 row 2",
+        "App. C row 2",
         "force injected into the multimodal encoder as the E_F bypass only; E_state = [E_P]",
         dict(force_in_encoder_state=False),
     ),
     Variant(
         "inject_state_fusion",
-        "Tab. 4 row 3",
+        "App. C row 3",
         "ME injection + fusion with the state: E_state = [E_P; E_F] (= forcevla2)",
         _FULL,
     ),
@@ -478,7 +478,7 @@ _ALL_VARIANTS: tuple[Variant, ...] = (
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in _ALL_VARIANTS}
 """The variant table: name -> Variant. The paper's tables: 1 = main results, 2 = FP/ME/CM
-ablation, 3 = MoE input modalities, 4 = force injection point (appendix C)."""
+ablation, 3 = MoE input modalities; appendix C = force injection point."""
 
 
 def variant_pathway(name: str) -> dict[str, Any]:
@@ -522,6 +522,9 @@ def tiny_config(variant: str = DEFAULT_VARIANT, **overrides: Any) -> PolicyConfi
     return make_config(variant, **small)
 
 
+_NORM_ABBREV = {"zscore": "z", "quantile": "q", "scale": "FS", "identity": "id"}
+
+
 def _fmt(value: Any) -> str:
     if isinstance(value, bool):
         return "yes" if value else "-"
@@ -544,13 +547,15 @@ def variant_table_markdown() -> str:
         ("time", "time_conditioning"),
         ("actions", "action_space"),
         ("s_t", "predict_transition"),
+        ("norm s/f/a", None),
     ]
     header = "| variant | paper | " + " | ".join(c for c, _ in cols) + " | summary |"
     rule = "|" + "---|" * (len(cols) + 3)
     rows = [header, rule]
     for v in _ALL_VARIANTS:
         p = variant_pathway(v.name)
-        cells = [_fmt(p[key]) for _, key in cols]
+        norms = "/".join(_NORM_ABBREV[p[k]] for k in ("state_norm", "force_norm", "action_norm"))
+        cells = [_fmt(p[key]) if key else norms for _, key in cols]
         rows.append(f"| `{v.name}` | {v.paper} | " + " | ".join(cells) + f" | {v.summary} |")
     return "\n".join(rows)
 

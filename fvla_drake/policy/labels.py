@@ -2,7 +2,8 @@
 
 - `orientation_alignment(q, q_target)`: the paper's Theta (section 3.2.2) from two quaternions.
 - `transition_label(theta, l, f, n, m)`: the paper's transition label s_hat_t (eq. 10).
-- `acp_stiffness_label`, `acp_targets_from_actions`: ACP's labels (anchors.md).
+- `acp_stiffness_label`, `acp_targets_from_actions`, `acp_labels_from_batch`: ACP's labels
+  (anchors.md).
 - `chunk_to_absolute`, `acp_command`: a predicted chunk (relative to the chunk's first state,
   docs/conventions.md) back to absolute targets in W, for the controller.
 
@@ -197,6 +198,20 @@ def acp_targets_from_actions(
     out = np.concatenate([a[..., 0:7], offset_S, k[..., None], a[..., 13:14]], axis=-1)
     assert out.shape[-1] == ACP_ACTION_DIM
     return out
+
+
+def acp_labels_from_batch(batch: Any, config: Any) -> np.ndarray:
+    """ACP's targets [B, H, 12] of a batch of the data contract (its ``action`` [B, H, 14]
+    carries the recorded contact wrench of every step), with the stiffness rule of `config`
+    (a PolicyConfig: acp_k_min, acp_k_max, acp_f_low, acp_f_high). Accepts arrays or CPU
+    tensors."""
+    return acp_targets_from_actions(
+        np.asarray(batch["action"], dtype=np.float64),
+        config.acp_k_min,
+        config.acp_k_max,
+        config.acp_f_low,
+        config.acp_f_high,
+    )
 
 
 # --- relative chunk -> absolute targets -------------------------------------------------

@@ -446,12 +446,14 @@ class ForceVLA2Policy(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
     def get_optim_params(self) -> list[dict[str, Any]]:
-        """AdamW parameter groups: no weight decay on norms, biases, embeddings and tables."""
+        """AdamW parameter groups: no weight decay on norms, biases, embeddings, position
+        tables and the MoE's gate prior."""
         decay, no_decay = [], []
         for name, p in self.named_parameters():
             if not p.requires_grad:
                 continue
-            (decay if p.ndim >= 2 and "embed" not in name and not name.endswith("_pos") else no_decay).append(p)
+            table = "embed" in name or name.endswith(("_pos", "group_prior"))
+            (decay if p.ndim >= 2 and not table else no_decay).append(p)
         return [
             {"params": decay, "weight_decay": self.config.optimizer_weight_decay},
             {"params": no_decay, "weight_decay": 0.0},
@@ -486,7 +488,8 @@ def build_policy(
 
     Args:
         config: a PolicyConfig, or a variant name (then `overrides` go to `make_config`).
-        prompts: every task and force prompt of the dataset (builds the tokenizer) ...
+        prompts: every task and force prompt of the dataset (builds the tokenizer, with the
+            state-bin tokens when the variant writes the state into the prompt) ...
         tokenizer: ... or an existing tokenizer.
         stats: normalisation statistics (`normalize.compute_stats`); None = fallbacks.
     """
@@ -499,5 +502,6 @@ def build_policy(
     if tokenizer is None:
         if prompts is None:
             raise ValueError("pass the dataset's prompts or a tokenizer")
-        tokenizer = WordTokenizer.build(prompts, state_bins=config.state_bins)
+        bins = config.state_bins if config.state_encoding == "prompt_bins" else 0
+        tokenizer = WordTokenizer.build(prompts, state_bins=bins)
     return ForceVLA2Policy(config, tokenizer, stats)

@@ -36,7 +36,7 @@ from torch import Tensor, nn
 
 from fvla_drake.config import GRIPPER_MAX_OPENING_M
 from fvla_drake.policy.configuration import ACP_ACTION_DIM, ACTION_FORCE, PolicyConfig
-from fvla_drake.policy.labels import acp_targets_from_actions
+from fvla_drake.policy.labels import acp_labels_from_batch
 from fvla_drake.policy.normalize import (
     ACP_TARGET_KEY,
     ACTION_KEY,
@@ -180,7 +180,12 @@ class PolicyProcessor(nn.Module):
             img = torch.as_tensor(_require(batch, key, "every variant needs"), device=self.device)
             if img.ndim != 4 or img.shape[1] != 3:
                 raise ValueError(f"{key!r} must be [B, 3, H, W], got {tuple(img.shape)}")
-            img = img.to(torch.float32) / 255.0 if img.dtype == torch.uint8 else img.to(torch.float32)
+            if img.dtype == torch.uint8:
+                img = img.to(torch.float32) / 255.0
+            else:
+                img = img.to(torch.float32)
+                if img.numel() and (float(img.max()) > 1.0 + 1e-3 or float(img.min()) < -1e-3):
+                    raise ValueError(f"{key!r}: float images must lie in [0, 1] (uint8 for 0-255)")
             if img.shape[-2:] != (size, size):
                 img = F.interpolate(img, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
             views.append(img * 2.0 - 1.0)
@@ -269,9 +274,7 @@ class PolicyProcessor(nn.Module):
         action = self._tensor(_require(batch, ACTION_KEY, "training needs"), ACTION_KEY, (cfg.chunk_size, cfg.action_dim))
         if cfg.action_space == "acp":
             target = torch.as_tensor(
-                acp_targets_from_actions(action.cpu().numpy(), cfg.acp_k_min, cfg.acp_k_max, cfg.acp_f_low, cfg.acp_f_high),
-                dtype=torch.float32,
-                device=self.device,
+                acp_labels_from_batch({ACTION_KEY: action.cpu().numpy()}, cfg), dtype=torch.float32, device=self.device
             )
         else:
             target = action[..., list(cfg.action_indices)]

@@ -46,14 +46,15 @@ class WordTokenizer:
 
     # --- construction -------------------------------------------------------------------
     @classmethod
-    def build(cls, prompts: Iterable[str], extra_tokens: Iterable[str] = (), state_bins: int = 256) -> "WordTokenizer":
+    def build(cls, prompts: Iterable[str], extra_tokens: Iterable[str] = (), state_bins: int = 0) -> "WordTokenizer":
         """Vocabulary = specials + the sorted words of `prompts` + extra tokens + state bins.
 
         Args:
             prompts: every task and force prompt of the dataset.
             extra_tokens: any further tokens to reserve.
-            state_bins: number of pi0.5 state-bin tokens to add (0 for none). They are always
-                added by default so one tokenizer serves every variant.
+            state_bins: number of pi0.5 state-bin tokens ``<state_k>`` to add (0 for none);
+                `build_policy` adds them only for variants that write the state into the
+                prompt.
         """
         words: set[str] = set()
         regex = re.compile(WORD_PATTERN)

@@ -309,3 +309,24 @@ def pack_gains(config, p_SE: np.ndarray, tau_max: np.ndarray, dt: float) -> np.n
     g[G_ICONTACT:G_ICONTACT + 3] = config.integrate_above_N
     g[G_ICONTACT + 3:G_ICONTACT + 6] = config.integrate_above_Nm
     return g
+
+
+@njit(cache=True)
+def interpolate_pose(a, b, s):
+    """Pose [p, q wxyz] at fraction s from a to b: linear in position, slerp in orientation."""
+    out = np.empty(7)
+    for i in range(3):
+        out[i] = a[i] + s * (b[i] - a[i])
+    qa, qb = a[3:7], b[3:7].copy()
+    d = qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3]
+    if d < 0:
+        qb = -qb
+        d = -d
+    if d > 0.9995:
+        q = qa + s * (qb - qa)
+    else:
+        th = math.acos(min(1.0, d))
+        q = (math.sin((1 - s) * th) * qa + math.sin(s * th) * qb) / math.sin(th)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    out[3:7] = q / n
+    return out

@@ -1,0 +1,347 @@
+"""The scripted hybrid force-position demonstrator: motion primitives and the expert system.
+
+The paper's demonstrations come from a human teleoperating with force feedback. Ours come from
+a privileged state machine per task: each task writes its plan as a list of steps, each step a
+motion primitive bound to one of the task's subtasks. Primitives read what an operator with
+force feedback would use (the TCP pose, the sensed contact wrench, the gripper opening) and,
+where the task says so, privileged object poses (an operator sees the scene). Hidden physical
+parameters (a stiffness, a buried plate's place, a key's angle) are never read: they are found
+through force, as the paper's operators find them.
+
+Every primitive moves the pose target at bounded speed each action step (10 Hz), so that the
+recorded actions are ones a policy at the same rate can reproduce.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import pinocchio as pin
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import LeafSystem
+
+from fvla_drake.config import RATES
+from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+
+EXPERT_OFFSET_S = 1e-3
+"""The expert and the policy run 1 ms after each camera sample, so they see that frame."""
+COMMAND_OFFSET_S = 2e-3
+"""The interpolator and the supervisor read the action 1 ms after it is computed."""
+
+
+@dataclass
+class Obs:
+    """What the expert sees at one action step."""
+
+    t: float
+    ee_pose: np.ndarray
+    wrench: np.ndarray
+    """Contact wrench in S (F/T sensor, tool weight removed)."""
+    gripper: float
+    poses: dict[str, RigidTransform]
+    """Privileged object poses by body name (what an operator sees)."""
+
+    @property
+    def p(self) -> np.ndarray:
+        return self.ee_pose[:3]
+
+    @property
+    def R(self) -> np.ndarray:
+        return quat_wxyz_to_matrix(self.ee_pose[3:])
+
+    def force_along_tool(self) -> float:
+        """The pressing force along the tool axis, N (positive when pressing: -fz in S)."""
+        return float(-self.wrench[2])
+
+
+@dataclass
+class Command:
+    pose: np.ndarray
+    wrench: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    gripper: float | None = None
+
+
+class Primitive:
+    """One motion primitive. `step` returns the command of this action step and whether done."""
+
+    goal: np.ndarray | None = None
+    """The pose this primitive ends at, when known (for the transition label)."""
+
+    def start(self, obs: Obs, target: np.ndarray) -> None:
+        """Called once, with the current pose target, before the first step."""
+
+    def step(self, obs: Obs, target: np.ndarray, dt: float) -> tuple[Command, bool]:
+        raise NotImplementedError
+
+
+def _advance_pose(current: np.ndarray, goal: np.ndarray, max_lin: float, max_ang: float) -> tuple[np.ndarray, bool]:
+    """Moves `current` towards `goal` by at most max_lin m and max_ang rad; returns (pose, reached)."""
+    dp = goal[:3] - current[:3]
+    dist = float(np.linalg.norm(dp))
+    R0, R1 = quat_wxyz_to_matrix(current[3:]), quat_wxyz_to_matrix(goal[3:])
+    w = pin.log3(R1 @ R0.T)
+    ang = float(np.linalg.norm(w))
+    s = 1.0
+    if dist > max_lin:
+        s = min(s, max_lin / dist)
+    if ang > max_ang:
+        s = min(s, max_ang / ang)
+    p = current[:3] + s * dp
+    R = pin.exp3(s * w) @ R0
+    return np.concatenate([p, matrix_to_quat_wxyz(R)]), s >= 1.0
+
+
+class MoveTo(Primitive):
+    """Free-space motion to a pose at bounded speed (m/s, rad/s), position control on all axes."""
+
+    def __init__(self, goal, speed: float = 0.15, ang_speed: float = 0.8, tol: float = 0.004,
+                 gripper: float | None = None, settle_s: float = 0.0):
+        self.goal = np.asarray(goal, dtype=float)
+        self.speed, self.ang_speed, self.tol, self.gripper, self.settle_s = speed, ang_speed, tol, gripper, settle_s
+        self._reached_at = None
+
+    def step(self, obs, target, dt):
+        pose, reached = _advance_pose(target, self.goal, self.speed * dt, self.ang_speed * dt)
+        close = np.linalg.norm(obs.p - self.goal[:3]) < self.tol
+        if reached and close and self._reached_at is None:
+            self._reached_at = obs.t
+        done = self._reached_at is not None and obs.t - self._reached_at >= self.settle_s
+        return Command(pose, gripper=self.gripper), done
+
+
+class Gripper(Primitive):
+    """Open or close the gripper and wait for it (holding the pose and wrench target)."""
+
+    def __init__(self, opening: float, wait_s: float = 0.8, wrench=None):
+        self.opening, self.wait_s = opening, wait_s
+        self.wrench = np.zeros(6) if wrench is None else np.asarray(wrench, dtype=float)
+        self._t0 = None
+
+    def step(self, obs, target, dt):
+        if self._t0 is None:
+            self._t0 = obs.t
+        return Command(target.copy(), self.wrench.copy(), self.opening), obs.t - self._t0 >= self.wait_s
+
+
+class GuardedMove(Primitive):
+    """Move along a world direction at low speed until the sensed pressing force exceeds
+    `threshold` N (contact found), under position control. Fails (never done) past `max_travel`:
+    then `exhausted` is True and the plan may react."""
+
+    def __init__(self, direction, speed: float = 0.02, threshold: float = 2.0, max_travel: float = 0.15,
+                 axis_force: Callable[[Obs], float] | None = None):
+        d = np.asarray(direction, dtype=float)
+        self.direction = d / np.linalg.norm(d)
+        self.speed, self.threshold, self.max_travel = speed, threshold, max_travel
+        self.axis_force = axis_force or (lambda o: o.force_along_tool())
+        self._start = None
+        self.exhausted = False
+        self.contact_pose: np.ndarray | None = None
+
+    def start(self, obs, target):
+        self._start = target[:3].copy()
+
+    def step(self, obs, target, dt):
+        if self.axis_force(obs) > self.threshold:
+            self.contact_pose = obs.ee_pose.copy()
+            hold = obs.ee_pose.copy()
+            hold[3:] = target[3:]
+            return Command(hold), True
+        pose = target.copy()
+        travelled = float(np.dot(pose[:3] - self._start, self.direction))
+        if travelled < self.max_travel:
+            pose[:3] = pose[:3] + self.direction * self.speed * dt
+        else:
+            self.exhausted = True
+        return Command(pose), False
+
+
+class PressHold(Primitive):
+    """Force control along the tool axis with `force` N, position control on the other axes,
+    until the force has been inside +-`tolerance` for `hold_s` seconds."""
+
+    def __init__(self, force: float, hold_s: float = 1.5, tolerance: float = 2.0, ramp_s: float = 0.6,
+                 timeout_s: float = 8.0):
+        self.force, self.hold_s, self.tol, self.ramp_s, self.timeout_s = force, hold_s, tolerance, ramp_s, timeout_s
+        self._t0 = None
+        self._inside_since = None
+
+    def step(self, obs, target, dt):
+        if self._t0 is None:
+            self._t0 = obs.t
+        elapsed = obs.t - self._t0
+        f = self.force * min(1.0, (elapsed + dt) / self.ramp_s) if self.ramp_s > 0 else self.force
+        wrench = np.array([0, 0, -f, 0, 0, 0])
+        err = abs(obs.force_along_tool() - self.force)
+        if elapsed >= self.ramp_s and err < self.tol:
+            if self._inside_since is None:
+                self._inside_since = obs.t
+        else:
+            self._inside_since = None
+        pose = target.copy()
+        done = self._inside_since is not None and obs.t - self._inside_since >= self.hold_s
+        return Command(pose, wrench), done or elapsed > self.timeout_s
+
+    def dwell_fraction(self, t: float) -> float:
+        if self._inside_since is None:
+            return 0.0
+        return min(1.0, (t - self._inside_since) / self.hold_s)
+
+
+class ForcePath(Primitive):
+    """Slide through waypoints (positions in W) pressing with `force` N along the tool axis
+    (force-controlled), position-controlled along the path; the tool orientation of each
+    waypoint is followed. Done at the last waypoint."""
+
+    def __init__(self, waypoints: Sequence[np.ndarray], force: float, speed: float = 0.05, ang_speed: float = 0.5):
+        self.waypoints = [np.asarray(w, dtype=float) for w in waypoints]
+        self.goal = self.waypoints[-1]
+        self.force, self.speed, self.ang_speed = force, speed, ang_speed
+        self._i = 0
+
+    def step(self, obs, target, dt):
+        goal = self.waypoints[self._i]
+        pose, reached = _advance_pose(target, goal, self.speed * dt, self.ang_speed * dt)
+        if reached and self._i < len(self.waypoints) - 1:
+            self._i += 1
+        done = reached and self._i == len(self.waypoints) - 1
+        return Command(pose, np.array([0, 0, -self.force, 0, 0, 0])), done
+
+
+@dataclass
+class Step:
+    """One step of a plan: a primitive bound to a subtask. `make` builds it when the step
+    starts (so it can use what earlier steps found); `on_done` may rewrite the rest of the plan."""
+
+    subtask: int
+    make: Callable[[Obs, "ExpertMemory"], Primitive]
+    label: str = ""
+
+
+@dataclass
+class ExpertMemory:
+    plan: list
+    index: int = 0
+    primitive: Primitive | None = None
+    target: np.ndarray | None = None
+    subtask: int = 0
+    done: bool = False
+    notes: dict = field(default_factory=dict)
+    subtask_goal: np.ndarray | None = None
+
+
+class ScriptedExpert(LeafSystem):
+    """Runs a task's plan at the action rate and outputs the hybrid action.
+
+    @system
+    name: ScriptedExpert
+    input_ports:
+    - ee_pose          (7)
+    - contact_wrench   (6: N, Nm in S)
+    - gripper_opening  (1: m)
+    - body_poses       (abstract: privileged object poses, as an operator sees them)
+    output_ports:
+    - action           (14: absolute [target pose (7), target contact wrench in S (6), gripper (1)])
+    - transition       (1: 1.0 at the step a subtask completes, else 0: drives the supervisor)
+    - label            (10: [subtask goal p (3), q (4), n, m, dwell fraction]: for s_hat_t)
+    - done             (1: 1 once the plan has finished)
+    @endsystem
+
+    Rate: an unrestricted periodic update at the action rate (10 Hz) with offset
+    EXPERT_OFFSET_S, so it sees the camera frame of that instant; outputs are held between steps.
+    """
+
+    def __init__(self, plan: list[Step], subtasks, body_names: dict[str, int], initial_pose: np.ndarray,
+                 initial_gripper: float, rate_hz: float = RATES.frame_hz):
+        super().__init__()
+        self._plan = plan
+        self._subtasks = subtasks
+        self._body_names = dict(body_names)
+        self._dt = 1.0 / rate_hz
+        self._ee = self.DeclareVectorInputPort("ee_pose", 7)
+        self._wrench = self.DeclareVectorInputPort("contact_wrench", 6)
+        self._grip = self.DeclareVectorInputPort("gripper_opening", 1)
+        self._poses = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
+        pose0 = np.asarray(initial_pose, dtype=float)
+        out0 = np.concatenate([pose0, np.zeros(6), [initial_gripper], [0.0], pose0, [0.0, 1.0, 0.0], [0.0]])
+        self._out = self.DeclareDiscreteState(out0)
+        self._memory = self.DeclareAbstractState(AbstractValue.Make(
+            ExpertMemory(plan=list(plan), target=pose0.copy(), notes={"gripper": initial_gripper})))
+        self.DeclareVectorOutputPort("action", 14, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[:14]),
+                                     {self.discrete_state_ticket(self._out)})
+        self.DeclareVectorOutputPort("transition", 1, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[14:15]),
+                                     {self.discrete_state_ticket(self._out)})
+        self.DeclareVectorOutputPort("label", 10, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[15:25]),
+                                     {self.discrete_state_ticket(self._out)})
+        self.DeclareVectorOutputPort("done", 1, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[25:26]),
+                                     {self.discrete_state_ticket(self._out)})
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._dt, EXPERT_OFFSET_S, self._update)
+
+    def memory(self, context) -> ExpertMemory:
+        return context.get_abstract_state(self._memory).get_value()
+
+    def _observe(self, context) -> Obs:
+        all_poses = self._poses.Eval(context)
+        poses = {name: all_poses[i] for name, i in self._body_names.items()}
+        return Obs(t=context.get_time(), ee_pose=np.array(self._ee.Eval(context)),
+                   wrench=np.array(self._wrench.Eval(context)), gripper=float(self._grip.Eval(context)[0]), poses=poses)
+
+    def _update(self, context, state) -> None:
+        mem: ExpertMemory = state.get_mutable_abstract_state(self._memory).get_value()
+        out = state.get_mutable_discrete_state(self._out).get_mutable_value()
+        obs = self._observe(context)
+        transition = 0.0
+        command = None
+        while not mem.done:
+            if mem.primitive is None:
+                if mem.index >= len(mem.plan):
+                    mem.done = True
+                    transition = 1.0 if mem.subtask < len(self._subtasks) else transition
+                    mem.subtask = len(self._subtasks)
+                    break
+                step = mem.plan[mem.index]
+                if step.subtask != mem.subtask:
+                    transition = 1.0
+                    mem.subtask = step.subtask
+                    mem.subtask_goal = None
+                mem.primitive = step.make(obs, mem)
+                mem.primitive.start(obs, mem.target)
+            command, finished = mem.primitive.step(obs, mem.target, self._dt)
+            if finished:
+                if mem.primitive.goal is not None:
+                    mem.subtask_goal = np.asarray(mem.primitive.goal, dtype=float)
+                mem.primitive = None
+                mem.index += 1
+                if transition:
+                    break
+                # start the next primitive in the same action step only if it is the same subtask
+                if mem.index < len(mem.plan) and mem.plan[mem.index].subtask == mem.subtask:
+                    mem.target = command.pose
+                    if command.gripper is not None:
+                        mem.notes["gripper"] = command.gripper
+                    continue
+            break
+        if command is None:
+            command = Command(mem.target.copy(), np.asarray(out[7:13]).copy(), None)
+        mem.target = command.pose
+        if command.gripper is not None:
+            mem.notes["gripper"] = command.gripper
+        goal = mem.subtask_goal
+        if goal is None and mem.primitive is not None and mem.primitive.goal is not None:
+            goal = mem.primitive.goal
+        if goal is None:
+            goal = obs.ee_pose
+        sub = self._subtasks[min(mem.subtask, len(self._subtasks) - 1)]
+        dwell = mem.primitive.dwell_fraction(obs.t) if isinstance(mem.primitive, PressHold) else (1.0 if sub.dwell_s == 0 else 0.0)
+        out[:7] = command.pose
+        out[7:13] = command.wrench
+        out[13] = mem.notes["gripper"]
+        out[14] = transition
+        out[15:22] = np.asarray(goal, dtype=float)[:7]
+        out[22:24] = sub.force_range_N
+        out[24] = dwell
+        out[25] = 1.0 if mem.done else 0.0

@@ -1,0 +1,205 @@
+"""One trial: station + task + policy, simulated, judged, optionally recorded and replayed.
+
+    cameras, F/T, EE pose --> policy (ScriptedExpert or PolicySystem) --action--> SetpointInterpolator
+            ^                        |  transition                                  |
+            |                        v                                              v
+         station  <------------------+-- ForcePromptSupervisor (subtask, force prompt)
+         (plant, controller) <-- target_pose / target_wrench / gripper_command -----+
+    TaskMonitor (privileged) judges success and failure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import LogVectorOutput
+
+from fvla_drake.config import HOME_Q, RATES, ControllerConfig, StationConfig
+from fvla_drake.robot_model import RizonModel, inverse_kinematics
+from fvla_drake.station import build_station
+from fvla_drake.systems.cameras import image_to_rgb
+from fvla_drake.systems.force_prompt_supervisor import ForcePromptSupervisor
+from fvla_drake.systems.setpoint_interpolator import SetpointInterpolator
+from fvla_drake.tasks import get_task
+from fvla_drake.tasks.base import FAILURE_TIMEOUT, Task, TaskInstance
+from fvla_drake.tasks.expert import COMMAND_OFFSET_S, EXPERT_OFFSET_S
+
+RECORD_OFFSET_S = 1.5e-3
+"""Frames are read between the policy's step (1 ms) and the command's sampling (2 ms)."""
+SUCCESS_GRACE_S = 1.0
+"""A learned policy's trial ends this long after its success is decided."""
+
+
+@dataclass
+class EpisodeResult:
+    summary: dict[str, Any]
+    frames: list[dict[str, Any]] | None = None
+    force_log: tuple[np.ndarray, np.ndarray] | None = None
+    html: Path | None = None
+    instance: TaskInstance | None = None
+
+
+class FrameRecorder(LeafSystem):
+    """Collects one dataset frame per action step (10 Hz, offset RECORD_OFFSET_S).
+
+    @system
+    name: FrameRecorder
+    input_ports:
+    - camera_<name>   (ImageRgba8U, one per camera)
+    - ee_pose (7), gripper_opening (1), contact_wrench (6)
+    - action (14), label (10), transition (1), subtask_index (1), force_prompt (abstract str)
+    @endsystem
+
+    A publish event: it changes no state; frames accumulate in `frames` (Python list).
+    """
+
+    def __init__(self, camera_names, rate_hz: float = RATES.frame_hz):
+        super().__init__()
+        from pydrake.systems.sensors import ImageRgba8U
+        self.camera_names = tuple(camera_names)
+        for name in self.camera_names:
+            self.DeclareAbstractInputPort(f"camera_{name}", AbstractValue.Make(ImageRgba8U()))
+        for name, size in (("ee_pose", 7), ("gripper_opening", 1), ("contact_wrench", 6), ("action", 14),
+                           ("label", 10), ("transition", 1), ("subtask_index", 1)):
+            self.DeclareVectorInputPort(name, size)
+        self.DeclareAbstractInputPort("force_prompt", AbstractValue.Make(""))
+        self.frames: list[dict[str, Any]] = []
+        self.DeclarePeriodicPublishEvent(1.0 / rate_hz, RECORD_OFFSET_S, self._record)
+
+    def _record(self, context) -> None:
+        frame = {"t": context.get_time() - RECORD_OFFSET_S}
+        for name in self.camera_names:
+            frame[f"image_{name}"] = image_to_rgb(self.GetInputPort(f"camera_{name}").Eval(context))
+        for name in ("ee_pose", "gripper_opening", "contact_wrench", "action", "label", "transition", "subtask_index"):
+            frame[name] = np.array(self.GetInputPort(name).Eval(context), dtype=np.float64)
+        frame["force_prompt"] = self.GetInputPort("force_prompt").Eval(context)
+        self.frames.append(frame)
+
+
+def initial_configuration(task: Task, instance: TaskInstance) -> np.ndarray:
+    """Joint angles that put the TCP at the task's start pose (IK from the home posture)."""
+    return inverse_kinematics(RizonModel(), task.initial_tcp_pose(instance), np.asarray(HOME_Q))
+
+
+def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb: str | None = None,
+                cameras: bool = False, html: str | Path | None = None, record: bool = False,
+                station_config: StationConfig | None = None, progress: Callable[[float, int, str], None] | None = None,
+                time_limit_s: float | None = None) -> EpisodeResult:
+    """Runs one trial and returns its summary (the scenario command's JSON) and, with `record`,
+    its frames (for the dataset)."""
+    task = get_task(task_name)
+    instance = task.sample(seed, perturb)
+    q0 = initial_configuration(task, instance)
+    base = station_config or StationConfig()
+    config = dataclasses.replace(
+        base, cameras=(base.cameras if (cameras or record) else []), initial_q=tuple(q0),
+        initial_gripper_opening=task.gripper_opening, meshcat=html is not None,
+        controller=dataclasses.replace(base.controller, nominal_posture=tuple(q0)))
+    station = build_station(config, add_objects=lambda plant, parser: task.add_objects(plant, parser, instance),
+                            add_systems=lambda builder, parts: task.add_systems(builder, parts, instance))
+
+    builder = DiagramBuilder()
+    st = builder.AddNamedSystem("station", station.diagram)
+    start_pose = station.model.ee_pose(q0)
+    if policy == "expert":
+        agent = builder.AddNamedSystem("expert", task.make_expert(station, instance))
+        builder.Connect(st.GetOutputPort("body_poses"), agent.GetInputPort("body_poses"))
+        is_expert = True
+    else:
+        agent = builder.AddNamedSystem("policy", policy.make_system(task, station))
+        for name in station.camera_names:
+            if agent.HasInputPort(f"camera_{name}"):
+                builder.Connect(st.GetOutputPort(f"camera_{name}"), agent.GetInputPort(f"camera_{name}"))
+        is_expert = False
+    for name in ("ee_pose", "contact_wrench", "gripper_opening"):
+        builder.Connect(st.GetOutputPort(name), agent.GetInputPort(name))
+    interp = builder.AddNamedSystem("setpoints", SetpointInterpolator(start_pose, offset=COMMAND_OFFSET_S,
+                                                                      initial_gripper=task.gripper_opening))
+    builder.Connect(agent.GetOutputPort("action"), interp.get_input_port())
+    for name in ("target_pose", "target_wrench", "gripper_command"):
+        builder.Connect(interp.GetOutputPort(name), st.GetInputPort(name))
+    supervisor = builder.AddNamedSystem("supervisor", ForcePromptSupervisor(task.force_prompts(), offset=COMMAND_OFFSET_S))
+    builder.Connect(agent.GetOutputPort("transition"), supervisor.get_input_port())
+    if agent.HasInputPort("force_prompt"):
+        builder.Connect(supervisor.GetOutputPort("force_prompt"), agent.GetInputPort("force_prompt"))
+    monitor = builder.AddNamedSystem("monitor", task.make_monitor(station, instance))
+    for i in range(monitor.num_input_ports()):
+        port = monitor.get_input_port(i)
+        builder.Connect(st.GetOutputPort(port.get_name()), port)
+    force_log = LogVectorOutput(st.GetOutputPort("contact_wrench"), builder, 1.0 / config.ft_sensor.rate_hz)
+    recorder = None
+    if record:
+        recorder = builder.AddNamedSystem("recorder", FrameRecorder(station.camera_names))
+        for name in station.camera_names:
+            builder.Connect(st.GetOutputPort(f"camera_{name}"), recorder.GetInputPort(f"camera_{name}"))
+        for name in ("ee_pose", "gripper_opening", "contact_wrench"):
+            builder.Connect(st.GetOutputPort(name), recorder.GetInputPort(name))
+        for name in ("action", "label", "transition"):
+            builder.Connect(agent.GetOutputPort(name), recorder.GetInputPort(name))
+        builder.Connect(supervisor.GetOutputPort("subtask_index"), recorder.GetInputPort("subtask_index"))
+        builder.Connect(supervisor.GetOutputPort("force_prompt"), recorder.GetInputPort("force_prompt"))
+    diagram = builder.Build()
+
+    simulator = Simulator(diagram)
+    context = simulator.get_mutable_context()
+    station_ctx = st.GetMyContextFromRoot(context)
+    task.set_initial_state(station.plant, station.plant.GetMyMutableContextFromRoot(context), instance)
+    rec = None
+    if html is not None:
+        from fvla_drake.replay import Recorder
+        rec = Recorder(station.meshcat, station.visualizer)
+        rec.start()
+    limit = time_limit_s or task.time_limit_s
+    monitor_ctx = monitor.GetMyContextFromRoot(context)
+    agent_ctx = agent.GetMyContextFromRoot(context)
+    wall0 = time.perf_counter()
+    t = 0.0
+    step = 1.0 / RATES.frame_hz
+    decided_at = None
+    while t < limit - 1e-9:
+        t = min(limit, t + step)
+        simulator.AdvanceTo(t)
+        done = bool(agent.GetOutputPort("done").Eval(agent_ctx)[0]) if agent.HasOutputPort("done") else False
+        if progress is not None:
+            progress(t, int(supervisor.GetOutputPort("subtask_index").Eval(supervisor.GetMyContextFromRoot(context))[0]),
+                     "")
+        if monitor.decided(monitor_ctx):
+            out = monitor.outcome(monitor_ctx)
+            if not out.success:
+                break
+            decided_at = decided_at if decided_at is not None else t
+            if (is_expert and done) or (not is_expert and t - decided_at >= SUCCESS_GRACE_S):
+                break
+        elif is_expert and done:
+            # plan finished without success: let the monitor look once more, then stop
+            simulator.AdvanceTo(t + 0.1)
+            t += 0.1
+            break
+    wall = time.perf_counter() - wall0
+    outcome = monitor.outcome(monitor_ctx, timed_out=True)
+    if not outcome.success and outcome.failure == "undecided":
+        outcome.failure = FAILURE_TIMEOUT
+    times, wrench = force_log.FindLog(context).sample_times(), force_log.FindLog(context).data()
+    max_force = float(np.max(np.linalg.norm(wrench[:3], axis=0))) if wrench.size else 0.0
+    sup_ctx = supervisor.GetMyContextFromRoot(context)
+    summary = {
+        "task": task.name, "seed": int(seed), "policy": policy if isinstance(policy, str) else getattr(policy, "name", "policy"),
+        "perturb": perturb, "success": bool(outcome.success), "failure": outcome.failure,
+        "sim_time_s": round(float(context.get_time()), 3), "wall_time_s": round(wall, 3),
+        "max_force_N": round(max_force, 3),
+        "subtasks_completed": int(min(supervisor.GetOutputPort("subtask_index").Eval(sup_ctx)[0], len(task.subtasks))),
+        "subtasks_total": len(task.subtasks),
+        "details": outcome.details,
+    }
+    html_path = rec.write_html(html) if rec is not None else None
+    return EpisodeResult(summary=summary, frames=recorder.frames if recorder else None,
+                         force_log=(times, wrench), html=html_path, instance=instance)

@@ -1,0 +1,159 @@
+"""Checkpoint directories: save -> load round trip, float16, atomic overwrite, clear errors."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import pytest
+import torch
+
+from fvla_drake.policy.checkpoint import (
+    CONFIG_FILE,
+    STATS_FILE,
+    TOKENIZER_FILE,
+    WEIGHTS_FILE,
+    CheckpointError,
+    load_pretrained,
+)
+from fvla_drake.policy.configuration import tiny_config
+from fvla_drake.policy.modeling import ForceVLA2Policy, build_policy
+from fvla_drake.policy.normalize import compute_stats
+from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="normalisation statistics have no")
+        yield
+    torch.set_num_threads(threads)
+
+
+def _policy(variant: str = "forcevla2", with_stats: bool = True) -> tuple[ForceVLA2Policy, dict]:
+    torch.manual_seed(0)
+    cfg = tiny_config(variant)
+    gen = torch.Generator().manual_seed(0)
+    stats = None
+    if with_stats:
+        data = synthetic_batch(cfg, 16, gen)
+        stats = compute_stats({k: v.numpy() for k, v in data.items() if isinstance(v, torch.Tensor)})
+    policy = build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats).eval()
+    return policy, synthetic_batch(cfg, 2, gen)
+
+
+def _predict(policy: ForceVLA2Policy, batch: dict) -> dict:
+    return policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(7))
+
+
+@pytest.fixture
+def saved(tmp_path):
+    policy, batch = _policy()
+    path = policy.save_pretrained(tmp_path / "ckpt")
+    return policy, batch, path
+
+
+@pytest.mark.parametrize("variant", ["forcevla2", "pi05", "acp", "forcevla"])
+def test_save_load_identical_outputs(tmp_path, variant):
+    policy, batch = _policy(variant)
+    path = policy.save_pretrained(tmp_path / variant)
+    assert sorted(p.name for p in path.iterdir()) == sorted([CONFIG_FILE, WEIGHTS_FILE, STATS_FILE, TOKENIZER_FILE])
+    loaded = load_pretrained(path, variant=variant)
+    assert not loaded.training
+    assert loaded.config == policy.config and loaded.tokenizer == policy.tokenizer and loaded.stats == policy.stats
+    a, b = _predict(policy, batch), _predict(loaded, batch)
+    assert torch.equal(a["action"], b["action"]) and torch.equal(a["transition"], b["transition"])
+    if "acp" in a:
+        assert torch.equal(a["acp"], b["acp"])
+    la, _ = policy(batch, noise=torch.zeros(2, 30, policy.config.model_action_dim), time=torch.full((2,), 0.5))
+    lb, _ = loaded(batch, noise=torch.zeros(2, 30, policy.config.model_action_dim), time=torch.full((2,), 0.5))
+    assert torch.equal(la, lb)
+    config_doc = json.loads((path / CONFIG_FILE).read_text())
+    assert config_doc["variant"] == variant and config_doc["format_version"] == 1
+
+
+def test_float16_weights(tmp_path, saved):
+    policy, batch, full = saved
+    half = policy.save_pretrained(tmp_path / "half", dtype=torch.float16)
+    assert (half / WEIGHTS_FILE).stat().st_size < 0.6 * (full / WEIGHTS_FILE).stat().st_size
+    loaded = load_pretrained(half)
+    assert all(p.dtype == torch.float32 for p in loaded.parameters())
+    for (name, p), q in zip(policy.named_parameters(), loaded.parameters()):
+        torch.testing.assert_close(q, p.half().float(), msg=name)
+    torch.testing.assert_close(_predict(loaded, batch)["action"], _predict(policy, batch)["action"], atol=5e-2, rtol=5e-2)
+
+
+def test_overwrite_is_atomic_and_clean(saved):
+    policy, batch, path = saved
+    with torch.no_grad():
+        next(policy.parameters()).add_(1.0)
+    policy.save_pretrained(path)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["ckpt"], "no temporary directories left"
+    assert torch.equal(_predict(load_pretrained(path), batch)["action"], _predict(policy, batch)["action"])
+
+
+def _edit_config(path, fn):
+    doc = json.loads((path / CONFIG_FILE).read_text())
+    fn(doc)
+    (path / CONFIG_FILE).write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize(
+    "corrupt, message",
+    [
+        (lambda p: (p / TOKENIZER_FILE).unlink(), r"missing file\(s\) tokenizer\.json"),
+        (lambda p: (p / CONFIG_FILE).write_text("{not json"), r"config\.json: malformed JSON"),
+        (lambda p: (p / STATS_FILE).write_text("[1, 2"), r"normalization\.json: malformed JSON"),
+        (lambda p: _edit_config(p, lambda d: d.update(format_version=99)), r"config\.json: format_version 99"),
+        (lambda p: _edit_config(p, lambda d: d.update(variant="pi9")), r"config\.json: unknown variant 'pi9'"),
+        (
+            lambda p: _edit_config(p, lambda d: d["config"].update(vlm_width=48)),
+            r"model\.safetensors: weights do not match.*shape mismatch",
+        ),
+        (
+            lambda p: _edit_config(p, lambda d: d["config"].update(cross_moe=False)),
+            r"contradicts the variant table for 'forcevla2': cross_moe=False",
+        ),
+        (
+            lambda p: _edit_config(p, lambda d: (d.update(variant="fp_me"), d["config"].update(variant="fp_me", cross_moe=False))),
+            r"model\.safetensors: weights are of variant 'forcevla2'",
+        ),
+        (lambda p: _edit_config(p, lambda d: d["config"].update(widht=3)), r"invalid config: unknown config fields \['widht'\]"),
+        (lambda p: _edit_config(p, lambda d: d["config"].update(vocab_size=5)), r"tokenizer\.json: \d+ tokens but"),
+        (
+            lambda p: (p / WEIGHTS_FILE).write_bytes((p / WEIGHTS_FILE).read_bytes()[:300]),
+            r"model\.safetensors: cannot read the weights",
+        ),
+        (lambda p: (p / TOKENIZER_FILE).write_text('{"format_version": 1, "type": "bpe"}'), r"tokenizer\.json: tokenizer must be"),
+        (
+            lambda p: (p / STATS_FILE).write_text('{"format_version": 1, "features": {"action": {"mean": [1]}}}'),
+            r"normalization\.json: statistics entry 'action' lacks 'std'",
+        ),
+    ],
+)
+def test_bad_checkpoints_fail_clearly(saved, corrupt, message):
+    _, _, path = saved
+    corrupt(path)
+    with pytest.raises(CheckpointError, match=message):
+        load_pretrained(path)
+
+
+def test_wrong_variant_and_not_a_directory(saved, tmp_path):
+    _, _, path = saved
+    with pytest.raises(CheckpointError, match="checkpoint is variant 'forcevla2', expected 'pi0'"):
+        load_pretrained(path, variant="pi0")
+    with pytest.raises(CheckpointError, match="not a checkpoint directory"):
+        load_pretrained(tmp_path / "nowhere")
+    assert issubclass(CheckpointError, ValueError)
+
+
+def test_weights_of_another_variant_fail_clearly(tmp_path):
+    pi0, _ = _policy("pi0")
+    full, _ = _policy("forcevla2")
+    a = pi0.save_pretrained(tmp_path / "pi0")
+    b = full.save_pretrained(tmp_path / "full")
+    (a / WEIGHTS_FILE).write_bytes((b / WEIGHTS_FILE).read_bytes())
+    with pytest.raises(CheckpointError, match=r"weights are of variant 'forcevla2' but config\.json says 'pi0'"):
+        load_pretrained(a)

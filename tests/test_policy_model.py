@@ -1,0 +1,348 @@
+"""The policy network: shapes, gradients, absent inputs, sampler, normalisation, over-fitting.
+
+Every test uses `tiny_config` (32 px views, width 32, one layer each) and 1 thread.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from fvla_drake.config import FORCE_SCALE, GRIPPER_MAX_OPENING_M
+from fvla_drake.policy.configuration import VARIANTS, tiny_config
+from fvla_drake.policy.layers import AdaptiveNorm
+from fvla_drake.policy.modeling import ForceVLA2Policy, build_policy
+from fvla_drake.policy.normalize import compute_stats
+from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
+
+ALL_VARIANTS = sorted(VARIANTS)
+FORCE_MODULES = ("phi_F", "vlm_force_in", "vlm_force_pos", "limoe", "moe", "transition_head")
+"""Top-level modules of FlowMatchingVLA that carry force (or force-prompt) information."""
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="normalisation statistics have no")
+        yield
+    torch.set_num_threads(threads)
+
+
+def make_policy(variant: str, seed: int = 0, stats=None, **overrides) -> tuple[ForceVLA2Policy, dict]:
+    torch.manual_seed(seed)
+    cfg = tiny_config(variant, **overrides)
+    policy = build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats)
+    batch = synthetic_batch(cfg, 2, torch.Generator().manual_seed(seed))
+    return policy, batch
+
+
+def open_gates(policy: ForceVLA2Policy) -> None:
+    """Give pi0.5's zero-initialised adaptive-norm modulations random weights: at
+    initialisation (adaLN-Zero) its action expert ignores the conditioning on purpose."""
+    with torch.no_grad():
+        for module in policy.modules():
+            if isinstance(module, AdaptiveNorm):
+                module.modulation.weight.normal_(0.0, 0.2)
+                module.modulation.bias.normal_(0.0, 0.2)
+
+
+def fixed_noise(policy: ForceVLA2Policy, batch_size: int, seed: int = 1) -> torch.Tensor:
+    cfg = policy.config
+    return torch.randn(batch_size, cfg.chunk_size, cfg.model_action_dim, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("variant", ALL_VARIANTS)
+def test_shapes(variant):
+    policy, batch = make_policy(variant)
+    cfg = policy.config
+    loss, info = policy(batch)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert all(isinstance(v, float) and np.isfinite(v) for v in info.values())
+    assert info["loss"] == pytest.approx(loss.item())
+    out = policy.eval().predict_action_chunk(batch)
+    assert out["action"].shape == (2, 30, 14)
+    assert out["transition"].shape == (2,)
+    assert ((out["transition"] >= 0) & (out["transition"] <= 1)).all()
+    assert set(out["gates"]) == {"visual", "state", "force"}
+    assert all(g.shape == (2,) for g in out["gates"].values())
+    if cfg.cross_moe:
+        total = sum(out["gates"].values())
+        assert torch.all(total <= 1 + 1e-5) and torch.all(total > 0)
+        assert "gate_force" in info
+    else:
+        assert all(torch.isnan(g).all() for g in out["gates"].values())
+    if cfg.action_space != "hybrid":
+        assert torch.all(out["action"][..., 7:13] == 0), "position-only policies must return f = 0"
+    else:
+        assert torch.any(out["action"][..., 7:13] != 0)
+    if cfg.action_space == "acp":
+        assert out["acp"].shape == (2, 30, 12)
+        assert torch.all((out["acp"][..., 10] >= cfg.acp_k_min) & (out["acp"][..., 10] <= cfg.acp_k_max))
+    if not cfg.predict_transition:
+        assert torch.all(out["transition"] == 0) and "transition_loss" not in info
+
+
+@pytest.mark.parametrize("variant", ALL_VARIANTS)
+def test_gradients_reach_every_module(variant):
+    policy, batch = make_policy(variant)
+    # One optimiser step first: pi0.5's adaLN-Zero gates start closed, which blocks the
+    # gradient of its residual branches at initialisation only.
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
+    policy(batch)[0].backward()
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    policy(batch)[0].backward()
+    no_grad = [n for n, p in policy.named_parameters() if p.grad is None]
+    assert not no_grad, f"parameters outside the graph: {no_grad}"
+    zero = [n for n, p in policy.named_parameters() if not torch.any(p.grad != 0)]
+    # A sparse router may leave an expert without tokens in a batch of two; everything else
+    # must learn.
+    zero = [n for n in zero if ".experts." not in n]
+    assert not zero, f"parameters with zero gradient: {zero}"
+    assert all(torch.isfinite(p.grad).all() for p in policy.parameters())
+    top = {name for name, _ in policy.model.named_children()}
+    if not policy.config.uses_force and not policy.config.use_force_prompt:
+        assert not top & set(FORCE_MODULES), f"{variant} has force modules {top & set(FORCE_MODULES)}"
+    if variant == "pi0":
+        assert policy.model.state_in.in_features == 8
+        assert not any("force" in n or "phi_F" in n for n, _ in policy.named_parameters())
+
+
+def test_every_moe_expert_learns_with_dense_gating():
+    policy, batch = make_policy("forcevla2", moe_gating="softmax")
+    policy(batch)[0].backward()
+    for name, p in policy.model.moe.named_parameters():
+        assert torch.any(p.grad != 0), name
+
+
+def _perturbed(batch: dict, key: str) -> dict:
+    out = dict(batch)
+    if key == "force":
+        out["observation.force"] = batch["observation.force"] + 20.0
+        out["observation.force_history"] = batch["observation.force_history"] - 20.0
+    elif key == "force_prompt":
+        out["force_prompt"] = list(reversed(batch["force_prompt"]))
+        out["force_prompt"][0] = "wipe the board clicks"
+    elif key == "state":
+        out["observation.state"] = batch["observation.state"] + 0.5
+    return out
+
+
+@pytest.mark.parametrize("variant", ALL_VARIANTS)
+def test_absent_inputs_are_absent(variant):
+    policy, batch = make_policy(variant)
+    open_gates(policy)
+    policy.eval()
+    cfg = policy.config
+    noise = fixed_noise(policy, 2)
+
+    def predict(b):
+        return policy.predict_action_chunk(b, noise=noise)
+
+    ref = predict(batch)
+    uses = {"force": cfg.uses_force, "force_prompt": cfg.use_force_prompt, "state": True}
+    for key, used in uses.items():
+        out = predict(_perturbed(batch, key))
+        same = torch.equal(out["action"], ref["action"]) and torch.equal(out["transition"], ref["transition"])
+        assert same != used, f"{variant}: output {'ignores' if used else 'depends on'} {key}"
+    if not cfg.uses_force:
+        stripped = {k: v for k, v in batch.items() if k not in ("observation.force", "observation.force_history")}
+        assert torch.equal(predict(stripped)["action"], ref["action"])
+    if not cfg.use_force_prompt:
+        assert torch.equal(predict({k: v for k, v in batch.items() if k != "force_prompt"})["action"], ref["action"])
+
+
+@pytest.mark.parametrize("variant", ["forcevla2", "forcevla", "pi05"])
+def test_samples_are_independent_of_batch_mates(variant):
+    policy, batch = make_policy(variant)
+    open_gates(policy)
+    policy.eval()
+    noise = fixed_noise(policy, 2)
+    both = policy.predict_action_chunk(batch, noise=noise)["action"]
+    first = {k: (v[:1] if isinstance(v, torch.Tensor) else v[:1]) for k, v in batch.items()}
+    alone = policy.predict_action_chunk(first, noise=noise[:1])["action"]
+    torch.testing.assert_close(both[:1], alone, rtol=1e-5, atol=1e-6)
+
+
+def test_sampler():
+    policy, batch = make_policy("forcevla2")
+    policy.eval()
+    calls = {"encode": 0, "velocity": 0}
+    encode, velocity = policy.model.encode, policy.model.velocity
+
+    def counted(name, fn):
+        def wrapper(*args, **kwargs):
+            calls[name] += 1
+            return fn(*args, **kwargs)
+
+        return wrapper
+
+    policy.model.encode = counted("encode", encode)
+    policy.model.velocity = counted("velocity", velocity)
+    out = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(3))
+    assert calls == {"encode": 1, "velocity": policy.config.num_inference_steps}, "conditioning once, 10 steps"
+    action = out["action"]
+    assert action.shape == (2, 30, 14) and torch.isfinite(action).all()
+    torch.testing.assert_close(action[..., 3:7].norm(dim=-1), torch.ones(2, 30))
+    assert torch.all(action[..., 3] >= 0)
+    assert torch.all((action[..., 13] >= 0) & (action[..., 13] <= GRIPPER_MAX_OPENING_M))
+    again = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(3))["action"]
+    other = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(4))["action"]
+    assert torch.equal(action, again) and not torch.equal(action, other)
+
+
+def test_euler_integration_matches_constant_velocity():
+    # With a constant velocity v the sampler must return noise - v (t from 1 to 0).
+    policy, batch = make_policy("pi0")
+    policy.eval()
+    v = 0.3 * torch.ones(2, 30, policy.config.model_action_dim)
+    policy.model.velocity = lambda x, t, cond: v
+    noise = fixed_noise(policy, 2)
+    out = policy.predict_action_chunk(batch, noise=noise)
+    expected = policy.processor.postprocess_actions(noise - v)["action"]
+    torch.testing.assert_close(out["action"], expected)
+
+
+def test_flow_time_distribution():
+    policy, _ = make_policy("pi0")
+    t = policy.sample_time(20000, generator=torch.Generator().manual_seed(0))
+    cfg = policy.config
+    assert t.min() >= cfg.time_offset and t.max() <= cfg.time_offset + cfg.time_scale
+    mean = cfg.time_beta_alpha / (cfg.time_beta_alpha + cfg.time_beta_beta)  # Beta(1.5, 1): 0.6
+    assert float(t.mean()) == pytest.approx(mean * cfg.time_scale + cfg.time_offset, abs=0.01)
+
+
+def test_flow_loss_convention():
+    # x_t = t noise + (1 - t) a, u = noise - a: a velocity predicting u exactly gives zero loss.
+    policy, batch = make_policy("pi0")
+    target, _ = policy.processor.prepare_targets(batch)
+    noise, time = torch.randn_like(target), torch.full((2,), 0.7)
+    seen = {}
+
+    def oracle(x_t, t, cond):
+        seen["x_t"] = x_t
+        return noise - target
+
+    policy.model.velocity = oracle
+    loss, info = policy(batch, noise=noise, time=time)
+    torch.testing.assert_close(seen["x_t"], 0.7 * noise + 0.3 * target)
+    assert info["flow_loss"] == pytest.approx(0.0, abs=1e-10)
+
+
+def test_normalisation():
+    cfg = tiny_config("forcevla2")
+    gen = torch.Generator().manual_seed(0)
+    data = [synthetic_batch(cfg, 8, gen) for _ in range(4)]
+    arrays = {k: torch.cat([d[k] for d in data]).numpy() for k in ("observation.state", "observation.force", "action")}
+    stats = compute_stats(arrays)
+    policy = build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats)
+    proc = policy.processor
+    batch = data[0]
+    # force: FORCE_SCALE by default ("scale"), state and action: z-score of the statistics
+    inputs = proc.prepare_inputs(batch)
+    torch.testing.assert_close(inputs.force, batch["observation.force"] / torch.tensor(FORCE_SCALE))
+    mean = torch.tensor(stats["observation.state"]["mean"], dtype=torch.float32)
+    std = torch.tensor(stats["observation.state"]["std"], dtype=torch.float32)
+    torch.testing.assert_close(inputs.state, (batch["observation.state"] - mean) / std)
+    target, valid = proc.prepare_targets(batch)
+    assert valid.all()
+    back = proc.postprocess_actions(target)["action"]
+    torch.testing.assert_close(back[..., 0:3], batch["action"][..., 0:3], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(back[..., 7:14], batch["action"][..., 7:14], rtol=1e-5, atol=1e-5)
+    # no statistics: the wrench in the action is scaled by FORCE_SCALE, the rest untouched
+    bare = build_policy(cfg, list(SYNTHETIC_PROMPTS)).processor
+    t_bare, _ = bare.prepare_targets(batch)
+    torch.testing.assert_close(t_bare[..., 7:13], batch["action"][..., 7:13] / torch.tensor(FORCE_SCALE))
+    torch.testing.assert_close(t_bare[..., 0:7], batch["action"][..., 0:7])
+    # pi0.5: quantile normalisation, state written as bin tokens into the prompt
+    pi05 = build_policy(tiny_config("pi05"), list(SYNTHETIC_PROMPTS), stats=stats).processor
+    inputs = pi05.prepare_inputs(batch)
+    bins = inputs.tokens[:, :][inputs.tokens >= pi05._bin0].view(8, 8) - pi05._bin0
+    lo = torch.tensor(stats["observation.state"]["q01"], dtype=torch.float32)
+    hi = torch.tensor(stats["observation.state"]["q99"], dtype=torch.float32)
+    x = ((batch["observation.state"] - lo) / (hi - lo) * 2 - 1).clamp(-1, 1)
+    expected = torch.floor((x + 1) * 128).clamp(0, 255).long()
+    assert torch.equal(bins, expected)
+
+
+def test_missing_inputs_fail_clearly():
+    policy, batch = make_policy("acp")
+    with pytest.raises(KeyError, match="observation.force_history"):
+        policy({k: v for k, v in batch.items() if k != "observation.force_history"})
+    policy, batch = make_policy("forcevla2")
+    with pytest.raises(KeyError, match="transition"):
+        policy({k: v for k, v in batch.items() if k != "transition"})
+    with pytest.raises(ValueError, match="observation.state"):
+        policy({**batch, "observation.state": batch["observation.state"][:, :7]})
+
+
+def test_images_of_other_sizes_and_dtypes():
+    policy, batch = make_policy("pi0")
+    policy.eval()
+    noise = fixed_noise(policy, 2)
+    ref = policy.predict_action_chunk(batch, noise=noise)["action"]
+    as_float = {k: (v.float() / 255.0 if k.startswith("observation.images") else v) for k, v in batch.items()}
+    torch.testing.assert_close(policy.predict_action_chunk(as_float, noise=noise)["action"], ref)
+    bigger = {
+        k: (torch.nn.functional.interpolate(v.float(), scale_factor=2).to(torch.uint8) if k.startswith("observation.images") else v)
+        for k, v in batch.items()
+    }
+    assert torch.isfinite(policy.predict_action_chunk(bigger, noise=noise)["action"]).all()
+
+
+def _overfit(variant: str, steps: int) -> tuple[float, float]:
+    torch.manual_seed(0)
+    cfg = tiny_config(variant)
+    gen = torch.Generator().manual_seed(0)
+    batch = synthetic_batch(cfg, 4, gen)
+    batch["action"][..., 7:13] /= 5.0  # wrenches of about 1 N: fallback normalisation by FORCE_SCALE
+    policy = build_policy(cfg, list(SYNTHETIC_PROMPTS))
+    eval_noise = torch.randn(8, 4, cfg.chunk_size, cfg.model_action_dim, generator=gen)
+    eval_time = policy.sample_time(32, generator=gen).view(8, 4)
+
+    def eval_loss() -> float:
+        policy.eval()
+        with torch.no_grad():
+            return float(np.mean([policy(batch, noise=n, time=t)[0].item() for n, t in zip(eval_noise, eval_time)]))
+
+    before = eval_loss()
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3, weight_decay=0.0)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    policy.train()
+    for _ in range(steps):
+        loss, _ = policy(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        sched.step()
+    return before, eval_loss()
+
+
+@pytest.mark.parametrize("variant", ["forcevla2", "pi0"])
+def test_overfits_a_tiny_dataset(variant):
+    before, after = _overfit(variant, steps=400)
+    assert after <= before / 10.0, f"{variant}: loss {before:.3f} -> {after:.3f}"
+
+
+def test_accepts_the_dataset_layers_statistics():
+    # fvla_drake.data writes LeRobot statistics (count as a list, extra quantiles); the policy
+    # reads them as they are, e.g. {**reader.stats(), "action": reader.action_chunk_stats()}.
+    from fvla_drake.data.lerobot_v3 import numeric_stats
+
+    cfg = tiny_config("pi05")
+    batch = synthetic_batch(cfg, 16, torch.Generator().manual_seed(0))
+    stats = {k: numeric_stats(batch[k].reshape(-1, batch[k].shape[-1]).numpy()) for k in ("observation.state", "action")}
+    policy = build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats)
+    lo = torch.tensor(stats["action"]["q01"], dtype=torch.float32)[list(cfg.action_indices)]
+    hi = torch.tensor(stats["action"]["q99"], dtype=torch.float32)[list(cfg.action_indices)]
+    target, _ = policy.processor.prepare_targets(batch)
+    raw = batch["action"][..., list(cfg.action_indices)]
+    spread = torch.where((hi - lo) / 2 < cfg.min_norm_spread, torch.ones_like(lo), (hi - lo) / 2)
+    torch.testing.assert_close(target, (raw - (lo + hi) / 2) / spread)
+    assert torch.isfinite(policy(batch)[0])
