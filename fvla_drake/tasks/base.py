@@ -26,6 +26,10 @@ FAILURE_TIMEOUT = "timeout"
 FAILURE_DROPPED = "object_dropped"
 FAILURE_INVALID = "invalid_command"
 
+EXPERT_MODES = ("hybrid", "position_only")
+POLICY_EXPERTS = {"expert": "hybrid", "expert_position_only": "position_only"}
+"""Scenario --policy names of the scripted demonstrators."""
+
 TOOL_DOWN = matrix_to_quat_wxyz(np.diag([-1.0, 1.0, -1.0]))
 """q_WE of a tool pointing straight down (S z = -W z), fingers closing along W y (the home pose)."""
 
@@ -107,8 +111,12 @@ class Task(abc.ABC):
 
     # --- the demonstrator -----------------------------------------------------------------
     @abc.abstractmethod
-    def make_expert(self, station, instance: TaskInstance) -> LeafSystem:
-        """The scripted hybrid force-position demonstrator (see tasks/expert.py)."""
+    def make_expert(self, station, instance: TaskInstance, mode: str = "hybrid") -> LeafSystem:
+        """The scripted demonstrator (see tasks/expert.py). `mode`:
+        - "hybrid": the hybrid force-position demonstrator (finds hidden parameters by force);
+        - "position_only": the same plan and the same privileged knowledge of what a camera could
+          see (object poses), but none of the hidden physical parameters, executed with pure
+          position control: force axes replaced by position targets from nominal values."""
 
     # --- helpers --------------------------------------------------------------------------
     @classmethod

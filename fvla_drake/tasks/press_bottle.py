@@ -33,10 +33,12 @@ PAD_BELOW_TCP = 0.01          # m: the finger pads reach this far below the TCP 
 class PressBottleConfig:
     """Every number of the task, once."""
 
-    stiffness_range_N_per_m: tuple[float, float] = (700.0, 2800.0)
-    """Hidden: the bottle's spring stiffness, drawn log-uniformly (a 4x range)."""
-    force_window_N: tuple[float, float] = (15.0, 25.0)
-    """Success window of the pressing force (issue: e.g. 15-25 N)."""
+    stiffness_range_N_per_m: tuple[float, float] = (500.0, 4000.0)
+    """Hidden: the bottle's spring stiffness, drawn log-uniformly over an 8x range. (A 4x range
+    with a 15-25 N window let a position-only press at a nominal depth succeed on most seeds: the
+    arm's own 1200 N/m impedance in series halves the spread of the resulting force.)"""
+    force_window_N: tuple[float, float] = (17.0, 23.0)
+    """Success window of the pressing force: 20 N +- 15 %."""
     target_force_N: float = 20.0
     hold_s: float = 1.0
     """The force must stay in the window this long (issue: >= 1 s)."""
@@ -48,7 +50,7 @@ class PressBottleConfig:
     cap_radius: float = 0.035
     cap_height: float = 0.04
     cap_mass: float = 0.05
-    cap_travel: float = 0.035
+    cap_travel: float = 0.05
     """Compression range of the cap, m (it bottoms out beyond: rigid, a sure overload)."""
     spring_damping: float = 4.0
     """N s/m along the cap joint."""
@@ -92,7 +94,7 @@ class PressBottle(Task):
             # demonstrator variation: approach height and speed, the pressing force it aims for
             "approach_clearance": float(rng.uniform(0.05, 0.09)),
             "descend_speed": float(rng.uniform(0.02, 0.035)),
-            "press_force": float(rng.uniform(19.0, 21.0)),
+            "press_force": float(rng.uniform(19.5, 20.5)),
             "start_xy": (float(rng.uniform(0.45, 0.55)), float(rng.uniform(-0.08, 0.08))),
         }
 
@@ -146,19 +148,38 @@ class PressBottle(Task):
     def make_monitor(self, station, instance):
         return PressBottleMonitor(station.plant, self.cfg, instance)
 
-    def make_expert(self, station, instance):
+    def nominal_stiffness(self) -> float:
+        """What a position-only operator assumes: the geometric mean of the stiffness range."""
+        return float(np.sqrt(np.prod(self.cfg.stiffness_range_N_per_m)))
+
+    def make_expert(self, station, instance, mode="hybrid"):
         p, c = instance.params, self.cfg
         top = instance.extras["cap_top_rest"]
         above = np.concatenate([[p["x"], p["y"], top + PAD_BELOW_TCP + p["approach_clearance"]], TOOL_DOWN])
         lift = above.copy()
         lift[2] += 0.05
-        plan = [
-            Step(0, lambda o, m: MoveTo(above, speed=0.15, tol=0.004, gripper=0.0, settle_s=0.2), "above the cap"),
-            Step(1, lambda o, m: GuardedMove([0, 0, -1], speed=p["descend_speed"], threshold=1.5,
-                                             max_travel=p["approach_clearance"] + c.base_drop_m + 0.03), "find the cap"),
-            Step(2, lambda o, m: PressHold(p["press_force"], hold_s=c.hold_s + 0.5, tolerance=2.0), "press and hold"),
-            Step(3, lambda o, m: MoveTo(lift, speed=0.1, tol=0.01), "lift"),
-        ]
+        approach = Step(0, lambda o, m: MoveTo(above, speed=0.15, tol=0.004, gripper=0.0, settle_s=0.2), "above the cap")
+        release = Step(3, lambda o, m: MoveTo(lift, speed=0.1, tol=0.01), "lift")
+        if mode == "position_only":
+            # Sees the cap (its rest height), not the spring: presses to the depth that would
+            # give the target force on a bottle of nominal stiffness, under position control.
+            touch = above.copy()
+            touch[2] = top + PAD_BELOW_TCP
+            depth = p["press_force"] / self.nominal_stiffness()
+            pressed = touch.copy()
+            pressed[2] -= depth + p["press_force"] / station.config.controller.kp_pose[2]
+            plan = [approach,
+                    Step(1, lambda o, m: MoveTo(touch, speed=p["descend_speed"], tol=0.002), "to the cap"),
+                    Step(2, lambda o, m: MoveTo(pressed, speed=0.02, tol=0.002, settle_s=c.hold_s + 0.5), "press"),
+                    release]
+        else:
+            plan = [
+                approach,
+                Step(1, lambda o, m: GuardedMove([0, 0, -1], speed=p["descend_speed"], threshold=1.5,
+                                                 max_travel=p["approach_clearance"] + c.base_drop_m + 0.03), "find the cap"),
+                Step(2, lambda o, m: PressHold(p["press_force"], hold_s=c.hold_s + 0.5, tolerance=1.5), "press and hold"),
+                release,
+            ]
         bodies = {"bottle_cap": int(station.plant.GetBodyByName("bottle_cap").index())}
         return ScriptedExpert(plan, self.subtasks, bodies, self.initial_tcp_pose(instance), self.gripper_opening)
 

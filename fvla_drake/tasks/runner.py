@@ -30,7 +30,7 @@ from fvla_drake.systems.cameras import image_to_rgb
 from fvla_drake.systems.force_prompt_supervisor import ForcePromptSupervisor
 from fvla_drake.systems.setpoint_interpolator import SetpointInterpolator
 from fvla_drake.tasks import get_task
-from fvla_drake.tasks.base import FAILURE_TIMEOUT, Task, TaskInstance
+from fvla_drake.tasks.base import FAILURE_TIMEOUT, POLICY_EXPERTS, Task, TaskInstance
 from fvla_drake.tasks.expert import COMMAND_OFFSET_S, EXPERT_OFFSET_S
 
 RECORD_OFFSET_S = 1.5e-3
@@ -110,8 +110,11 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
     builder = DiagramBuilder()
     st = builder.AddNamedSystem("station", station.diagram)
     start_pose = station.model.ee_pose(q0)
-    if policy == "expert":
-        agent = builder.AddNamedSystem("expert", task.make_expert(station, instance))
+    if isinstance(policy, str) and policy not in POLICY_EXPERTS:
+        raise ValueError(f"unknown policy '{policy}'; the scripted ones are {', '.join(POLICY_EXPERTS)} "
+                         "(a checkpoint is passed as a loaded policy object)")
+    if isinstance(policy, str):
+        agent = builder.AddNamedSystem("expert", task.make_expert(station, instance, mode=POLICY_EXPERTS[policy]))
         builder.Connect(st.GetOutputPort("body_poses"), agent.GetInputPort("body_poses"))
         is_expert = True
     else:

@@ -1,0 +1,76 @@
+"""The command line shared by `python -m fvla_drake.scenarios.<task>`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from fvla_drake.tasks import TASK_NAMES
+
+
+def build_parser(task_name: str) -> argparse.ArgumentParser:
+    from fvla_drake.tasks import get_task
+    task = get_task(task_name)
+    p = argparse.ArgumentParser(
+        prog=f"python -m fvla_drake.scenarios.{task_name}",
+        description=f"Run one trial of {task_name}: '{task.prompt}'. Prints progress, writes a Meshcat "
+                    "HTML replay, and ends with one JSON line (the trial's summary).")
+    p.add_argument("--policy", default="expert",
+                   help="'expert' (the scripted hybrid force-position demonstrator) or a checkpoint directory")
+    p.add_argument("--seed", type=int, default=0, help="trial seed: object poses and hidden parameters (default 0)")
+    p.add_argument("--perturb", default=None, choices=list(task.perturbations) or None,
+                   help="opt-in perturbation: " + (", ".join(task.perturbations) or "none for this task"))
+    p.add_argument("--html", type=Path, default=None, help="replay path (default out/<task>_seed<seed>.html)")
+    p.add_argument("--no-html", action="store_true", help="do not record a replay")
+    p.add_argument("--summary", type=Path, default=None, help="also write the JSON summary to this file")
+    p.add_argument("--cameras", action="store_true", help="render the three cameras (the expert does not need them)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    return p
+
+
+def main(task_name: str, argv: list[str] | None = None) -> int:
+    if task_name not in TASK_NAMES:
+        print(f"error: unknown task '{task_name}'; known: {', '.join(TASK_NAMES)}", file=sys.stderr)
+        return 2
+    parser = build_parser(task_name)
+    args = parser.parse_args(argv)
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    from fvla_drake.tasks import get_task
+    from fvla_drake.tasks.runner import run_episode
+    task = get_task(task_name)
+    policy = args.policy
+    if policy != "expert":
+        try:
+            from fvla_drake.policy_runtime import load_policy_for_scenarios
+        except ImportError:
+            parser.error(f"--policy {policy!r}: only 'expert' is available in this version")
+        try:
+            policy = load_policy_for_scenarios(policy)
+        except ValueError as e:
+            parser.error(f"--policy {args.policy!r}: {e}")
+    html = None if args.no_html else (args.html or Path("out") / f"{task_name}_seed{args.seed}.html")
+
+    def progress(t: float, subtask: int, _msg: str) -> None:
+        if args.quiet:
+            return
+        name = task.subtasks[subtask].name if subtask < len(task.subtasks) else "done"
+        print(f"\r[{task_name}] t={t:5.1f} s  subtask {min(subtask + 1, len(task.subtasks))}/{len(task.subtasks)} "
+              f"{name:<12}", end="", file=sys.stderr, flush=True)
+
+    result = run_episode(task_name, args.seed, policy=policy, perturb=args.perturb, cameras=args.cameras,
+                         html=html, progress=progress)
+    if not args.quiet:
+        print(file=sys.stderr)
+    summary = dict(result.summary)
+    summary.pop("details", None)
+    if result.html is not None:
+        print(f"[{task_name}] replay: {result.html}", file=sys.stderr)
+    line = json.dumps(summary)
+    if args.summary:
+        args.summary.parent.mkdir(parents=True, exist_ok=True)
+        args.summary.write_text(json.dumps(result.summary, indent=2) + "\n")
+    print(line)
+    return 0
