@@ -123,8 +123,9 @@ class CameraConfig:
 def default_cameras() -> list[CameraConfig]:
     """Two static third-person D455 views and one wrist D435 view, as in the paper."""
     return [
-        CameraConfig(name="left", fov_y_deg=65.0, X_PC_xyz=(0.55, 0.75, 0.65), look_at=(0.55, 0.0, 0.05)),
-        CameraConfig(name="right", fov_y_deg=65.0, X_PC_xyz=(1.25, -0.45, 0.60), look_at=(0.55, 0.0, 0.05)),
+        # Third-person views on either side of the workspace (x 0.45-0.75 m, y -0.25-0.15 m).
+        CameraConfig(name="left", fov_y_deg=65.0, X_PC_xyz=(0.62, 0.45, 0.42), look_at=(0.58, -0.05, 0.06)),
+        CameraConfig(name="right", fov_y_deg=65.0, X_PC_xyz=(1.02, -0.38, 0.42), look_at=(0.58, -0.05, 0.06)),
         # On the gripper's +x side of S, looking along the tool axis past the finger tips.
         CameraConfig(name="wrist", fov_y_deg=42.0, parent="gripper_base",
                      X_PC_xyz=(0.075, 0.0, 0.03), look_at=(0.0, 0.0, 0.30), up=(1.0, 0.0, 0.0)),

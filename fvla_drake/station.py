@@ -128,6 +128,10 @@ def build_station(config: StationConfig | None = None,
         actuator = plant.GetJointActuatorByName(f"{name}_motor", robot)
         actuator.set_controller_gains(PdControllerGains(p=g.kp, d=g.kd))
         actuator.set_effort_limit(g.grip_force_N)
+    # The AG-95's fingers are linked: they move symmetrically, so a grasped part cannot slide
+    # the pair sideways (two independent force-limited fingers would let it, at no cost).
+    plant.AddCouplerConstraint(plant.GetJointByName(FINGER_JOINTS[0], robot), plant.GetJointByName(FINGER_JOINTS[1], robot),
+                               gear_ratio=1.0, offset=0.0)
     plant.Finalize()
     finger_q = np.full(2, np.clip(config.initial_gripper_opening, 0.0, 0.095) / 2)
     plant.SetDefaultPositions(robot, np.concatenate([q0, finger_q]))

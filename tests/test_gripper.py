@@ -50,9 +50,10 @@ def test_grip_force_saturates_at_the_configured_limit(limit):
     assert set(normal) == {"left_finger", "right_finger"}
     for finger, f in normal.items():
         assert f == pytest.approx(limit, rel=0.05), finger
-    # The rubber pads give a little under the grip force.
-    squeeze = 2 * limit / gen.PAD_STIFFNESS
-    assert h.output("gripper_opening")[0] == pytest.approx(0.05 - squeeze, abs=5e-4)
+    # The pads touch through their rubber studs, which give a little under the grip force.
+    opening = h.output("gripper_opening")[0]
+    assert 0.05 < opening < 0.05 + 2 * gen.STUD_PROTRUSION
+    assert 0.05 + 2 * gen.STUD_PROTRUSION - opening < 2 * limit / gen.PAD_STIFFNESS
 
 
 @pytest.mark.parametrize("field,value", [("grip_force_N", 200.0), ("grip_force_N", 10.0), ("kp", -1.0),

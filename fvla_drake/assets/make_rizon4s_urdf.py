@@ -69,6 +69,12 @@ PAD_FRICTION = (1.0, 0.9)     # static, dynamic: rubber on most surfaces
 FINGER_EFFORT = 160.0          # N; AG-95 maximum grip force
 FINGER_VELOCITY = 0.15         # m/s
 TCP_Z = GRIPPER_BASE_SIZE[2] + 0.04      # m from S to E: between the finger pads
+STUD_RADIUS = 0.0025          # m; rubber studs on each pad's inner face (multi-point grasp contact)
+STUD_PROTRUSION = 0.001       # m; how far a stud stands out of the pad face
+STUD_X = (-0.006, 0.006)      # m; stud columns across the pad (S's x)
+STUD_Z = (0.014, 0.026, 0.038, 0.046)    # m; stud rows along the pad, from the finger frame
+"""A box-on-box point contact is a single point, on which a grasped part pivots and slides; the
+studs give each pad eight contact points, as a real pad's area would."""
 
 
 def _cylinder_inertia(mass: float, radius: float, length: float) -> tuple[float, float, float]:
@@ -190,10 +196,16 @@ def build_urdf() -> str:
     for side, sign in (("left", 1.0), ("right", -1.0)):
         pad_xyz = f"0 {sign * fy / 2:.10g} {fz / 2:.10g}"
         pad = f'<box size="{fx} {fy} {fz}"/>'
+        studs = []
+        for i, sx in enumerate(STUD_X):
+            for j, sz in enumerate(STUD_Z):
+                y = sign * (STUD_RADIUS - STUD_PROTRUSION)
+                studs.append(_shape("collision", f"{sx:g} {y:.10g} {sz:g}", "0 0 0", f'<sphere radius="{STUD_RADIUS}"/>',
+                                    name=f"{side}_finger_stud_{i}{j}", extra=_pad_properties()))
         out.append(_link(f"{side}_finger", FINGER_MASS, (0, sign * fy / 2, fz / 2), _box_inertia(FINGER_MASS, FINGER_SIZE),
                          [_shape("visual", pad_xyz, "0 0 0", pad, "pad_orange")],
                          [_shape("collision", pad_xyz, "0 0 0", pad, name=f"{side}_finger_collision",
-                                 extra=_pad_properties())]))
+                                 extra=_pad_properties())] + studs))
         out.append(f'  <joint name="{side}_finger_joint" type="prismatic">\n    <parent link="gripper_base"/>\n'
                    f'    <child link="{side}_finger"/>\n    <origin xyz="0 0 {bz}" rpy="0 0 0"/>\n'
                    f'    <axis xyz="0 {sign:g} 0"/>\n'

@@ -275,6 +275,86 @@
         <drake:mu_dynamic value="0.9"/>
       </drake:proximity_properties>
     </collision>
+    <collision name="left_finger_stud_00">
+      <origin xyz="-0.006 0.0015 0.014" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="left_finger_stud_01">
+      <origin xyz="-0.006 0.0015 0.026" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="left_finger_stud_02">
+      <origin xyz="-0.006 0.0015 0.038" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="left_finger_stud_03">
+      <origin xyz="-0.006 0.0015 0.046" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="left_finger_stud_10">
+      <origin xyz="0.006 0.0015 0.014" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="left_finger_stud_11">
+      <origin xyz="0.006 0.0015 0.026" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="left_finger_stud_12">
+      <origin xyz="0.006 0.0015 0.038" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="left_finger_stud_13">
+      <origin xyz="0.006 0.0015 0.046" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
   </link>
   <joint name="left_finger_joint" type="prismatic">
     <parent link="gripper_base"/>
@@ -298,6 +378,86 @@
     <collision name="right_finger_collision">
       <origin xyz="0 -0.006 0.025" rpy="0 0 0"/>
       <geometry><box size="0.02 0.012 0.05"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_finger_stud_00">
+      <origin xyz="-0.006 -0.0015 0.014" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_finger_stud_01">
+      <origin xyz="-0.006 -0.0015 0.026" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_finger_stud_02">
+      <origin xyz="-0.006 -0.0015 0.038" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_finger_stud_03">
+      <origin xyz="-0.006 -0.0015 0.046" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_finger_stud_10">
+      <origin xyz="0.006 -0.0015 0.014" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_finger_stud_11">
+      <origin xyz="0.006 -0.0015 0.026" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_finger_stud_12">
+      <origin xyz="0.006 -0.0015 0.038" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
+      <drake:proximity_properties>
+        <drake:point_contact_stiffness value="30000"/>
+        <drake:hunt_crossley_dissipation value="20"/>
+        <drake:mu_static value="1"/>
+        <drake:mu_dynamic value="0.9"/>
+      </drake:proximity_properties>
+    </collision>
+    <collision name="right_finger_stud_13">
+      <origin xyz="0.006 -0.0015 0.046" rpy="0 0 0"/>
+      <geometry><sphere radius="0.0025"/></geometry>
       <drake:proximity_properties>
         <drake:point_contact_stiffness value="30000"/>
         <drake:hunt_crossley_dissipation value="20"/>

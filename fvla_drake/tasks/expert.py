@@ -24,9 +24,10 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
-from fvla_drake.config import RATES
+from fvla_drake.config import RATES, ControllerConfig
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
+FORCE_AXIS_THRESHOLD_N = ControllerConfig().force_axis_threshold_N
 EXPERT_OFFSET_S = 1e-3
 """The expert and the policy run 1 ms after each camera sample, so they see that frame."""
 COMMAND_OFFSET_S = 2e-3
@@ -327,6 +328,13 @@ class ScriptedExpert(LeafSystem):
             break
         if command is None:
             command = Command(mem.target.copy(), np.asarray(out[7:13]).copy(), None)
+        # Along force-controlled tool axes the position target follows the measured pose, so a
+        # later switch back to position control starts where the tool is (bumpless).
+        R = quat_wxyz_to_matrix(command.pose[3:])
+        for i in range(3):
+            if abs(command.wrench[i]) > FORCE_AXIS_THRESHOLD_N:
+                axis = R[:, i]
+                command.pose[:3] = command.pose[:3] + axis * float(axis @ (obs.p - command.pose[:3]))
         mem.target = command.pose
         if command.gripper is not None:
             mem.notes["gripper"] = command.gripper

@@ -93,7 +93,8 @@ def initial_configuration(task: Task, instance: TaskInstance) -> np.ndarray:
 def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb: str | None = None,
                 cameras: bool = False, html: str | Path | None = None, record: bool = False,
                 station_config: StationConfig | None = None, progress: Callable[[float, int, str], None] | None = None,
-                time_limit_s: float | None = None) -> EpisodeResult:
+                time_limit_s: float | None = None,
+                on_step: Callable[[float, dict], None] | None = None) -> EpisodeResult:
     """Runs one trial and returns its summary (the scenario command's JSON) and, with `record`,
     its frames (for the dataset)."""
     task = get_task(task_name)
@@ -175,6 +176,9 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
         if progress is not None:
             progress(t, int(supervisor.GetOutputPort("subtask_index").Eval(supervisor.GetMyContextFromRoot(context))[0]),
                      "")
+        if on_step is not None:
+            on_step(t, {"context": context, "station": station, "station_system": st, "agent": agent,
+                        "monitor": monitor, "supervisor": supervisor})
         if monitor.decided(monitor_ctx):
             out = monitor.outcome(monitor_ctx)
             if not out.success:

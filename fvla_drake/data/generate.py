@@ -1,0 +1,810 @@
+"""Record the dataset from the scripted demonstrators, in parallel, resumably (issue 5).
+
+    python -m fvla_drake.data.generate --tasks all|name[,name] --episodes-per-task N --out DIR
+        [--seed S] [--workers K] [--resume] [--max-tries T] [--no-progress]
+
+Each episode is one trial of a task's scripted hybrid force-position demonstrator
+(`fvla_drake.tasks.runner.run_episode(task, seed, policy="expert", record=True)`), converted to
+the data contract of docs/conventions.md and written through `LeRobotV3Writer`
+(docs/dataset.md). Everything in the output is a function of (tasks, N, S): the same command
+gives the same bytes whatever the worker count, the order in which workers finish, or how often
+the run was killed and resumed.
+
+Seeds. Episode e (0 <= e < N) of a task tries the seeds S + e, S + e + N, S + e + 2N, ... (at most
+T = `--max-tries`, default 5) until the demonstrator succeeds, so the dataset holds successful
+demonstrations only and every worker knows its seeds without asking the others. Tasks draw
+different scenes from the same seed (`Task.sample` mixes the task name into the seed). The
+largest seed a run may try, S + T*N - 1, must stay below `EVALUATION_SEED_START` (1,000,000):
+evaluation seeds are never seen in training. The seed used and the seeds tried are in each
+episode's metadata and in the generation log.
+
+Parallelism. A pool of K worker processes ("spawn" start method: pydrake and fork do not mix)
+each simulate, convert and commit whole episodes under pre-assigned episode indices
+(`episode_index_for(task position, e, N)`; tasks in the registry order of
+`fvla_drake.tasks.TASK_NAMES`, whatever order `--tasks` lists them in). The parent shows a tqdm
+bar, then calls `finalize()` and writes the generation log.
+
+Resume. `--resume` skips the committed episodes (the writer's records) and redoes any that were
+interrupted; the arguments must match the run being resumed (`.fvla/generate.json`). Without
+`--resume`, an existing non-empty DIR is an error.
+
+Outputs beside the LeRobot v3 layout:
+- `meta/generation_log.jsonl`: one JSON line per episode (index order): task, episode within
+  task, seed used, seeds tried, and the trial summary of every try (success, failure class,
+  sim time, peak force, task figures). Deterministic (no wall-clock times), written atomically.
+- `.fvla/generate.json` (the run's arguments) and `.fvla/generate/episode_XXXXXX.json` (the log
+  entry of each episode, written before the episode is committed): the journal for `--resume`.
+
+Exit codes: 0 done; 1 generation failed (a task's demonstrator failed on every tried seed, or a
+worker died), the committed episodes are kept, fix and rerun with `--resume`; 2 bad arguments;
+130 interrupted (rerun with `--resume`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import sys
+import time
+from concurrent.futures import CancelledError, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from fvla_drake.config import RATES, default_cameras
+from fvla_drake.data.episode import Episode
+from fvla_drake.data.lerobot_v3 import (
+    JOURNAL_DIR,
+    DatasetError,
+    DatasetSpec,
+    LeRobotV3Writer,
+    atomic_write_bytes,
+    episode_index_for,
+)
+from fvla_drake.data.quaternion import quat_canonical, quat_conj, quat_mul, quat_normalize
+from fvla_drake.policy.labels import PAPER_ALPHA, PAPER_LAMBDA, orientation_alignment, transition_label
+from fvla_drake.tasks import TASK_NAMES
+
+EVALUATION_SEED_START = 1_000_000
+"""Evaluation trials use seeds >= this; dataset generation refuses to reach them."""
+
+DEFAULT_MAX_TRIES = 5
+"""Seeds tried per episode before the run fails (a demonstrator that fails this often on one
+episode's seeds is broken, not unlucky: press_bottle's succeeds on essentially every seed)."""
+
+TRANSITION_DISTANCE_UNIT_M = 0.1
+"""Unit of the remaining distance l in s_hat_t, m. The paper gives lambda = 2 without a unit; with
+l in metres exp(-2 l) only falls from 1 to 0.82 over a 10 cm approach, so the label could not
+tell an unfinished approach from a finished one. With l in units of 0.1 m it is 0.14 at 10 cm,
+0.67 at 2 cm and 0.98 at 1 mm: the label rises as the subtask's goal is reached."""
+
+POLICY = "expert"
+"""The scripted hybrid demonstrator (`fvla_drake.tasks.base.POLICY_EXPERTS`)."""
+
+GENERATION_LOG_PATH = "meta/generation_log.jsonl"
+GENERATION_CONFIG_PATH = f"{JOURNAL_DIR}/generate.json"
+GENERATION_ENTRIES_DIR = f"{JOURNAL_DIR}/generate"
+CONFIG_FORMAT = 1
+
+_TIME_TOL_S = 1e-6
+"""Tolerance on recorded frame times against frame_index / fps, s."""
+_FORCE_MATCH_TOL = 1e-9
+"""|newest force-history sample - the frame's contact wrench| accepted as the same sample."""
+
+
+class GenerationError(RuntimeError):
+    """Generation could not complete (names the task, the episode and the seeds)."""
+
+
+class GenerationUsageError(ValueError):
+    """The arguments do not describe a run that can start or resume (exit code 2)."""
+
+
+# ---------------------------------------------------------------------------- seeds
+def candidate_seeds(base_seed: int, episode_in_task: int, episodes_per_task: int,
+                    max_tries: int = DEFAULT_MAX_TRIES) -> list[int]:
+    """The seeds episode `episode_in_task` of a task tries, in order: S + e + j*N, j < max_tries.
+
+    Disjoint between the episodes of a task, so each worker knows its seeds up front.
+    """
+    if not 0 <= episode_in_task < episodes_per_task:
+        raise ValueError(f"episode_in_task {episode_in_task} not in [0, {episodes_per_task})")
+    return [int(base_seed) + episode_in_task + j * episodes_per_task for j in range(max_tries)]
+
+
+def largest_seed(base_seed: int, episodes_per_task: int, max_tries: int = DEFAULT_MAX_TRIES) -> int:
+    """The largest seed a run may try: S + max_tries * N - 1."""
+    return int(base_seed) + int(max_tries) * int(episodes_per_task) - 1
+
+
+def check_seed_range(base_seed: int, episodes_per_task: int, max_tries: int = DEFAULT_MAX_TRIES) -> None:
+    """Raise GenerationUsageError unless every seed the run may try is in [0, EVALUATION_SEED_START)."""
+    if base_seed < 0:
+        raise GenerationUsageError(f"--seed must be >= 0, got {base_seed}")
+    top = largest_seed(base_seed, episodes_per_task, max_tries)
+    if top >= EVALUATION_SEED_START:
+        limit = EVALUATION_SEED_START - max_tries * episodes_per_task
+        raise GenerationUsageError(
+            f"--seed {base_seed} with {episodes_per_task} episodes per task and {max_tries} tries "
+            f"reaches seed {top}, but seeds >= {EVALUATION_SEED_START} are evaluation seeds; "
+            f"use --seed <= {limit}")
+
+
+# ---------------------------------------------------------------------------- labels
+def subtask_transition_label(
+    p_WE: np.ndarray,
+    q_WE: np.ndarray,
+    contact_wrench: np.ndarray,
+    goal_p: np.ndarray,
+    goal_q: np.ndarray,
+    *,
+    contact: bool,
+    force_range_N: tuple[float, float],
+    dwell_fraction: np.ndarray | float | None = None,
+) -> np.ndarray:
+    """The transition label s_hat_t (paper section 3.2.2) of frames of one subtask, in [0, 1].
+
+    s_hat = Theta^alpha * exp(-lambda * l) * (f - n) / (m - n) * dwell, with alpha = lambda = 2
+    (`fvla_drake.policy.labels.transition_label`) and:
+
+    - Theta = `orientation_alignment(q_WE, goal_q)` (q and -q count as the same rotation);
+    - l = ||p_WE - goal_p|| in units of `TRANSITION_DISTANCE_UNIT_M` (0.1 m; see there why);
+    - f = ||contact force|| (the force part of the contact wrench), clipped to [n, m] =
+      `force_range_N`, for **contact** subtasks. For free-space subtasks (`contact` False) the
+      force factor is replaced by 1: the paper's product is 0 without contact, so an approach
+      or a lift could never complete. (Our extension.)
+    - dwell = `dwell_fraction` in [0, 1], the fraction of the subtask's hold time done, for
+      subtasks with a hold (`Subtask.dwell_s > 0`; pass None for the others: factor 1). The
+      paper's label has no hold time, but holding the force is part of e.g. press_bottle's goal,
+      so the label only reaches 1 once the hold is over. (Our extension.)
+
+    Args:
+        p_WE: EE positions [T, 3], m, in W.
+        q_WE: EE orientations [T, 4], wxyz.
+        contact_wrench: [T, 6] (or [T, 3]) contact wrench in S, N (Nm); its force norm is used.
+        goal_p, goal_q: the subtask's goal position [T, 3] (m) and orientation [T, 4] per frame.
+        contact: whether the subtask is a contact subtask (`Subtask.contact`).
+        force_range_N: (n, m) of the force term, N, m > n (`Subtask.force_range_N`).
+        dwell_fraction: [T] (or scalar) hold fraction, or None for subtasks without a hold.
+
+    Returns:
+        s_hat [T], float64, in [0, 1].
+    """
+    theta = orientation_alignment(q_WE, goal_q)
+    dist_m = np.linalg.norm(np.asarray(p_WE, np.float64) - np.asarray(goal_p, np.float64), axis=-1)
+    l = dist_m / TRANSITION_DISTANCE_UNIT_M  # noqa: E741 - the paper's name
+    n, m = (float(v) for v in force_range_N)
+    if contact:
+        f = np.linalg.norm(np.asarray(contact_wrench, np.float64)[..., :3], axis=-1)
+        s = transition_label(theta, l, f, n, m)
+    else:
+        s = np.clip(theta, 0.0, 1.0) ** PAPER_ALPHA * np.exp(-PAPER_LAMBDA * np.maximum(l, 0.0))
+    if dwell_fraction is not None:
+        s = s * np.clip(np.asarray(dwell_fraction, np.float64), 0.0, 1.0)
+    return np.clip(s, 0.0, 1.0)
+
+
+def label_sources(expert_transition: np.ndarray, subtask_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which frame's expert label describes each frame's subtask, and whether it is finished.
+
+    The demonstrator (`ScriptedExpert`) raises its transition indicator on the action step that
+    starts its next subtask, and from that step on its `label` output describes the next
+    subtask; the supervisor advances `subtask_index` (and the force prompt) one step later. So
+    on the frame where the indicator is 1 the frame's subtask is still the old one, already
+    completed by the demonstrator, while the frame's label belongs to the new one. This maps
+    each frame t to the latest frame t' <= t whose label describes subtask `subtask_index[t]`.
+
+    Args:
+        expert_transition: [T] the demonstrator's indicator (1.0 on the step a subtask ends).
+        subtask_index: [T] the supervisor's subtask index of each frame (non-decreasing).
+
+    Returns:
+        (source [T] int64, completed [T] bool): `completed[t]` says that the demonstrator has
+        finished the frame's subtask by frame t: its last primitive ended at frame t (the
+        indicator rises on frame t + 1) or earlier.
+
+    Raises:
+        ValueError: the indices are inconsistent (the supervisor ahead of the demonstrator,
+            or no frame describes a subtask), naming the frame.
+    """
+    ind = np.asarray(expert_transition, np.float64).reshape(-1) >= 0.5
+    sub = np.asarray(subtask_index).reshape(-1).astype(np.int64)
+    T = sub.shape[0]
+    expert_sub = np.cumsum(ind)  # the demonstrator's subtask at each frame
+    source = np.empty(T, dtype=np.int64)
+    latest: dict[int, int] = {}
+    for t in range(T):
+        latest[int(expert_sub[t])] = t
+        s = int(sub[t])
+        if s > expert_sub[t]:
+            raise ValueError(f"subtask_index: frame {t} is in subtask {s}, but the demonstrator "
+                             f"has only reached subtask {int(expert_sub[t])}")
+        if s not in latest:
+            raise ValueError(f"subtask_index: frame {t} is in subtask {s}, but no frame up to it "
+                             f"carries the demonstrator's label of subtask {s}")
+        source[t] = latest[s]
+    ahead = np.concatenate([expert_sub[1:], expert_sub[-1:]]) if T else expert_sub
+    completed = (expert_sub > sub) | (ahead > sub)
+    return source, completed
+
+
+# ---------------------------------------------------------------------------- conversion
+def force_history_from_log(
+    times: np.ndarray,
+    wrench: np.ndarray,
+    frame_times: np.ndarray,
+    frame_wrench: np.ndarray,
+    samples: int = RATES.force_samples_per_frame,
+    rate_hz: float = RATES.ft_sensor_hz,
+) -> np.ndarray:
+    """`observation.force_history` [T, samples, 6]: per frame, the `samples` sensor samples at
+    or before the frame time, oldest first, padded at the start with the first sample.
+
+    The log comes from Drake's `LogVectorOutput` at the sensor rate. Periodic publishes run
+    before the discrete updates of the same instant, so the column logged at k / rate holds the
+    sample the F/T sensor took at (k - 1) / rate, and column 0 is the sensor's state before its
+    first sample. The lag (one period, or none for a logger without it) is detected by the rule
+    that each frame's own contact wrench is the newest sample at the frame time.
+
+    Args:
+        times: [N] log times, s. wrench: [6, N] logged contact wrench.
+        frame_times: [T] frame times, s. frame_wrench: [T, 6] the frames' contact wrench.
+        samples: history length (30 = 0.1 s at 300 Hz). rate_hz: the sensor rate.
+
+    Raises:
+        ValueError: the log does not hold the frames' samples.
+    """
+    times = np.asarray(times, np.float64).reshape(-1)
+    values = np.asarray(wrench, np.float64)
+    if values.ndim != 2 or values.shape[0] != 6 or values.shape[1] != times.shape[0]:
+        raise ValueError(f"force log: expected times [N] and wrench [6, N], got {times.shape} and "
+                         f"{values.shape}")
+    frame_times = np.asarray(frame_times, np.float64).reshape(-1)
+    frame_wrench = np.asarray(frame_wrench, np.float64)
+    period = 1.0 / rate_hz
+    worst = math.inf
+    for lag in (1, 0):
+        sample_t = times[lag:] - lag * period
+        vals = values[:, lag:].T
+        count = np.searchsorted(sample_t, frame_times + 1e-3 * period, side="right")
+        if vals.shape[0] == 0 or np.any(count == 0):
+            continue
+        idx = np.maximum(count[:, None] - samples + np.arange(samples)[None, :], 0)
+        hist = vals[idx]
+        err = float(np.max(np.abs(hist[:, -1] - frame_wrench))) if len(frame_times) else 0.0
+        if err <= _FORCE_MATCH_TOL:
+            return hist
+        worst = min(worst, err)
+    raise ValueError(f"force log: the frames' contact wrench is not among the logged sensor "
+                     f"samples at the frame times (closest match off by {worst:.3g})")
+
+
+def relative_action(action_abs: np.ndarray, p_WE: np.ndarray, q_WE: np.ndarray) -> np.ndarray:
+    """The contract's action [T, 14] from the demonstrator's absolute one.
+
+    `[target p (3), target q (4), target contact wrench (6), gripper target (1)]` becomes
+    `[dp = p_target - p, dq = q_target * conj(q) (w >= 0), wrench, gripper]`, relative to the
+    state (p_WE, q_WE) at the same frame (docs/conventions.md).
+    """
+    a = np.asarray(action_abs, np.float64)
+    dp = a[:, 0:3] - np.asarray(p_WE, np.float64)
+    dq = quat_canonical(quat_normalize(quat_mul(quat_normalize(a[:, 3:7]),
+                                                quat_conj(quat_normalize(np.asarray(q_WE, np.float64))))))
+    return np.concatenate([dp, dq, a[:, 7:13], a[:, 13:14]], axis=1)
+
+
+def _stack(frames: list[dict[str, Any]], key: str, width: int) -> np.ndarray:
+    try:
+        out = np.stack([np.asarray(f[key], np.float64).reshape(-1) for f in frames])
+    except KeyError as exc:
+        raise ValueError(f"recorded frames lack '{key}'") from exc
+    if out.shape[1] != width:
+        raise ValueError(f"recorded '{key}' has {out.shape[1]} values per frame, expected {width}")
+    return out
+
+
+def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
+                           metadata: dict[str, Any] | None = None) -> Episode:
+    """Convert one recorded trial (`run_episode(..., record=True)`) to an `Episode`.
+
+    - state = [p_WE, q_WE (unit, w >= 0), gripper opening]; force = the frame's contact wrench;
+      force_history from the 300 Hz log (`force_history_from_log`);
+    - action = `relative_action` of the demonstrator's absolute command;
+    - subtask_index and force_prompt = the supervisor's (checked against the task's prompts);
+    - transition = s_hat_t of the frame's subtask (`subtask_transition_label`, with the goal
+      from `label_sources`; the dwell fraction of a subtask the demonstrator has finished is 1);
+    - frames after the supervisor has passed the last subtask (no current subtask) are dropped.
+
+    Args:
+        task: the task object (`get_task(name)`): prompt, subtasks, name.
+        result: the `EpisodeResult` with `frames` and `force_log`.
+        spec: the dataset spec (fps, cameras).
+        seed: the seed of the trial.
+        metadata: JSON scalars for the episode's metadata.
+
+    Raises:
+        ValueError: the recording breaks an assumption of the conversion (names what).
+    """
+    frames = result.frames
+    if not frames:
+        raise ValueError("the trial recorded no frames")
+    subtasks = tuple(task.subtasks)
+    n_sub = len(subtasks)
+    sub_all = np.rint(_stack(frames, "subtask_index", 1)[:, 0]).astype(np.int64)
+    if np.any(np.diff(sub_all) < 0):
+        t = int(np.argmax(np.diff(sub_all) < 0)) + 1
+        raise ValueError(f"subtask_index decreases at frame {t}")
+    keep = int(np.count_nonzero(sub_all < n_sub))
+    if keep == 0:
+        raise ValueError("no frame is inside a subtask")
+    trimmed = len(frames) - keep
+    frames = frames[:keep]
+    sub = sub_all[:keep]
+    T = keep
+
+    times = np.array([float(f["t"]) for f in frames])
+    expected_t = np.arange(T) / spec.fps
+    if np.any(np.abs(times - expected_t) > _TIME_TOL_S):
+        t = int(np.argmax(np.abs(times - expected_t) > _TIME_TOL_S))
+        raise ValueError(f"frame {t} was recorded at {times[t]:.6f} s, expected {expected_t[t]:.6f} s "
+                         f"({spec.fps} Hz frames)")
+
+    ee = _stack(frames, "ee_pose", 7)
+    p = ee[:, 0:3]
+    q = quat_canonical(quat_normalize(ee[:, 3:7]))
+    grip = _stack(frames, "gripper_opening", 1)
+    wrench = _stack(frames, "contact_wrench", 6)
+    action_abs = _stack(frames, "action", 14)
+    label = _stack(frames, "label", 10)
+    expert_transition = _stack(frames, "transition", 1)[:, 0]
+
+    log_t, log_w = result.force_log
+    history = force_history_from_log(log_t, log_w, times, wrench)
+
+    prompts = [str(f["force_prompt"]) for f in frames]
+    for t, (s, text) in enumerate(zip(sub, prompts)):
+        if text != subtasks[s].force_prompt:
+            raise ValueError(f"force_prompt: frame {t} reads {text!r}, but subtask {s} of "
+                             f"{task.name} is {subtasks[s].force_prompt!r}")
+
+    source, completed = label_sources(expert_transition, sub)
+    s_hat = np.empty(T)
+    for s in np.unique(sub):
+        rows = np.flatnonzero(sub == s)
+        st = subtasks[int(s)]
+        lab = label[source[rows]]
+        if not np.allclose(lab[:, 7:9], np.asarray(st.force_range_N, np.float64)):
+            raise ValueError(f"label: the demonstrator's force range {lab[0, 7:9].tolist()} for "
+                             f"subtask {int(s)} differs from the task's {list(st.force_range_N)}")
+        dwell = np.where(completed[rows], 1.0, lab[:, 9]) if st.dwell_s > 0 else None
+        s_hat[rows] = subtask_transition_label(
+            p[rows], q[rows], wrench[rows], lab[:, 0:3], lab[:, 3:7],
+            contact=st.contact, force_range_N=st.force_range_N, dwell_fraction=dwell)
+
+    images = {}
+    for cam in spec.cameras:
+        key = f"image_{cam}"
+        if key not in frames[0]:
+            raise ValueError(f"recorded frames lack camera '{cam}' ({key})")
+        images[cam] = np.stack([f[key] for f in frames])
+
+    meta = dict(metadata or {})
+    meta["frames_trimmed"] = int(trimmed)
+    return Episode.from_raw(
+        images=images,
+        state=np.concatenate([p, q, grip], axis=1),
+        force=wrench,
+        force_history=history,
+        action=relative_action(action_abs, p, q),
+        transition=s_hat,
+        subtask_index=sub,
+        timestamp=expected_t,
+        force_prompt=prompts,
+        task=task.prompt,
+        task_name=task.name,
+        seed=seed,
+        success=bool(result.summary["success"]),
+        metadata=meta,
+    )
+
+
+# ---------------------------------------------------------------------------- JSON helpers
+def _json_safe(obj: Any) -> Any:
+    """A JSON-serialisable copy: non-finite floats become None, tuples lists, numpy scalars Python."""
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _json_safe(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _json_line(obj: Any) -> str:
+    return json.dumps(_json_safe(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def _trial_summary(summary: dict[str, Any]) -> dict[str, Any]:
+    """The trial summary without wall-clock figures (the log must be deterministic)."""
+    return {k: v for k, v in summary.items() if k != "wall_time_s"}
+
+
+def _scalar_metadata(summary: dict[str, Any]) -> dict[str, Any]:
+    """The summary's deterministic JSON scalars, flattened (`details/<key>` for task figures)."""
+    out: dict[str, Any] = {}
+    for key in ("sim_time_s", "max_force_N", "subtasks_completed", "subtasks_total"):
+        if key in summary:
+            out[key] = summary[key]
+    for key, value in (summary.get("details") or {}).items():
+        out[f"details/{key}"] = value
+    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in out.items()
+            if isinstance(v, (bool, int, float, str, np.generic))
+            and not (isinstance(v, float) and not math.isfinite(v))}
+
+
+# ---------------------------------------------------------------------------- the worker
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One episode to record: everything a worker needs, picklable."""
+
+    out_dir: str
+    task_name: str
+    task_position: int
+    episode_in_task: int
+    episodes_per_task: int
+    base_seed: int
+    max_tries: int
+
+    @property
+    def episode_index(self) -> int:
+        return episode_index_for(self.task_position, self.episode_in_task, self.episodes_per_task)
+
+    @property
+    def seeds(self) -> list[int]:
+        return candidate_seeds(self.base_seed, self.episode_in_task, self.episodes_per_task, self.max_tries)
+
+
+def entry_path(root: Path, episode_index: int) -> Path:
+    """The journal file holding an episode's generation-log entry."""
+    return Path(root) / GENERATION_ENTRIES_DIR / f"episode_{episode_index:06d}.json"
+
+
+def generate_episode(job: EpisodeJob) -> dict[str, Any]:
+    """Simulate, convert and commit one episode (runs in a worker process).
+
+    Tries the job's seeds in order until the demonstrator succeeds, writes the episode's log
+    entry (atomically), then commits the episode through the writer (atomically, last).
+
+    Returns:
+        timing and identity of the episode (for the progress bar and benchmarks; not written).
+
+    Raises:
+        GenerationError: the demonstrator failed on every seed, or the recording could not be
+            converted; names the task, the episode and the seeds.
+    """
+    from fvla_drake.tasks import get_task
+    from fvla_drake.tasks.runner import run_episode
+
+    wall0 = time.perf_counter()
+    root = Path(job.out_dir)
+    writer = LeRobotV3Writer(root)
+    index = job.episode_index
+    if writer.is_complete(index):
+        return {"episode_index": index, "skipped": True}
+    task = get_task(job.task_name)
+    where = f"task {job.task_name}, episode {job.episode_in_task} (dataset episode {index})"
+    attempts: list[dict[str, Any]] = []
+    sim_wall = 0.0
+    result = None
+    for seed in job.seeds:
+        r = run_episode(job.task_name, seed, policy=POLICY, record=True)
+        sim_wall += float(r.summary.get("wall_time_s", 0.0))
+        attempts.append(_trial_summary(r.summary))
+        if r.summary.get("success"):
+            result = r
+            break
+    if result is None:
+        tried = ", ".join(f"seed {a['seed']}: {a.get('failure')}" for a in attempts)
+        raise GenerationError(f"{where}: the demonstrator failed on all {len(attempts)} tried "
+                              f"seeds ({tried}); raise --max-tries or fix the demonstrator")
+    seed = int(attempts[-1]["seed"])
+    tried_seeds = [int(a["seed"]) for a in attempts]
+    metadata = {
+        "policy": POLICY,
+        "base_seed": int(job.base_seed),
+        "episode_in_task": int(job.episode_in_task),
+        "tried_seeds": ",".join(map(str, tried_seeds)),
+        "tries": len(tried_seeds),
+        **_scalar_metadata(attempts[-1]),
+    }
+    try:
+        episode = episode_from_recording(task, result, writer.spec, seed, metadata)
+    except ValueError as exc:
+        raise GenerationError(f"{where}, seed {seed}: {exc}") from exc
+    entry = {
+        "episode_index": index,
+        "task": job.task_name,
+        "episode_in_task": job.episode_in_task,
+        "seed": seed,
+        "tried_seeds": tried_seeds,
+        "frames": episode.length,
+        "frames_trimmed": int(episode.metadata["frames_trimmed"]),
+        "attempts": attempts,
+    }
+    path = entry_path(root, index)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, (_json_line(entry) + "\n").encode())
+    writer.write_episode(episode, index, overwrite=False)
+    return {"episode_index": index, "skipped": False, "task": job.task_name, "seed": seed,
+            "tries": len(tried_seeds), "frames": episode.length, "sim_wall_s": sim_wall,
+            "wall_s": time.perf_counter() - wall0}
+
+
+# ---------------------------------------------------------------------------- the run
+@dataclass(frozen=True)
+class GenerationConfig:
+    """What defines a dataset's content (recorded in `.fvla/generate.json` for `--resume`)."""
+
+    tasks: tuple[str, ...]
+    episodes_per_task: int
+    seed: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"format": CONFIG_FORMAT, "tasks": list(self.tasks),
+                "episodes_per_task": self.episodes_per_task, "seed": self.seed, "policy": POLICY}
+
+    @property
+    def total_episodes(self) -> int:
+        return len(self.tasks) * self.episodes_per_task
+
+
+def default_spec() -> DatasetSpec:
+    """The dataset spec of the station's default cameras (all at the policy's resolution)."""
+    shapes = {(c.height, c.width) for c in default_cameras()}
+    if len(shapes) != 1:
+        raise GenerationError(f"the default cameras have different resolutions {sorted(shapes)}; "
+                              "the dataset needs one image shape")
+    return DatasetSpec(image_shape=shapes.pop())
+
+
+def _prepare_output(root: Path, config: GenerationConfig, resume: bool) -> LeRobotV3Writer:
+    """Create DIR (or check it for --resume) and return the parent's writer."""
+    config_path = root / GENERATION_CONFIG_PATH
+    if root.exists() and not root.is_dir():
+        raise GenerationUsageError(f"--out {root} exists and is not a directory")
+    non_empty = root.is_dir() and any(root.iterdir())
+    if non_empty and not resume:
+        raise GenerationUsageError(f"output directory {root} exists and is not empty; pass --resume "
+                                   "to continue that run, or choose another --out")
+    if non_empty:
+        if not config_path.exists():
+            raise GenerationUsageError(f"cannot resume {root}: it holds no {GENERATION_CONFIG_PATH} "
+                                       "(not made by fvla_drake.data.generate)")
+        try:
+            recorded = json.loads(config_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise GenerationUsageError(f"cannot resume {root}: unreadable {config_path} ({exc})") from exc
+        wanted = config.to_json()
+        diffs = [f"{k} {recorded.get(k)!r} (given {wanted[k]!r})" for k in wanted if recorded.get(k) != wanted[k]]
+        if diffs:
+            raise GenerationUsageError(f"cannot resume {root} with other arguments: it was made with "
+                                       + ", ".join(diffs))
+    else:
+        root.mkdir(parents=True, exist_ok=True)
+        config_path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(config_path, (json.dumps(config.to_json(), indent=2) + "\n").encode())
+    try:
+        return LeRobotV3Writer(root, default_spec())
+    except DatasetError as exc:
+        raise GenerationUsageError(f"cannot resume {root}: {exc}") from exc
+
+
+def _write_generation_log(root: Path, n_episodes: int) -> Path:
+    """Assemble meta/generation_log.jsonl from the journal entries, in episode order."""
+    lines = []
+    for i in range(n_episodes):
+        path = entry_path(root, i)
+        try:
+            entry = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise DatasetError(f"generation log entry missing or unreadable ({exc}); delete the "
+                               f"episode's record and rerun with --resume", i, path) from exc
+        lines.append(_json_line(entry))
+    out = root / GENERATION_LOG_PATH
+    atomic_write_bytes(out, ("\n".join(lines) + "\n").encode())
+    return out
+
+
+def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: int = 1,
+                   resume: bool = False, max_tries: int = DEFAULT_MAX_TRIES,
+                   progress: bool = True) -> dict[str, Any]:
+    """Record every missing episode with `workers` processes, then finalize the dataset.
+
+    Returns:
+        a summary: episodes, frames, how many were generated / already there, wall time,
+        episodes per hour, and the per-episode timings of this run.
+
+    Raises:
+        GenerationUsageError: DIR cannot be used (non-empty without `resume`, other arguments).
+        GenerationError: an episode could not be generated (or a worker died); the committed
+            episodes are kept for `--resume`.
+    """
+    if workers < 1:
+        raise GenerationUsageError(f"--workers must be >= 1, got {workers}")
+    if max_tries < 1:
+        raise GenerationUsageError(f"--max-tries must be >= 1, got {max_tries}")
+    check_seed_range(config.seed, config.episodes_per_task, max_tries)
+    root = Path(out_dir)
+    wall0 = time.perf_counter()
+    writer = _prepare_output(root, config, resume)
+    done = set(writer.completed())
+    jobs = [EpisodeJob(str(root), name, pos, k, config.episodes_per_task, config.seed, max_tries)
+            for pos, name in enumerate(config.tasks) for k in range(config.episodes_per_task)]
+    pending = [j for j in jobs if j.episode_index not in done]
+    results: list[dict[str, Any]] = []
+    if pending:
+        results = _run_pool(pending, workers, total=len(jobs), progress=progress)
+    info = writer.finalize(expected_episodes=config.total_episodes)
+    _write_generation_log(root, config.total_episodes)
+    wall = time.perf_counter() - wall0
+    generated = [r for r in results if not r.get("skipped")]
+    return {
+        "out": str(root),
+        "episodes": info["total_episodes"],
+        "frames": info["total_frames"],
+        "generated": len(generated),
+        "already_done": len(jobs) - len(pending),
+        "workers": min(workers, max(1, len(pending))),
+        "wall_s": round(wall, 3),
+        "episodes_per_hour": round(len(generated) / wall * 3600.0, 1) if generated else None,
+        "episode_timings": [{k: r[k] for k in ("episode_index", "task", "seed", "tries", "frames",
+                                                "sim_wall_s", "wall_s")} for r in generated],
+    }
+
+
+def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool) -> list[dict[str, Any]]:
+    """Run the jobs in a spawn process pool under a progress bar; first failure stops the rest
+    (episodes already running still finish and commit)."""
+    from tqdm import tqdm
+
+    ctx = multiprocessing.get_context("spawn")
+    n_workers = min(workers, len(jobs))
+    results: list[dict[str, Any]] = []
+    error: BaseException | None = None
+    bar = tqdm(total=total, initial=total - len(jobs), desc="episodes", unit="ep",
+               disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    executor = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
+    try:
+        futures = {executor.submit(generate_episode, job): job for job in jobs}
+        for fut in as_completed(futures):
+            job = futures[fut]
+            try:
+                r = fut.result()
+            except CancelledError:
+                continue
+            except BrokenProcessPool as exc:
+                if error is None:
+                    error = GenerationError(
+                        f"a worker process died while generating (task {job.task_name}, episode "
+                        f"{job.episode_in_task}; killed or out of memory?): {exc}; the committed "
+                        "episodes are kept, rerun with --resume")
+                continue
+            except Exception as exc:  # noqa: BLE001 - reported once, the rest cancelled
+                if error is None:
+                    if isinstance(exc, GenerationError):
+                        error = exc
+                    else:
+                        error = GenerationError(f"task {job.task_name}, episode {job.episode_in_task}: "
+                                                f"{type(exc).__name__}: {exc}")
+                        error.__cause__ = exc
+                    for other in futures:
+                        other.cancel()
+                continue
+            results.append(r)
+            bar.update(1)
+            if not r.get("skipped"):
+                bar.set_postfix_str(f"{r['task']} seed {r['seed']}", refresh=False)
+    except KeyboardInterrupt:
+        executor.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        bar.close()
+    executor.shutdown(wait=True, cancel_futures=True)
+    if error is not None:
+        raise error
+    return results
+
+
+# ---------------------------------------------------------------------------- CLI
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def parse_tasks(text: str) -> tuple[str, ...]:
+    """`all` or a comma-separated list of task names -> the names, in registry order, once each."""
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    if not names:
+        raise GenerationUsageError("--tasks is empty; give 'all' or task names separated by commas")
+    if names == ["all"]:
+        return TASK_NAMES
+    unknown = [n for n in names if n not in TASK_NAMES]
+    if unknown:
+        raise GenerationUsageError(f"unknown task {', '.join(repr(u) for u in unknown)}; known tasks: "
+                                   f"{', '.join(TASK_NAMES)} (or 'all')")
+    return tuple(n for n in TASK_NAMES if n in names)
+
+
+def _check_tasks_available(names: Sequence[str]) -> None:
+    """Import each task now, so that a task whose module is missing fails before any work."""
+    from fvla_drake.tasks import get_task
+
+    for name in names:
+        try:
+            get_task(name)
+        except ImportError as exc:
+            raise GenerationUsageError(f"task '{name}' is not available yet ({exc})") from exc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m fvla_drake.data.generate",
+        description="Record demonstrations of the scripted demonstrators into a LeRobot v3 dataset.")
+    p.add_argument("--tasks", required=True,
+                   help=f"'all' or comma-separated task names ({', '.join(TASK_NAMES)})")
+    p.add_argument("--episodes-per-task", type=_positive_int, required=True, metavar="N",
+                   help="successful episodes per task (the full dataset: 200)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="dataset directory")
+    p.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="base seed: episode e tries S+e, S+e+N, ... (default 0)")
+    p.add_argument("--workers", type=_positive_int, default=1, metavar="K",
+                   help="worker processes (default 1)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run in DIR (same --tasks, -N, --seed)")
+    p.add_argument("--max-tries", type=_positive_int, default=DEFAULT_MAX_TRIES, metavar="T",
+                   help=f"seeds tried per episode before failing (default {DEFAULT_MAX_TRIES})")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The CLI. Prints a JSON summary on its last stdout line; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        tasks = parse_tasks(args.tasks)
+        config = GenerationConfig(tasks=tasks, episodes_per_task=args.episodes_per_task, seed=args.seed)
+        check_seed_range(config.seed, config.episodes_per_task, args.max_tries)
+        _check_tasks_available(tasks)
+        summary = run_generation(config, args.out, workers=args.workers, resume=args.resume,
+                                 max_tries=args.max_tries, progress=not args.no_progress)
+    except GenerationUsageError as exc:
+        parser.error(str(exc))  # exit code 2
+    except (GenerationError, DatasetError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"interrupted: the committed episodes in {args.out} are kept; rerun with --resume",
+              file=sys.stderr)
+        return 130
+    summary.pop("episode_timings")
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
