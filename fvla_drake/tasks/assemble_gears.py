@@ -29,7 +29,7 @@ from pydrake.multibody.plant import CoulombFriction
 from pydrake.multibody.tree import SpatialInertia, UnitInertia
 
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
-from fvla_drake.tasks.base import TOOL_DOWN, Subtask, Task, TaskInstance, TaskMonitor
+from fvla_drake.tasks.base import TOOL_DOWN, Subtask, Task, TaskInstance, TaskMonitor, contact_properties
 from fvla_drake.tasks.expert import Gripper, GuardedMove, MoveTo, Obs, Primitive, Command, PressHold, ScriptedExpert, Step
 
 PAD_BELOW_TCP = 0.01
@@ -124,7 +124,7 @@ class AssembleGears(Task):
     # --- the objects ------------------------------------------------------------------------
     def add_objects(self, plant, parser, instance):
         c, p = self.cfg, instance.params
-        friction = CoulombFriction(0.6, 0.5)
+        friction = contact_properties(CoulombFriction(0.6, 0.5))      # hard plastic and steel
         world = plant.world_body()
         sx, sy = p["shaft_xy"]
         px, py, pz = c.plate_size

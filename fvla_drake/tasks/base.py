@@ -34,6 +34,23 @@ TOOL_DOWN = matrix_to_quat_wxyz(np.diag([-1.0, 1.0, -1.0]))
 """q_WE of a tool pointing straight down (S z = -W z), fingers closing along W y (the home pose)."""
 
 
+RIGID_STIFFNESS_N_PER_M = 1.0e6
+"""Point-contact stiffness of hard task parts (metal, hard plastic). Without it Drake estimates
+one stiffness for every geometry from the heaviest body (~3.6e4 N/m here), and a 60 g gear pushed
+at 60 N sinks 3 mm into its shaft's key: through it."""
+RIGID_DISSIPATION_S_PER_M = 5.0
+"""Hunt-Crossley dissipation of those parts."""
+
+
+def contact_properties(friction, stiffness: float = RIGID_STIFFNESS_N_PER_M,
+                       dissipation: float = RIGID_DISSIPATION_S_PER_M):
+    """ProximityProperties for a task geometry: point stiffness, dissipation and friction."""
+    from pydrake.geometry import AddContactMaterial, ProximityProperties
+    props = ProximityProperties()
+    AddContactMaterial(dissipation, stiffness, friction, props)
+    return props
+
+
 @dataclass(frozen=True)
 class Subtask:
     name: str

@@ -23,7 +23,8 @@ from pydrake.multibody.tree import FixedOffsetFrame, PdControllerGains, Prismati
 from pydrake.geometry import CollisionFilterDeclaration, Cylinder, GeometrySet
 from pydrake.systems.framework import LeafSystem
 
-from fvla_drake.tasks.base import (FAILURE_TIMEOUT, TOOL_DOWN, Subtask, Task, TaskInstance, TaskMonitor)
+from fvla_drake.tasks.base import (FAILURE_TIMEOUT, TOOL_DOWN, Subtask, Task, TaskInstance, TaskMonitor,
+                                   contact_properties)
 from fvla_drake.tasks.expert import GuardedMove, MoveTo, PressHold, ScriptedExpert, Step
 
 PAD_BELOW_TCP = 0.01          # m: the finger pads reach this far below the TCP (URDF)
@@ -112,7 +113,7 @@ class PressBottle(Task):
             0.3, c.body_radius, p["body_height"], [0, 0, 1]))
         cap = plant.AddRigidBody("bottle_cap", model, SpatialInertia.SolidCylinderWithMass(
             c.cap_mass, c.cap_radius, c.cap_height, [0, 0, 1]))
-        friction = CoulombFriction(0.8, 0.7)
+        friction = contact_properties(CoulombFriction(0.8, 0.7), stiffness=2.0e5)   # a plastic bottle
         h = p["body_height"]
         X_body = RigidTransform([0, 0, h / 2])
         plant.RegisterCollisionGeometry(stand, X_body, Cylinder(c.body_radius, h), "bottle_body", friction)
