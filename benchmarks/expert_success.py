@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"seeds": args.seeds, "seed_start": args.seed_start, "wall_time_s": round(wall, 1), "rows": []}
     lines = ["| task | demonstrator | perturbation | success | trials | failures | real-time factor |",
              "|---|---|---|---|---|---|---|"]
-    for (task, mode, pert), r in sorted(rows.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2] or ""))):
+    for (task, mode, pert), r in sorted(rows.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2] or "")):
         rate = r["successes"] / r["trials"]
         rtf = r["sim_time_s"] / max(r["wall_time_s"], 1e-9)
         fails = ", ".join(f"{k} {v}" for k, v in sorted(r["failures"].items())) or "-"

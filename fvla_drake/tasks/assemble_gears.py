@@ -359,10 +359,7 @@ class AssembleGearsMonitor(TaskMonitor):
     def outcome(self, context, timed_out=False):
         out = super().outcome(context, timed_out)
         if not out.success and out.failure in ("timeout", "undecided") and timed_out:
-            X_WG = self.GetInputPort("body_poses").Eval(context)[self._gear]
-            depth, radial, _ = self.gear_errors(X_WG)
-            if X_WG.translation()[2] > self._seated_z + 0.02 or depth > self._cfg.seated_tolerance_m:
-                out.failure = "not_seated"
+            out.failure = "not_seated"          # the gear is not seated on the shaft and released
         return out
 
     def details(self, context):

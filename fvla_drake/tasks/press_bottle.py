@@ -265,6 +265,14 @@ class PressBottleMonitor(TaskMonitor):
         mem = context.get_discrete_state(self._mem).get_value()
         return bool(mem[1] >= self._cfg.hold_s), None
 
+    def outcome(self, context, timed_out=False):
+        out = super().outcome(context, timed_out)
+        if not out.success and out.failure == "timeout":
+            peak = context.get_discrete_state(self._mem).get_value()[2]
+            if peak > self._cfg.min_compression_m * self._k:
+                out.failure = "force_out_of_window"     # pressed, but never held inside the window
+        return out
+
     def details(self, context):
         mem = context.get_discrete_state(self._mem).get_value()
         return {"longest_hold_s": round(float(mem[1]), 3), "peak_press_force_N": round(float(mem[2]), 3),
