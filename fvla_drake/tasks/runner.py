@@ -46,6 +46,8 @@ class EpisodeResult:
     force_log: tuple[np.ndarray, np.ndarray] | None = None
     html: Path | None = None
     instance: TaskInstance | None = None
+    gates_trace: np.ndarray | None = None
+    """Learned policies: rows (t, |contact force| N, w_visual, w_state, w_force) at 10 Hz."""
 
 
 class FrameRecorder(LeafSystem):
@@ -101,8 +103,9 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
     instance = task.sample(seed, perturb)
     q0 = initial_configuration(task, instance)
     base = station_config or StationConfig()
+    learned = not isinstance(policy, str)
     config = dataclasses.replace(
-        base, cameras=(base.cameras if (cameras or record) else []), initial_q=tuple(q0),
+        base, cameras=(base.cameras if (cameras or record or learned) else []), initial_q=tuple(q0),
         initial_gripper_opening=task.gripper_opening, meshcat=html is not None,
         controller=dataclasses.replace(base.controller, nominal_posture=tuple(q0)))
     station = build_station(config, add_objects=lambda plant, parser: task.add_objects(plant, parser, instance),
@@ -165,6 +168,8 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
     limit = time_limit_s or task.time_limit_s
     monitor_ctx = monitor.GetMyContextFromRoot(context)
     agent_ctx = agent.GetMyContextFromRoot(context)
+    gates_trace = []          # (t, |contact force| N, w_visual, w_state, w_force) of learned policies
+    has_gates = agent.HasOutputPort("gates")
     wall0 = time.perf_counter()
     t = 0.0
     step = 1.0 / RATES.frame_hz
@@ -176,6 +181,10 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
         if progress is not None:
             progress(t, int(supervisor.GetOutputPort("subtask_index").Eval(supervisor.GetMyContextFromRoot(context))[0]),
                      "")
+        if has_gates:
+            g = agent.GetOutputPort("gates").Eval(agent_ctx)
+            f = float(np.linalg.norm(st.GetOutputPort("contact_wrench").Eval(station_ctx)[:3]))
+            gates_trace.append((t, f, *map(float, g)))
         if on_step is not None:
             on_step(t, {"context": context, "station": station, "station_system": st, "agent": agent,
                         "monitor": monitor, "supervisor": supervisor})
@@ -207,6 +216,25 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
         "subtasks_total": len(task.subtasks),
         "details": outcome.details,
     }
+    if gates_trace and np.all(np.isfinite(np.array(gates_trace)[:, 2:])):
+        summary["details"]["routing"] = routing_summary(np.array(gates_trace))
     html_path = rec.write_html(html) if rec is not None else None
     return EpisodeResult(summary=summary, frames=recorder.frames if recorder else None,
-                         force_log=(times, wrench), html=html_path, instance=instance)
+                         force_log=(times, wrench), html=html_path, instance=instance,
+                         gates_trace=np.array(gates_trace) if gates_trace else None)
+
+
+CONTACT_FORCE_N = 2.0
+"""A frame counts as 'in contact' for the routing analysis when |contact force| exceeds this."""
+
+
+def routing_summary(trace: np.ndarray) -> dict:
+    """Mean routing weight of each expert in free space and in contact (the paper's claim: routing
+    shifts from vision in free space to force in contact). trace rows: t, |f|, w_V, w_S, w_F."""
+    contact = trace[:, 1] > CONTACT_FORCE_N
+    out = {"frames_in_contact": int(contact.sum()), "frames_free": int((~contact).sum())}
+    for j, name in enumerate(("visual", "state", "force")):
+        col = trace[:, 2 + j]
+        out[f"{name}_free"] = round(float(col[~contact].mean()), 4) if (~contact).any() else None
+        out[f"{name}_contact"] = round(float(col[contact].mean()), 4) if contact.any() else None
+    return out

@@ -1,0 +1,184 @@
+"""Closed-loop evaluation: N trials per task on held-out seeds, the paper's success table.
+
+    python -m fvla_drake.eval --policy PATH_OR_NAME [--tasks all] [--trials 20]
+        [--seed-start 1000000] [--perturb NAME] [--workers 2] [--html-failures] --out DIR
+
+Writes DIR/episodes.jsonl (one trial summary per line, appended as trials finish: `--resume`
+skips the finished ones), DIR/summary.json ({"per_task": {task: {"trials", "successes",
+"success_rate", "failures": {class: count}}}, "average_success_rate": ...}) and DIR/table.md
+(the paper's layout: a row per policy, a column per task and Avg.). `--policy expert` (or
+`expert_position_only`) evaluates the scripted demonstrators. Evaluation seeds start at
+EVAL_SEED_START: the dataset generator never uses those, and the command refuses seeds below it
+for a learned policy, so no trial repeats a training episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+EVAL_SEED_START = 1_000_000
+"""First evaluation seed. Dataset seeds are below it (fvla_drake.data.generate refuses them)."""
+TASK_COLUMNS = {"press_bottle": "Press bottle", "clean_vase": "Clean vase", "clean_board": "Clean board",
+                "retrieve_plate": "Retri. plate", "assemble_gears": "Assem. gears"}
+
+_WORKER_POLICY = None
+
+
+def _init_worker(policy_name: str, execution: dict) -> None:
+    global _WORKER_POLICY
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if policy_name in ("expert", "expert_position_only"):
+        _WORKER_POLICY = policy_name
+        return
+    from fvla_drake.policy_runtime import load_policy_for_scenarios
+    from fvla_drake.systems.policy_system import PolicyExecutionConfig
+    _WORKER_POLICY = load_policy_for_scenarios(policy_name, PolicyExecutionConfig(**execution), threads=1)
+
+
+def _run_trial(job: tuple) -> dict:
+    task, seed, perturb, html = job
+    from fvla_drake.tasks.runner import run_episode
+    r = run_episode(task, seed, policy=_WORKER_POLICY, perturb=perturb, html=html)
+    s = dict(r.summary)
+    s["policy"] = _WORKER_POLICY if isinstance(_WORKER_POLICY, str) else _WORKER_POLICY.name
+    s["details"] = {k: (float(v) if isinstance(v, (int, float)) or hasattr(v, "__float__") else v)
+                    for k, v in s.get("details", {}).items()}
+    return s
+
+
+def summarize(episodes: list[dict], tasks: list[str]) -> dict:
+    per_task = {}
+    for task in tasks:
+        rows = [e for e in episodes if e["task"] == task]
+        fails: dict[str, int] = defaultdict(int)
+        for e in rows:
+            if not e["success"]:
+                fails[e["failure"]] += 1
+        n = len(rows)
+        ok = sum(int(e["success"]) for e in rows)
+        per_task[task] = {"trials": n, "successes": ok, "success_rate": round(ok / n, 4) if n else None,
+                          "failures": dict(sorted(fails.items()))}
+    rates = [v["success_rate"] for v in per_task.values() if v["success_rate"] is not None]
+    overload = sum(v["failures"].get("overload", 0) for v in per_task.values())
+    return {"per_task": per_task, "average_success_rate": round(sum(rates) / len(rates), 4) if rates else None,
+            "overload_failures": overload}
+
+
+def markdown_row(name: str, summary: dict, tasks: list[str]) -> str:
+    cells = []
+    for t in tasks:
+        r = summary["per_task"][t]["success_rate"]
+        cells.append("-" if r is None else f"{100 * r:.1f}")
+    avg = summary["average_success_rate"]
+    return f"| {name} | " + " | ".join(cells) + f" | {'-' if avg is None else f'{100 * avg:.1f}'} |"
+
+
+def markdown_table(name: str, summary: dict, tasks: list[str]) -> str:
+    head = "| Method | " + " | ".join(TASK_COLUMNS.get(t, t) for t in tasks) + " | Avg. |"
+    sep = "|---|" + "---|" * (len(tasks) + 1)
+    return "\n".join([head, sep, markdown_row(name, summary, tasks)])
+
+
+def main(argv: list[str] | None = None) -> int:
+    from fvla_drake.tasks import TASK_NAMES, get_task
+    p = argparse.ArgumentParser(prog="python -m fvla_drake.eval", description=__doc__.split("\n")[0])
+    p.add_argument("--policy", required=True, help="checkpoint directory, shipped checkpoint name, or 'expert'")
+    p.add_argument("--tasks", default="all", help="'all' or a comma-separated list")
+    p.add_argument("--trials", type=int, default=20, help="trials per task (the paper's 20)")
+    p.add_argument("--seed-start", type=int, default=EVAL_SEED_START)
+    p.add_argument("--perturb", default=None, help="a perturbation of the chosen task(s)")
+    p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1))
+    p.add_argument("--replan-every", type=int, default=5)
+    p.add_argument("--temporal-ensemble", action="store_true")
+    p.add_argument("--html-failures", action="store_true", help="write an HTML replay of every failed trial")
+    p.add_argument("--name", default=None, help="row name in the table (default: the policy)")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+
+    tasks = list(TASK_NAMES) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    for t in tasks:
+        if t not in TASK_NAMES:
+            p.error(f"unknown task '{t}'; known: {', '.join(TASK_NAMES)}")
+    if args.perturb is not None:
+        for t in tasks:
+            if args.perturb not in get_task(t).perturbations:
+                p.error(f"task '{t}' has no perturbation '{args.perturb}'")
+    if args.trials < 1 or args.workers < 1 or args.replan_every < 1:
+        p.error("--trials, --workers and --replan-every must be >= 1")
+    scripted = args.policy in ("expert", "expert_position_only")
+    if not scripted and args.seed_start < EVAL_SEED_START:
+        p.error(f"--seed-start {args.seed_start} overlaps the dataset's seeds (< {EVAL_SEED_START}); "
+                "evaluation seeds must be held out")
+    execution = {"replan_every": args.replan_every, "temporal_ensemble": args.temporal_ensemble}
+    if not scripted:
+        try:                                    # fail here, once, with a clear message
+            from fvla_drake.policy_runtime import resolve_checkpoint
+            from fvla_drake.policy.checkpoint import read_config
+            read_config(resolve_checkpoint(args.policy))
+        except ValueError as e:
+            p.error(f"--policy {args.policy!r}: {e}")
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    log = args.out / "episodes.jsonl"
+    done = {}
+    if args.resume and log.exists():
+        for line in log.read_text().splitlines():
+            if line.strip():
+                e = json.loads(line)
+                done[(e["task"], e["seed"])] = e
+    elif log.exists():
+        log.unlink()
+    seeds = range(args.seed_start, args.seed_start + args.trials)
+    jobs = [(t, s, args.perturb, None) for t in tasks for s in seeds if (t, s) not in done]
+
+    from tqdm import tqdm
+    t0 = time.perf_counter()
+    with open(log, "a") as f, tqdm(total=len(tasks) * args.trials, initial=len(done), desc="trials", file=sys.stderr) as bar:
+        if args.workers == 1:
+            _init_worker(args.policy, execution)
+            results = map(_run_trial, jobs)
+            pool = None
+        else:
+            pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker, initargs=(args.policy, execution))
+            results = pool.imap_unordered(_run_trial, jobs)
+        for e in results:
+            done[(e["task"], e["seed"])] = e
+            f.write(json.dumps(e) + "\n")
+            f.flush()
+            bar.update(1)
+            bar.set_postfix_str(f"{e['task']} {'ok' if e['success'] else e['failure']}")
+        if pool is not None:
+            pool.close()
+            pool.join()
+    episodes = [e for e in done.values() if e["task"] in tasks]
+    if args.html_failures:
+        _init_worker(args.policy, execution)
+        for e in episodes:
+            if not e["success"]:
+                path = args.out / "replays" / f"{e['task']}_seed{e['seed']}.html"
+                _run_trial((e["task"], e["seed"], args.perturb, path))
+                e["html"] = str(path)
+    summary = summarize(episodes, tasks)
+    summary.update({"policy": args.policy, "perturb": args.perturb, "trials_per_task": args.trials,
+                    "seed_start": args.seed_start, "execution": execution,
+                    "wall_time_s": round(time.perf_counter() - t0, 1)})
+    name = args.name or Path(args.policy).name
+    table = markdown_table(name, summary, tasks)
+    cmd = "python -m fvla_drake.eval " + " ".join(argv if argv is not None else sys.argv[1:])
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (args.out / "table.md").write_text(f"Command: `{cmd}`\n\n{table}\n")
+    print(table)
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

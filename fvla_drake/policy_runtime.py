@@ -1,0 +1,59 @@
+"""Loading a trained policy for the scenarios and the evaluation: checkpoint -> PolicySystem."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fvla_drake.systems.policy_system import PolicyExecutionConfig, PolicySystem
+
+CHECKPOINTS_DIR = Path(__file__).resolve().parent / "checkpoints"
+"""Checkpoints shipped with the package, selectable by name (e.g. `--policy forcevla2`)."""
+
+
+@dataclass
+class LoadedPolicy:
+    """A checkpoint loaded once, from which one PolicySystem per trial is made."""
+
+    name: str
+    path: Path
+    policy: object
+    execution: PolicyExecutionConfig = field(default_factory=PolicyExecutionConfig)
+
+    @property
+    def variant(self) -> str:
+        return self.policy.config.variant
+
+    def make_system(self, task, station) -> PolicySystem:
+        pose0 = station.model.ee_pose(np.asarray(station.config.initial_q))
+        return PolicySystem(self.policy, task.prompt, pose0, station.config.initial_gripper_opening,
+                            execution=PolicyExecutionConfig(**vars(self.execution)),
+                            camera_names=station.camera_names)
+
+
+def resolve_checkpoint(path_or_name: str) -> Path:
+    """A checkpoint directory from a path, or the name of one shipped in fvla_drake/checkpoints."""
+    p = Path(path_or_name)
+    if p.is_dir():
+        return p
+    shipped = CHECKPOINTS_DIR / path_or_name
+    if shipped.is_dir():
+        return shipped
+    known = sorted(d.name for d in CHECKPOINTS_DIR.iterdir() if d.is_dir()) if CHECKPOINTS_DIR.is_dir() else []
+    raise ValueError(f"no checkpoint directory '{path_or_name}' (and no shipped checkpoint of that name; "
+                     f"shipped: {', '.join(known) or 'none'})")
+
+
+def load_policy_for_scenarios(path_or_name: str, execution: PolicyExecutionConfig | None = None,
+                              threads: int | None = 2) -> LoadedPolicy:
+    """Loads a checkpoint (CheckpointError, a ValueError, names what is wrong with it)."""
+    import torch
+    from fvla_drake.policy import load_pretrained
+    if threads:
+        torch.set_num_threads(threads)
+    path = resolve_checkpoint(path_or_name)
+    policy = load_pretrained(path)
+    policy.eval()
+    return LoadedPolicy(name=str(path_or_name), path=path, policy=policy, execution=execution or PolicyExecutionConfig())

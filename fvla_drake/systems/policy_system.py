@@ -1,0 +1,222 @@
+"""A learned policy (any variant of fvla_drake.policy) as a discrete-time Drake system."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageRgba8U
+
+from fvla_drake.config import CAMERA_NAMES, RATES
+
+
+@dataclass
+class PolicyExecutionConfig:
+    """How a predicted chunk is executed."""
+
+    replan_every: int = 5
+    """Receding horizon: a new chunk every K action steps (openpi's LIBERO example replans
+    every 5); the first K actions of each chunk are executed."""
+    temporal_ensemble: bool = False
+    """ACT-style temporal ensembling: average, for the current step, the predictions of every
+    stored chunk, weighted exp(-ensemble_decay * age in steps)."""
+    ensemble_decay: float = 0.1
+    seed: int = 0
+    """Seeds the flow sampler's noise: inference k uses Generator(seed * 1_000_003 + k)."""
+    acp_inner_stiffness: float = 1200.0
+    """N/m: the position loop's stiffness, for the relaxation of ACP's admittance outer loop."""
+
+    def validate(self) -> None:
+        if self.replan_every < 1:
+            raise ValueError(f"replan_every must be >= 1, got {self.replan_every}")
+        if not (self.ensemble_decay >= 0 and math.isfinite(self.ensemble_decay)):
+            raise ValueError(f"ensemble_decay must be >= 0, got {self.ensemble_decay}")
+
+
+class PolicySystem(LeafSystem):
+    """Runs a ForceVLA2-family checkpoint at the action rate and outputs the hybrid action.
+
+    @system
+    name: PolicySystem
+    input_ports:
+    - camera_left, camera_right, camera_wrist (ImageRgba8U: the station's sampled cameras)
+    - ee_pose         (7: p_WE m, q_WE wxyz)
+    - contact_wrench  (6: N, Nm in S; also sampled at 300 Hz for variants with a force history)
+    - gripper_opening (1: m)
+    - force_prompt    (abstract str: from the ForcePromptSupervisor)
+    output_ports:
+    - action          (14: absolute [target pose (7), target contact wrench in S (6), gripper (1)])
+    - transition      (1: the predicted s_t, to the supervisor)
+    - gates           (3: mean routing weight of the visual, state and force experts; NaN if none)
+    - done            (1: always 0: a learned policy has no "plan finished")
+    @endsystem
+
+    Rate: an unrestricted periodic update at the action rate (10 Hz) with offset 1 ms (after
+    the camera sample of that instant). Every `replan_every` steps it runs one inference
+    (conditioning once, 10 flow steps) on the observation and turns the chunk, relative to the
+    current state, into absolute targets; in between it executes the stored chunk. The
+    SetpointInterpolator downstream removes the steps between action steps. The selection of
+    force axes is the controller's: by the paper's rule, from the target wrench. Position-only
+    variants predict no force, so every axis stays position-controlled. ACP's prediction
+    (reference pose, virtual target, stiffness) is executed through an admittance outer loop,
+    x_cmd <- x_cmd + beta (x_virtual + f_env / k - x_cmd), over the position loop.
+    """
+
+    def __init__(self, policy, task_prompt: str, initial_pose: np.ndarray, initial_gripper: float,
+                 execution: PolicyExecutionConfig | None = None, rate_hz: float = RATES.frame_hz,
+                 offset_s: float = 1e-3, camera_names=CAMERA_NAMES):
+        super().__init__()
+        import torch
+        self._torch = torch
+        execution = execution or PolicyExecutionConfig()
+        execution.validate()
+        self._exec = execution
+        self._policy = policy
+        self._prompt = str(task_prompt)
+        self._variant = policy.config.variant
+        self._acp = self._variant == "acp"
+        self._history = bool(getattr(policy.config, "uses_force_history", False)) or self._acp
+        self._cams = tuple(camera_names)
+        for name in self._cams:
+            self.DeclareAbstractInputPort(f"camera_{name}", AbstractValue.Make(ImageRgba8U()))
+        self._ee = self.DeclareVectorInputPort("ee_pose", 7)
+        self._wrench = self.DeclareVectorInputPort("contact_wrench", 6)
+        self._grip = self.DeclareVectorInputPort("gripper_opening", 1)
+        self._prompt_port = self.DeclareAbstractInputPort("force_prompt", AbstractValue.Make(""))
+        pose0 = np.asarray(initial_pose, dtype=float)
+        # [action (14), transition, gates (3)]
+        self._out = self.DeclareDiscreteState(np.concatenate([pose0, np.zeros(6), [initial_gripper], [0.0],
+                                                              [np.nan] * 3]))
+        self._mem = self.DeclareAbstractState(AbstractValue.Make(_Memory(pose0.copy())))
+        self.DeclareVectorOutputPort("action", 14, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[:14]),
+                                     {self.discrete_state_ticket(self._out)})
+        self.DeclareVectorOutputPort("transition", 1, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[14:15]),
+                                     {self.discrete_state_ticket(self._out)})
+        self.DeclareVectorOutputPort("gates", 3, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[15:18]),
+                                     {self.discrete_state_ticket(self._out)})
+        self.DeclareVectorOutputPort("done", 1, lambda c, o: o.SetFromVector([0.0]))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, offset_s, self._update)
+        if self._history:
+            n = int(round(RATES.ft_sensor_hz / rate_hz))
+            self._hist_len = n
+            self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / RATES.ft_sensor_hz, 0.0, self._sample_force)
+
+    # --- observation ------------------------------------------------------------------------
+    def _batch(self, context, mem) -> dict:
+        torch = self._torch
+        batch = {}
+        for name in self._cams:
+            img = self.GetInputPort(f"camera_{name}").Eval(context)
+            rgb = np.asarray(img.data)[:, :, :3]
+            batch[f"observation.images.{name}"] = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))[None]
+        pose = np.asarray(self._ee.Eval(context), dtype=np.float64)
+        state = np.concatenate([pose, self._grip.Eval(context)]).astype(np.float32)
+        batch["observation.state"] = torch.from_numpy(state)[None]
+        batch["observation.force"] = torch.from_numpy(np.asarray(self._wrench.Eval(context), dtype=np.float32))[None]
+        if self._history:
+            hist = np.array(mem.history[-self._hist_len:], dtype=np.float32)
+            if len(hist) < self._hist_len:
+                pad = np.repeat(hist[:1] if len(hist) else np.zeros((1, 6), np.float32), self._hist_len - len(hist), 0)
+                hist = np.concatenate([pad, hist])
+            batch["observation.force_history"] = torch.from_numpy(hist)[None]
+        batch["task"] = [self._prompt]
+        batch["force_prompt"] = [self._prompt_port.Eval(context)]
+        return batch, state
+
+    def _sample_force(self, context, state) -> None:
+        mem = state.get_mutable_abstract_state(self._mem).get_value()
+        mem.history.append(np.array(self._wrench.Eval(context), dtype=np.float32))
+        del mem.history[:-2 * self._hist_len]
+
+    # --- the policy step ----------------------------------------------------------------------
+    def _update(self, context, state) -> None:
+        from fvla_drake.policy.labels import acp_command, chunk_to_absolute
+        torch = self._torch
+        mem: _Memory = state.get_mutable_abstract_state(self._mem).get_value()
+        out = state.get_mutable_discrete_state(self._out).get_mutable_value()
+        k = mem.step
+        replan = self._exec.temporal_ensemble or k % self._exec.replan_every == 0
+        if replan:
+            batch, st = self._batch(context, mem)
+            gen = torch.Generator().manual_seed(self._exec.seed * 1_000_003 + mem.inferences)
+            with torch.no_grad():
+                pred = self._policy.predict_action_chunk(batch, generator=gen)
+            mem.inferences += 1
+            if self._acp:
+                cmd = acp_command(pred["acp"][0].numpy(), st)
+                chunk = {"p_ref": cmd["p_WE_ref"], "q": cmd["q_WE_ref"], "p_virtual": cmd["p_WE_virtual"],
+                         "k": cmd["stiffness"], "gripper": cmd["gripper"]}
+            else:
+                chunk = chunk_to_absolute(pred["action"][0].numpy(), st)
+            mem.chunks.append((k, chunk))
+            keep = 1 if not self._exec.temporal_ensemble else int(np.ceil(3.0 / max(self._exec.ensemble_decay, 1e-3)))
+            mem.chunks = [c for c in mem.chunks if k - c[0] < len(c[1]["gripper"])][-keep:]
+            mem.transition = float(pred["transition"][0])
+            g = pred.get("gates") or {}
+            mem.gates = [float(g[n][0]) if n in g else float("nan") for n in ("visual", "state", "force")]
+        # The targets for this step: from the newest chunk, or the ensemble of stored chunks.
+        entries = [(k - start, c) for start, c in mem.chunks if 0 <= k - start < len(c["gripper"])]
+        if not entries:
+            entries = [(len(mem.chunks[-1][1]["gripper"]) - 1, mem.chunks[-1][1])]
+        if not self._exec.temporal_ensemble:
+            entries = entries[-1:]
+        w = np.array([math.exp(-self._exec.ensemble_decay * (len(entries) - 1 - j)) for j in range(len(entries))])
+        w /= w.sum()
+        if self._acp:
+            p_v = sum(wi * c["p_virtual"][i] for wi, (i, c) in zip(w, entries))
+            q = _mean_quat([c["q"][i] for i, c in entries], w)
+            stiff = max(1.0, float(sum(wi * c["k"][i] for wi, (i, c) in zip(w, entries))))
+            grip = float(sum(wi * c["gripper"][i] for wi, (i, c) in zip(w, entries)))
+            pose = np.asarray(self._ee.Eval(context), dtype=float)
+            f_env_S = np.asarray(self._wrench.Eval(context), dtype=float)[:3]
+            from fvla_drake.robot_model import quat_wxyz_to_matrix
+            f_env_W = quat_wxyz_to_matrix(pose[3:]) @ f_env_S
+            beta = 0.5 * min(1.0, stiff / self._exec.acp_inner_stiffness)
+            goal = p_v + f_env_W / stiff
+            mem.acp_cmd = goal if mem.acp_cmd is None else mem.acp_cmd + beta * (goal - mem.acp_cmd)
+            out[:3] = mem.acp_cmd
+            out[3:7] = q
+            out[7:13] = 0.0
+            out[13] = grip
+        else:
+            out[:3] = sum(wi * c["p_WE"][i] for wi, (i, c) in zip(w, entries))
+            out[3:7] = _mean_quat([c["q_WE"][i] for i, c in entries], w)
+            out[7:13] = sum(wi * c["wrench_S"][i] for wi, (i, c) in zip(w, entries))
+            out[13] = float(sum(wi * c["gripper"][i] for wi, (i, c) in zip(w, entries)))
+        out[13] = float(np.clip(out[13], 0.0, 0.095))
+        out[14] = mem.transition
+        out[15:18] = mem.gates
+        if not np.all(np.isfinite(out[:14])):
+            out[:14] = np.concatenate([mem.last_pose, np.zeros(6), [out[13] if math.isfinite(out[13]) else 0.0]])
+        mem.last_pose = out[:7].copy()
+        mem.step += 1
+
+
+@dataclass
+class _Memory:
+    last_pose: np.ndarray
+    step: int = 0
+    inferences: int = 0
+    transition: float = 0.0
+    gates: list = None
+    chunks: list = None
+    history: list = None
+    acp_cmd: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.gates = [float("nan")] * 3 if self.gates is None else self.gates
+        self.chunks = [] if self.chunks is None else self.chunks
+        self.history = [] if self.history is None else self.history
+
+
+def _mean_quat(quats, weights) -> np.ndarray:
+    ref = np.asarray(quats[-1], dtype=float)
+    acc = np.zeros(4)
+    for q, w in zip(quats, weights):
+        q = np.asarray(q, dtype=float)
+        acc += w * (q if q @ ref >= 0 else -q)
+    acc /= np.linalg.norm(acc)
+    return -acc if acc[0] < 0 else acc
