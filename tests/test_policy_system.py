@@ -1,0 +1,108 @@
+"""PolicySystem alone: a tiny untrained policy on fixed observations, and the eval command."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.sensors import ImageRgba8U
+
+from fvla_drake.eval import main as eval_main
+from fvla_drake.policy import build_policy
+from fvla_drake.policy.configuration import tiny_config
+from fvla_drake.systems.policy_system import PolicyExecutionConfig, PolicySystem
+
+PROMPT = "press the bottle down and hold it"
+POSE0 = np.array([0.55, 0.0, 0.25, 0.0, 0.0, 1.0, 0.0])
+
+
+def _system(variant="forcevla2", **execution):
+    torch.manual_seed(0)
+    policy = build_policy(tiny_config(variant), prompts=[PROMPT, "move above the bottle cap"])
+    policy.eval()
+    sys_ = PolicySystem(policy, PROMPT, POSE0, 0.0, PolicyExecutionConfig(**execution))
+    ctx = sys_.CreateDefaultContext()
+    rng = np.random.default_rng(0)
+    for cam in ("left", "right", "wrist"):
+        img = ImageRgba8U(96, 96)
+        img.mutable_data[:] = rng.integers(0, 255, (96, 96, 4), dtype=np.uint8)
+        sys_.GetInputPort(f"camera_{cam}").FixValue(ctx, img)
+    sys_.GetInputPort("ee_pose").FixValue(ctx, POSE0)
+    sys_.GetInputPort("contact_wrench").FixValue(ctx, np.array([0.0, 0.0, -3.0, 0.0, 0.0, 0.0]))
+    sys_.GetInputPort("gripper_opening").FixValue(ctx, [0.0])
+    sys_.GetInputPort("force_prompt").FixValue(ctx, "move above the bottle cap")
+    return sys_, ctx
+
+
+def _run(sys_, ctx, t):
+    sim = Simulator(sys_, ctx)
+    sim.AdvanceTo(t)
+    return sim.get_context()
+
+
+def test_replans_every_k_steps_and_outputs_finite_absolute_targets():
+    sys_, ctx = _system(replan_every=5)
+    ctx = _run(sys_, ctx, 1.05)                         # 11 action steps (0.001 s ... 1.001 s)
+    mem = ctx.get_abstract_state(0).get_value()
+    assert mem.step == 11 and mem.inferences == 3      # at steps 0, 5, 10
+    action = sys_.GetOutputPort("action").Eval(ctx)
+    assert np.all(np.isfinite(action)) and action.shape == (14,)
+    assert abs(np.linalg.norm(action[3:7]) - 1.0) < 1e-9
+    assert 0.0 <= action[13] <= 0.095
+    s = sys_.GetOutputPort("transition").Eval(ctx)[0]
+    assert 0.0 <= s <= 1.0
+    gates = sys_.GetOutputPort("gates").Eval(ctx)
+    assert np.all(np.isfinite(gates)) and np.all((gates >= 0) & (gates <= 1))   # top-1 routing: sum <= 1
+
+
+def test_same_seed_same_actions_and_another_seed_differs():
+    a = _system(seed=3)
+    b = _system(seed=3)
+    c = _system(seed=4)
+    out = [sys_.GetOutputPort("action").Eval(_run(sys_, ctx, 0.35)) for sys_, ctx in (a, b, c)]
+    np.testing.assert_array_equal(out[0], out[1])
+    assert not np.allclose(out[0], out[2])
+
+
+def test_position_only_variants_never_command_a_force():
+    sys_, ctx = _system("pi0")
+    ctx = _run(sys_, ctx, 0.55)
+    np.testing.assert_array_equal(sys_.GetOutputPort("action").Eval(ctx)[7:13], 0.0)
+    assert np.all(np.isnan(sys_.GetOutputPort("gates").Eval(ctx)))
+
+
+def test_temporal_ensembling_replans_every_step():
+    sys_, ctx = _system(temporal_ensemble=True)
+    ctx = _run(sys_, ctx, 0.45)
+    assert ctx.get_abstract_state(0).get_value().inferences == 5
+
+
+def test_bad_execution_config_is_rejected():
+    with pytest.raises(ValueError, match="replan_every"):
+        _system(replan_every=0)
+
+
+def test_eval_of_the_scripted_expert_writes_the_paper_table(tmp_path, capsys):
+    assert eval_main(["--policy", "expert", "--tasks", "press_bottle", "--trials", "1", "--workers", "1",
+                      "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    row = summary["per_task"]["press_bottle"]
+    assert row["trials"] == 1 and row["successes"] == 1 and row["success_rate"] == 1.0
+    assert summary["average_success_rate"] == 1.0
+    assert "| Press bottle | Avg. |" in (tmp_path / "table.md").read_text()
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["seed"] == 1_000_000
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--policy", "expert", "--tasks", "fold_laundry"], "unknown task"),
+    (["--policy", "expert", "--tasks", "press_bottle", "--perturb", "vase_rotate"], "no perturbation"),
+    (["--policy", "/nonexistent/ckpt", "--tasks", "press_bottle"], "no checkpoint"),
+    (["--policy", "/nonexistent/ckpt", "--seed-start", "5"], "overlaps the dataset"),
+])
+def test_eval_rejects_bad_arguments(tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as e:
+        eval_main(argv + ["--out", str(tmp_path)])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
