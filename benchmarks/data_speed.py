@@ -1,13 +1,14 @@
 """Dataset layer speed: writer episodes/s and reader samples/s (random access, with augmentation).
 
     python benchmarks/data_speed.py [--episodes 20] [--frames 200] [--size 96] [--samples 2000]
+        [--gen-episodes 4] [--gen-workers 1]
 
 Builds a synthetic dataset (fvla_drake.data.synthetic; three 96 x 96 views, the policy's
 resolution) in a temporary directory, times the writer (encode + parquet + commit, one
 process), `finalize`, opening the reader (memmap frame cache build included) and random access
 to training samples with and without the anchors.md augmentation. Prints a JSON object on its
-last line. The generator's episodes/hour (simulation + writing) is reported by
-`generator_benchmark`, the hook that the generation CLI fills in.
+last line. The generator's episodes/hour (simulation + writing, on press_bottle) is measured by
+`generator_benchmark` (`--gen-episodes`, `--gen-workers`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import json
 import os
 import platform
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -44,10 +47,37 @@ def _rss_mb() -> dict[str, float]:
 
 
 def generator_benchmark(args: argparse.Namespace) -> dict | None:
-    """Hook for the generation CLI (fvla_drake.data.generate, not part of the data layer):
-    return {"generator_episodes_per_hour": ..., ...} measured on real simulated episodes.
-    None until the generator exists; the JSON then carries null."""
-    return None
+    """The generation CLI's speed on real episodes: `python -m fvla_drake.data.generate --tasks
+    press_bottle --episodes-per-task <--gen-episodes> --workers <--gen-workers> --seed 0` into a
+    temporary directory, timed end to end (interpreter start, worker start, simulation with
+    the three cameras, conversion, encoding, commit, finalize). None with `--gen-episodes 0`."""
+    if args.gen_episodes <= 0:
+        return None
+    tmp = Path(tempfile.mkdtemp(prefix="fvla_gen_speed_"))
+    cmd = [sys.executable, "-m", "fvla_drake.data.generate", "--tasks", "press_bottle",
+           "--episodes-per-task", str(args.gen_episodes), "--workers", str(args.gen_workers),
+           "--seed", "0", "--out", str(tmp / "ds"), "--no-progress"]
+    try:
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parents[1])
+        wall = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"generation failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    n = summary["generated"]
+    return {
+        "generator_task": "press_bottle",
+        "generator_episodes": n,
+        "generator_workers": summary["workers"],
+        "generator_wall_s": round(wall, 2),
+        "generator_episodes_per_hour": round(n / wall * 3600.0, 1),
+        "generator_frames_per_episode": round(summary["frames"] / summary["episodes"], 1),
+        "generator_trial_s_per_episode": summary["mean_trial_wall_s"],
+        "generator_worker_s_per_episode": summary["mean_episode_wall_s"],
+    }
 
 
 def _time_samples(ds: LeRobotV3Dataset, n: int, seed: int) -> float:
@@ -67,6 +97,9 @@ def main() -> None:
     p.add_argument("--size", type=int, default=96, help="image side, pixels")
     p.add_argument("--samples", type=int, default=2000, help="random samples timed per mode")
     p.add_argument("--keep", type=Path, default=None, help="write the dataset here and keep it")
+    p.add_argument("--gen-episodes", type=int, default=4,
+                   help="press_bottle episodes for the generator's episodes/hour (0: skip)")
+    p.add_argument("--gen-workers", type=int, default=1, help="generator worker processes")
     args = p.parse_args()
     torch.set_num_threads(1)
 

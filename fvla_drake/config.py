@@ -27,6 +27,13 @@ CHUNK_SIZE = 30
 FORCE_SCALE: tuple[float, ...] = (100.0, 100.0, 100.0, 15.0, 15.0, 15.0)
 """The paper's normalisation (appendix B): forces by 100 N, torques by 15 Nm."""
 
+ORIENTATION_HEMISPHERE_REF: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 0.0)
+"""q and -q are one rotation. An absolute orientation (observation.state, ee_pose) is written
+with q . REF >= 0, REF = the tool pointing straight down (docs/conventions.md). The usual w >= 0
+rule would put every downward tool (w ~ 0) on the sign boundary, flipping the state's sign from
+frame to frame; this one's boundary is 180 deg away from straight down, where the tasks never go.
+Relative rotations (the action's dq, near identity) keep w >= 0."""
+
 GRIPPER_MAX_OPENING_M = 0.095
 """AG-95 stroke, 0-95 mm (DH Robotics data sheet; reference/rizon4s.md)."""
 

@@ -18,6 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from fvla_drake.assets.make_rizon4s_urdf import URDF_PATH, FINGER_STROKE
+from fvla_drake.config import ORIENTATION_HEMISPHERE_REF
 
 ARM_JOINTS: tuple[str, ...] = tuple(f"joint{i}" for i in range(1, 8))
 FINGER_JOINTS: tuple[str, ...] = ("left_finger_joint", "right_finger_joint")
@@ -98,7 +99,7 @@ class RizonModel:
         return np.vstack([J[3:], J[:3]])
 
     def ee_pose(self, q: np.ndarray) -> np.ndarray:
-        """[p_WE (3), q_WE (4, wxyz, w >= 0)]."""
+        """[p_WE (3), q_WE (4, wxyz, in the reference hemisphere)]."""
         pin.framesForwardKinematics(self.model, self.data, q)
         return se3_to_pose7(self.data.oMf[self.ee_id])
 
@@ -119,12 +120,12 @@ class RizonModel:
                           h=data.nle.copy(), R_WS=data.oMf[self.sensor_id].rotation.copy())
 
 
+_HEMISPHERE = np.asarray(ORIENTATION_HEMISPHERE_REF)
+
+
 def se3_to_pose7(X: pin.SE3) -> np.ndarray:
-    quat = pin.Quaternion(X.rotation)  # x, y, z, w storage
-    wxyz = np.array([quat.w, quat.x, quat.y, quat.z])
-    if wxyz[0] < 0:
-        wxyz = -wxyz
-    return np.concatenate([X.translation, wxyz])
+    """[p, q wxyz], q in the reference hemisphere (config.ORIENTATION_HEMISPHERE_REF)."""
+    return np.concatenate([X.translation, matrix_to_quat_wxyz(X.rotation)])
 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -140,9 +141,10 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """Quaternion [w, x, y, z] of R, in the reference hemisphere (q . REF >= 0, config.py)."""
     quat = pin.Quaternion(np.asarray(R, dtype=float))
     wxyz = np.array([quat.w, quat.x, quat.y, quat.z])
-    return -wxyz if wxyz[0] < 0 else wxyz
+    return -wxyz if wxyz @ _HEMISPHERE < 0 else wxyz
 
 
 def rotation_error(R_WT: np.ndarray, R_WE: np.ndarray) -> np.ndarray:

@@ -56,7 +56,7 @@ def test_quaternion_checks(episode):
         _with(episode, state=state).validate()
     state = episode.state.copy()
     state[2, 3:7] = -state[2, 3:7]
-    with pytest.raises(ValueError, match=r"^state \(q_WE.*frame 2 has w"):
+    with pytest.raises(ValueError, match=r"^state \(q_WE.*frame 2 is not in the reference hemisphere"):
         _with(episode, state=state).validate()
     action = episode.action.copy()
     action[0, 3:7] = [0.0, 0.0, 0.0, 0.0]

@@ -144,7 +144,7 @@ class Episode:
                     f"{tuple(img.shape[1:3])}"
                 )
 
-        quat_check(self.state[:, 3:7], "state (q_WE, columns 3:7)")
+        quat_check(self.state[:, 3:7], "state (q_WE, columns 3:7)", absolute=True)
         quat_check(self.action[:, 3:7], "action (dq, columns 3:7)")
         self._check_range("state (gripper opening, column 7)", self.state[:, 7],
                           -GRIPPER_TOL_M, GRIPPER_MAX_OPENING_M + GRIPPER_TOL_M)

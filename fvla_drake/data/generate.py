@@ -66,7 +66,7 @@ from fvla_drake.data.lerobot_v3 import (
     atomic_write_bytes,
     episode_index_for,
 )
-from fvla_drake.data.quaternion import quat_canonical, quat_conj, quat_mul, quat_normalize
+from fvla_drake.data.quaternion import orientation_canonical, quat_canonical, quat_conj, quat_mul, quat_normalize
 from fvla_drake.policy.labels import PAPER_ALPHA, PAPER_LAMBDA, orientation_alignment, transition_label
 from fvla_drake.tasks import TASK_NAMES
 
@@ -90,6 +90,11 @@ GENERATION_LOG_PATH = "meta/generation_log.jsonl"
 GENERATION_CONFIG_PATH = f"{JOURNAL_DIR}/generate.json"
 GENERATION_ENTRIES_DIR = f"{JOURNAL_DIR}/generate"
 CONFIG_FORMAT = 1
+
+END_TRANSITION_WARN_BELOW = 0.9
+"""A subtask whose s_hat_t at its last frame is below this is reported (generation log, summary):
+the force-prompt supervisor advances when the predicted s_t reaches 0.9 (its default
+threshold), so a policy trained on such labels may never leave that subtask."""
 
 _TIME_TOL_S = 1e-6
 """Tolerance on recorded frame times against frame_index / fps, s."""
@@ -187,6 +192,25 @@ def subtask_transition_label(
     if dwell_fraction is not None:
         s = s * np.clip(np.asarray(dwell_fraction, np.float64), 0.0, 1.0)
     return np.clip(s, 0.0, 1.0)
+
+
+MIN_END_FORCE_N = 0.5
+"""Lower bound of m, the force at which a contact subtask's force factor reaches 1 (N)."""
+
+
+def subtask_force_range(subtask: Any, end_wrench: np.ndarray) -> tuple[float, float]:
+    """[n, m] of the force term of a contact subtask, from the recorded episode itself.
+
+    The paper computes s_hat_t "based on the observed quantities", with subtask boundaries
+    annotated offline. We do the same: a subtask's goal is what the demonstrator reached at the
+    subtask's last frame: its pose (goal position and orientation) and its contact force,
+    m = ||f|| there (at least MIN_END_FORCE_N), n = the task's lower bound. So s_hat_t is exactly 1
+    (times the hold fraction) on the frame that completes the subtask, whatever threshold the
+    demonstrator used to decide it, and rises towards it as the pose and force approach the goal.
+    """
+    n = float(subtask.force_range_N[0])
+    m = max(float(np.linalg.norm(np.asarray(end_wrench, np.float64)[:3])), n + MIN_END_FORCE_N)
+    return n, m
 
 
 def label_sources(expert_transition: np.ndarray, subtask_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -312,12 +336,13 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
                            metadata: dict[str, Any] | None = None) -> Episode:
     """Convert one recorded trial (`run_episode(..., record=True)`) to an `Episode`.
 
-    - state = [p_WE, q_WE (unit, w >= 0), gripper opening]; force = the frame's contact wrench;
+    - state = [p_WE, q_WE (unit, in the reference hemisphere), gripper opening]; force = the frame's contact wrench;
       force_history from the 300 Hz log (`force_history_from_log`);
     - action = `relative_action` of the demonstrator's absolute command;
     - subtask_index and force_prompt = the supervisor's (checked against the task's prompts);
-    - transition = s_hat_t of the frame's subtask (`subtask_transition_label`, with the goal
-      from `label_sources`; the dwell fraction of a subtask the demonstrator has finished is 1);
+    - transition = s_hat_t of the frame's subtask (`subtask_transition_label`), its goal the pose
+      and contact force at the subtask's last frame (`subtask_force_range`, offline labelling as
+      in the paper), the hold fraction from the demonstrator (`label_sources`; 1 once finished);
     - frames after the supervisor has passed the last subtask (no current subtask) are dropped.
 
     Args:
@@ -356,7 +381,7 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
 
     ee = _stack(frames, "ee_pose", 7)
     p = ee[:, 0:3]
-    q = quat_canonical(quat_normalize(ee[:, 3:7]))
+    q = orientation_canonical(quat_normalize(ee[:, 3:7]))
     grip = _stack(frames, "gripper_opening", 1)
     wrench = _stack(frames, "contact_wrench", 6)
     action_abs = _stack(frames, "action", 14)
@@ -377,15 +402,14 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
     for s in np.unique(sub):
         rows = np.flatnonzero(sub == s)
         st = subtasks[int(s)]
-        lab = label[source[rows]]
-        if not np.allclose(lab[:, 7:9], np.asarray(st.force_range_N, np.float64)):
-            raise ValueError(f"label: the demonstrator's force range {lab[0, 7:9].tolist()} for "
-                             f"subtask {int(s)} differs from the task's {list(st.force_range_N)}")
-        dwell = np.where(completed[rows], 1.0, lab[:, 9]) if st.dwell_s > 0 else None
+        end = rows[-1]
+        goal_p = np.repeat(p[end:end + 1], len(rows), axis=0)
+        goal_q = np.repeat(q[end:end + 1], len(rows), axis=0)
+        force_range = subtask_force_range(st, wrench[end])
+        dwell = np.where(completed[rows], 1.0, label[source[rows], 9]) if st.dwell_s > 0 else None
         s_hat[rows] = subtask_transition_label(
-            p[rows], q[rows], wrench[rows], lab[:, 0:3], lab[:, 3:7],
-            contact=st.contact, force_range_N=st.force_range_N, dwell_fraction=dwell)
-
+            p[rows], q[rows], wrench[rows], goal_p, goal_q,
+            contact=st.contact, force_range_N=force_range, dwell_fraction=dwell)
     images = {}
     for cam in spec.cameras:
         key = f"image_{cam}"
@@ -395,6 +419,8 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
 
     meta = dict(metadata or {})
     meta["frames_trimmed"] = int(trimmed)
+    ends = transition_at_subtask_ends(s_hat.astype(np.float32), sub)  # as stored
+    meta["min_transition_at_subtask_end"] = round(min(ends.values()), 6)
     return Episode.from_raw(
         images=images,
         state=np.concatenate([p, q, grip], axis=1),
@@ -411,6 +437,13 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
         success=bool(result.summary["success"]),
         metadata=meta,
     )
+
+
+def transition_at_subtask_ends(transition: np.ndarray, subtask_index: np.ndarray) -> dict[int, float]:
+    """s_hat_t at the last frame of each subtask of an episode: {subtask: value}."""
+    sub = np.asarray(subtask_index).reshape(-1)
+    s_hat = np.asarray(transition, np.float64).reshape(-1)
+    return {int(s): float(s_hat[np.flatnonzero(sub == s)[-1]]) for s in np.unique(sub)}
 
 
 # ---------------------------------------------------------------------------- JSON helpers
@@ -538,6 +571,9 @@ def generate_episode(job: EpisodeJob) -> dict[str, Any]:
         "tried_seeds": tried_seeds,
         "frames": episode.length,
         "frames_trimmed": int(episode.metadata["frames_trimmed"]),
+        "transition_at_subtask_end": [
+            round(v, 6) for _, v in sorted(transition_at_subtask_ends(episode.transition,
+                                                                      episode.subtask_index).items())],
         "attempts": attempts,
     }
     path = entry_path(root, index)
@@ -608,9 +644,9 @@ def _prepare_output(root: Path, config: GenerationConfig, resume: bool) -> LeRob
         raise GenerationUsageError(f"cannot resume {root}: {exc}") from exc
 
 
-def _write_generation_log(root: Path, n_episodes: int) -> Path:
-    """Assemble meta/generation_log.jsonl from the journal entries, in episode order."""
-    lines = []
+def _write_generation_log(root: Path, n_episodes: int) -> list[dict[str, Any]]:
+    """Assemble meta/generation_log.jsonl from the journal entries, in episode order; return them."""
+    entries, lines = [], []
     for i in range(n_episodes):
         path = entry_path(root, i)
         try:
@@ -618,10 +654,10 @@ def _write_generation_log(root: Path, n_episodes: int) -> Path:
         except (OSError, json.JSONDecodeError) as exc:
             raise DatasetError(f"generation log entry missing or unreadable ({exc}); delete the "
                                f"episode's record and rerun with --resume", i, path) from exc
+        entries.append(entry)
         lines.append(_json_line(entry))
-    out = root / GENERATION_LOG_PATH
-    atomic_write_bytes(out, ("\n".join(lines) + "\n").encode())
-    return out
+    atomic_write_bytes(root / GENERATION_LOG_PATH, ("\n".join(lines) + "\n").encode())
+    return entries
 
 
 def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: int = 1,
@@ -654,9 +690,11 @@ def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: in
     if pending:
         results = _run_pool(pending, workers, total=len(jobs), progress=progress)
     info = writer.finalize(expected_episodes=config.total_episodes)
-    _write_generation_log(root, config.total_episodes)
+    entries = _write_generation_log(root, config.total_episodes)
     wall = time.perf_counter() - wall0
     generated = [r for r in results if not r.get("skipped")]
+    low = sorted({e["task"] for e in entries
+                  if min(e.get("transition_at_subtask_end") or [1.0]) < END_TRANSITION_WARN_BELOW})
     return {
         "out": str(root),
         "episodes": info["total_episodes"],
@@ -666,6 +704,13 @@ def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: in
         "workers": min(workers, max(1, len(pending))),
         "wall_s": round(wall, 3),
         "episodes_per_hour": round(len(generated) / wall * 3600.0, 1) if generated else None,
+        "mean_trial_wall_s": (round(sum(r["sim_wall_s"] for r in generated) / len(generated), 3)
+                              if generated else None),
+        "mean_episode_wall_s": (round(sum(r["wall_s"] for r in generated) / len(generated), 3)
+                                if generated else None),
+        "low_end_transition_episodes": sum(
+            min(e.get("transition_at_subtask_end") or [1.0]) < END_TRANSITION_WARN_BELOW for e in entries),
+        "low_end_transition_tasks": low,
         "episode_timings": [{k: r[k] for k in ("episode_index", "task", "seed", "tries", "frames",
                                                 "sim_wall_s", "wall_s")} for r in generated],
     }
@@ -694,9 +739,8 @@ def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool) 
             except BrokenProcessPool as exc:
                 if error is None:
                     error = GenerationError(
-                        f"a worker process died while generating (task {job.task_name}, episode "
-                        f"{job.episode_in_task}; killed or out of memory?): {exc}; the committed "
-                        "episodes are kept, rerun with --resume")
+                        f"a worker process died while episodes were running (killed, or out of "
+                        f"memory?): {str(exc).rstrip('.')}; the committed episodes are kept, rerun with --resume")
                 continue
             except Exception as exc:  # noqa: BLE001 - reported once, the rest cancelled
                 if error is None:
@@ -802,6 +846,12 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 130
     summary.pop("episode_timings")
+    if summary["low_end_transition_episodes"]:
+        print(f"warning: {summary['low_end_transition_episodes']} episodes "
+              f"({', '.join(summary['low_end_transition_tasks'])}) end a subtask with s_hat_t < "
+              f"{END_TRANSITION_WARN_BELOW} (see 'transition_at_subtask_end' in "
+              f"{GENERATION_LOG_PATH}): a policy trained on them may not advance that subtask",
+              file=sys.stderr)
     print(json.dumps(summary))
     return 0
 

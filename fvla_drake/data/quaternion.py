@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from fvla_drake.config import ORIENTATION_HEMISPHERE_REF
+
 QUAT_NORM_TOL = 1e-3
 """Largest accepted | ||q|| - 1 | for a quaternion written into data (float32 round-off of a
 normalised quaternion is about 1e-7; 1e-3 rejects anything that was never normalised)."""
@@ -44,6 +46,14 @@ def quat_canonical(q: np.ndarray) -> np.ndarray:
     return q * sign
 
 
+def orientation_canonical(q: np.ndarray) -> np.ndarray:
+    """Absolute orientations with q . ORIENTATION_HEMISPHERE_REF >= 0 (config.py says why)."""
+    q = np.asarray(q)
+    ref = np.asarray(ORIENTATION_HEMISPHERE_REF, dtype=q.dtype)
+    sign = np.where((q * ref).sum(axis=-1, keepdims=True) < 0.0, -1.0, 1.0).astype(q.dtype)
+    return q * sign
+
+
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit-norm copies of `[..., 4]` quaternions."""
     q = np.asarray(q)
@@ -57,8 +67,9 @@ def quat_from_axis_angle(axis: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:
     return np.concatenate([np.cos(half), np.sin(half) * axis], axis=-1)
 
 
-def quat_check(q: np.ndarray, name: str) -> None:
-    """Raise ValueError naming `name` unless every quaternion is unit norm with w >= 0."""
+def quat_check(q: np.ndarray, name: str, absolute: bool = False) -> None:
+    """Raise ValueError naming `name` unless every quaternion is unit norm and canonical: w >= 0
+    for relative rotations, q . ORIENTATION_HEMISPHERE_REF >= 0 for `absolute` orientations."""
     norms = np.linalg.norm(np.asarray(q, dtype=np.float64), axis=-1)
     bad = np.abs(norms - 1.0) > QUAT_NORM_TOL
     if np.any(bad):
@@ -67,10 +78,18 @@ def quat_check(q: np.ndarray, name: str) -> None:
             f"{name}: quaternion at frame {i} has norm {norms.flat[i]:.6f}, expected 1 "
             f"(tolerance {QUAT_NORM_TOL})"
         )
+    if absolute:
+        dot = (np.asarray(q, np.float64) * np.asarray(ORIENTATION_HEMISPHERE_REF)).sum(axis=-1)
+        neg = dot < -QUAT_W_TOL
+        if np.any(neg):
+            i = int(np.argmax(neg))
+            raise ValueError(f"{name}: orientation at frame {i} is not in the reference hemisphere "
+                             f"(q . ref = {dot.flat[i]:.6f} < 0; use orientation_canonical)")
+        return
     neg = np.asarray(q)[..., 0] < -QUAT_W_TOL
     if np.any(neg):
         i = int(np.argmax(neg))
         raise ValueError(
             f"{name}: quaternion at frame {i} has w = {np.asarray(q)[..., 0].flat[i]:.6f} < 0; "
-            "data quaternions are written with w >= 0 (use quat_canonical)"
+            "relative rotations are written with w >= 0 (use quat_canonical)"
         )

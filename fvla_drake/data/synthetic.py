@@ -12,7 +12,8 @@ import numpy as np
 
 from fvla_drake.config import CAMERA_NAMES, GRIPPER_MAX_OPENING_M, RATES
 from fvla_drake.data.episode import Episode
-from fvla_drake.data.quaternion import quat_canonical, quat_conj, quat_from_axis_angle, quat_mul
+from fvla_drake.data.quaternion import (orientation_canonical, quat_canonical, quat_conj, quat_from_axis_angle,
+                                        quat_mul)
 
 PHASES = ("approach", "press", "wipe", "lift", "adjust")
 PHASE_FRACTIONS = (0.2, 0.2, 0.25, 0.15, 0.2)
@@ -118,7 +119,7 @@ def make_synthetic_episode(
 
     yaw = 0.3 * np.sin(2 * np.pi * u_frame) + 0.1 * rng.standard_normal()
     q_down = quat_from_axis_angle(np.array([1.0, 0.0, 0.0]), np.pi - 0.2)
-    q = quat_canonical(quat_mul(quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), yaw), q_down))
+    q = orientation_canonical(quat_mul(quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), yaw), q_down))
     state = np.concatenate([pos, q, grip[:, None]], axis=1)
 
     nxt = np.minimum(np.arange(length) + 1, length - 1)

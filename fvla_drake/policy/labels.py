@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from fvla_drake.config import ORIENTATION_HEMISPHERE_REF
 from fvla_drake.policy.configuration import ACP_ACTION_DIM
 
 ArrayLike = Any
@@ -224,14 +225,15 @@ def chunk_to_absolute(action: ArrayLike, state: ArrayLike) -> dict[str, np.ndarr
         state: the state at the chunk's first frame, [..., 8] = [p_WE (3); q_WE (4); opening].
 
     Returns:
-        dict with p_WE [..., H, 3] (m), q_WE [..., H, 4] (unit, w >= 0), wrench_S [..., H, 6]
+        dict with p_WE [..., H, 3] (m), q_WE [..., H, 4] (unit, reference hemisphere), wrench_S [..., H, 6]
         (target contact wrench, N / Nm, frame S), gripper [..., H] (m).
     """
     a = np.asarray(action, dtype=np.float64)
     s = np.asarray(state, dtype=np.float64)[..., None, :]
     p = s[..., 0:3] + a[..., 0:3]
     q = quat_normalize(quat_multiply(quat_normalize(a[..., 3:7]), quat_normalize(s[..., 3:7])))
-    q = np.where(q[..., :1] < 0, -q, q)
+    ref = np.asarray(ORIENTATION_HEMISPHERE_REF)
+    q = np.where((q * ref).sum(-1, keepdims=True) < 0, -q, q)
     return {"p_WE": p, "q_WE": q, "wrench_S": a[..., 7:13], "gripper": a[..., 13]}
 
 

@@ -107,6 +107,7 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
     config = dataclasses.replace(
         base, cameras=(base.cameras if (cameras or record or learned) else []), initial_q=tuple(q0),
         initial_gripper_opening=task.gripper_opening, meshcat=html is not None,
+        ft_sensor=dataclasses.replace(base.ft_sensor, seed=int(seed)),     # each trial its own noise
         controller=dataclasses.replace(base.controller, nominal_posture=tuple(q0)))
     station = build_station(config, add_objects=lambda plant, parser: task.add_objects(plant, parser, instance),
                             add_systems=lambda builder, parts: task.add_systems(builder, parts, instance))
