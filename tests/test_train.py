@@ -1,0 +1,268 @@
+"""The training command (fvla_drake/train.py): outputs and checkpoint layout, EMA export,
+bit-exact --resume, refused resumes, the schedule, the data order, and DDP with 2 gloo
+processes under torchrun.
+
+Tiny synthetic data: 3 episodes of 40-42 frames, 32 x 32 views; the variant's tiny config;
+global batch 16 (7 steps per epoch, so the longer runs cross an epoch boundary).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from fvla_drake import train as T
+from fvla_drake.data.augment import ImageAugmentation
+from fvla_drake.data.lerobot_v3 import DatasetSpec, LeRobotV3Writer
+from fvla_drake.data.reader import LeRobotV3Dataset
+from fvla_drake.data.synthetic import make_synthetic_episode
+from fvla_drake.policy import load_pretrained
+
+REPO = Path(__file__).resolve().parents[1]
+TASKS = ("press_bottle", "clean_board", "assemble_gears")
+IMAGE = (32, 32)
+BATCH = 16
+DDP_LOSS_RTOL = 1e-2
+"""2 gloo processes vs 1 process, same global batch, same noise: each rank normalises its masked
+flow loss by its own count of valid (non-padded) steps, and the MoE load-balancing loss is a
+batch statistic, so DDP's mean of the rank losses (and gradients) is not exactly the global
+batch's. Measured on this heavily padded set (30-step chunks in 40-frame episodes): 0.002 % at
+step 1, 0.11 % and 0.17 % at steps 2 and 3. The step-1 loss is also checked exactly against the
+mean of the per-rank losses computed in this process."""
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("train_data") / "ds"
+    writer = LeRobotV3Writer(root, DatasetSpec(image_shape=IMAGE))
+    for i, task in enumerate(TASKS):
+        writer.write_episode(make_synthetic_episode(task, seed=i, length=40 + i, image_shape=IMAGE), i)
+    writer.finalize(expected_episodes=len(TASKS))
+    return root
+
+
+def make_cfg(data: Path, out: Path, **kw) -> T.TrainConfig:
+    base = dict(variant="forcevla2", data=data, out=out, tiny=True, steps=6, batch_size=BATCH, warmup=2,
+                save_every=3, log_every=1, num_workers=0, device="cpu", progress=False)
+    base.update(kw)
+    return T.TrainConfig(**base)
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+DETERMINISTIC_COLUMNS = ("step", "loss", "flow_loss", "transition_loss", "moe_aux_loss", "lr", "grad_norm", "epoch")
+
+
+# ----------------------------------------------------------------------------- pure parts
+def test_schedule_warmup_then_cosine_to_final_ratio():
+    f = T.WarmupCosine(warmup=4, decay_steps=20, final_ratio=0.1)
+    assert [f(s) for s in range(4)] == pytest.approx([0.2, 0.4, 0.6, 0.8])
+    assert f(4) == pytest.approx(1.0)
+    assert f(12) == pytest.approx(0.1 + 0.9 * 0.5)
+    assert f(20) == pytest.approx(0.1) and f(25) == pytest.approx(0.1)
+    decay = [f(s) for s in range(4, 21)]
+    assert all(a >= b for a, b in zip(decay, decay[1:]))
+
+
+def test_ema_update_rule():
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3, 2)
+    ema = T.EMA(net, 0.99)
+    old = {n: p.detach().clone() for n, p in net.named_parameters()}
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(1.0)
+    ema.update(net)
+    for n, p in net.named_parameters():
+        torch.testing.assert_close(ema.shadow[n], 0.99 * old[n] + 0.01 * p.detach())
+    assert ema.num_updates == 1
+
+
+def test_batch_plan_is_seeded_and_shards_the_global_batch():
+    plan = T.BatchPlan(100, 8, seed=42)
+    assert plan.steps_per_epoch == 12 and plan.position(25) == (2, 1)
+    e0, e1 = plan.epoch_batches(0), plan.epoch_batches(1)
+    assert e0 == T.BatchPlan(100, 8, seed=42).epoch_batches(0)
+    assert e0 != e1 and e0 != T.BatchPlan(100, 8, seed=43).epoch_batches(0)
+    flat = sum(e0, [])
+    assert len(set(flat)) == len(flat) == 96  # a permutation, the tail of < 1 batch dropped
+    shards = [T.BatchPlan(100, 8, seed=42, rank=r, world_size=2).epoch_batches(0) for r in range(2)]
+    assert all(len(b) == 4 for b in shards[0])
+    assert [a + b for a, b in zip(*shards)] == e0  # rank r takes the r-th contiguous half
+    with pytest.raises(T.TrainingError, match="not divisible"):
+        T.BatchPlan(100, 8, seed=0, rank=0, world_size=3)
+    with pytest.raises(T.TrainingError, match="fewer than one batch"):
+        T.BatchPlan(5, 8, seed=0)
+
+
+# ----------------------------------------------------------------------------- one run
+def test_run_writes_checkpoints_final_log_and_plot(dataset, tmp_path):
+    out = tmp_path / "run"
+    rc = T.main(["--config", "forcevla2", "--tiny", "--data", str(dataset), "--out", str(out), "--steps", "4",
+                 "--batch-size", str(BATCH), "--warmup", "1", "--save-every", "2", "--log-every", "1",
+                 "--num-workers", "0", "--device", "cpu", "--no-progress"])
+    assert rc == 0
+    ck = out / T.CHECKPOINTS_DIR
+    assert sorted(p.name for p in ck.iterdir()) == ["last", "step_000002", "step_000004"]  # no temp dirs
+    assert os.readlink(ck / "last") == "step_000004"
+    for name in ("step_000002", "step_000004"):
+        assert load_pretrained(ck / name, variant="forcevla2").config.image_size == 32
+    state = torch.load(ck / "step_000004" / T.TRAINING_STATE_FILE, weights_only=True)
+    assert state["step"] == 4 and state["data"]["samples_seen"] == 4 * BATCH
+    assert {"model", "optimizer", "scheduler", "ema", "rng", "data", "run"} <= set(state)
+
+    # the exported weights are the EMA, not the raw weights
+    final = load_file(out / T.FINAL_DIR / "model.safetensors")
+    shadow = state["ema"]["shadow"]
+    assert all(torch.equal(final[k], shadow[k]) for k in shadow)
+    assert any(not torch.equal(final[k], state["model"][k]) for k in shadow)
+    assert all(torch.equal(final[k], load_file(ck / "step_000004" / "model.safetensors")[k]) for k in final)
+
+    # statistics and tokenizer from the dataset
+    policy = load_pretrained(out / T.FINAL_DIR)
+    ds = LeRobotV3Dataset(dataset, frame_cache="lru", load_frames=False)
+    np.testing.assert_allclose(policy.stats["action"]["mean"], ds.action_chunk_stats()["mean"])
+    np.testing.assert_allclose(policy.stats["observation.state"]["std"], ds.stats["observation.state"]["std"])
+    tok = policy.tokenizer
+    for prompt in [*ds.tasks, *ds.force_prompts]:
+        assert tok.unk_id not in tok.encode(prompt), prompt
+
+    rows = read_csv(out / T.LOSS_CSV)
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
+    header = list(rows[0])
+    assert header[:3] == ["step", "loss", "flow_loss"]
+    assert {"transition_loss", "moe_aux_loss", "gate_visual", "lr", "grad_norm", "samples_per_s", "step_s",
+            "data_s"} <= set(header)
+    assert all(math.isfinite(float(r["loss"])) and float(r["samples_per_s"]) > 0 for r in rows)
+    assert float(rows[0]["lr"]) == pytest.approx(0.5 * 3e-4)  # warm-up 1: update 1 at peak / 2
+    assert (out / T.LOSS_PNG).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    doc = json.loads((out / T.RUN_CONFIG_FILE).read_text())
+    assert doc["train"]["seed"] == 42 and doc["policy"]["variant"] == "forcevla2"
+    assert doc["policy"]["ema_decay"] == 0.99 and doc["dataset"]["frames"] == len(ds)
+
+
+# ----------------------------------------------------------------------------- resume
+def _assert_same_state(a: dict, b: dict) -> None:
+    assert a["step"] == b["step"]
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    for k in a["ema"]["shadow"]:
+        assert torch.equal(a["ema"]["shadow"][k], b["ema"]["shadow"][k]), k
+    for i, s in a["optimizer"]["state"].items():
+        for name, t in s.items():
+            assert torch.equal(t, b["optimizer"]["state"][i][name]), (i, name)
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"]
+
+
+def test_resume_equals_uninterrupted_run_bit_for_bit(dataset, tmp_path):
+    steps = 10  # crosses the epoch boundary at step 7
+    T.train(make_cfg(dataset, tmp_path / "a", steps=steps, save_every=5))
+    T.train(make_cfg(dataset, tmp_path / "b", steps=steps, save_every=5, stop_after=4, num_workers=1))
+    assert not (tmp_path / "b" / T.FINAL_DIR).exists()
+    assert T.last_checkpoint(tmp_path / "b").name == "step_000004"
+    T.train(make_cfg(dataset, tmp_path / "b", steps=steps, save_every=5, resume=True))
+
+    name = T.step_dir_name(steps)
+    sa, sb = (torch.load(tmp_path / r / T.CHECKPOINTS_DIR / name / T.TRAINING_STATE_FILE, weights_only=True)
+              for r in ("a", "b"))
+    _assert_same_state(sa, sb)
+    fa, fb = (load_file(tmp_path / r / T.FINAL_DIR / "model.safetensors") for r in ("a", "b"))
+    assert fa.keys() == fb.keys() and all(torch.equal(fa[k], fb[k]) for k in fa)
+    ra, rb = read_csv(tmp_path / "a" / T.LOSS_CSV), read_csv(tmp_path / "b" / T.LOSS_CSV)
+    assert len(ra) == len(rb) == steps
+    assert [[r[c] for c in DETERMINISTIC_COLUMNS] for r in ra] == [[r[c] for c in DETERMINISTIC_COLUMNS] for r in rb]
+
+
+def test_resume_refuses_what_is_not_a_continuation(dataset, tmp_path):
+    out = tmp_path / "run"
+    T.train(make_cfg(dataset, out, steps=2, save_every=2))
+    with pytest.raises(T.TrainingError, match="already holds a run; pass --resume"):
+        T.train(make_cfg(dataset, out, steps=2))
+    with pytest.raises(T.TrainingError, match="no checkpoint to resume"):
+        T.train(make_cfg(dataset, tmp_path / "empty", resume=True))
+    cases = [
+        (dict(variant="pi0"), "trained with --config forcevla2, not --config pi0"),
+        (dict(overrides={"vlm_depth": 2}), r"vlm_depth: checkpoint 1, now 2"),
+        (dict(lr=1e-3), r"optimizer_lr: checkpoint 0.0003, now 0.001"),
+        (dict(batch_size=8), r"batch_size: checkpoint 16, now 8"),
+        (dict(steps=4), r"decay_steps: checkpoint 2, now 4.*--decay-steps"),
+    ]
+    for change, message in cases:
+        kw = dict(steps=2, save_every=2, resume=True)
+        kw.update(change)
+        with pytest.raises(T.TrainingError, match=message):
+            T.train(make_cfg(dataset, out, **kw))
+    # the same run extended: allowed once the schedule length is fixed
+    T.train(make_cfg(dataset, out, steps=3, decay_steps=2, save_every=2, resume=True))
+    assert T.last_checkpoint(out).name == "step_000003"
+    # the CLI reports the mismatch and exits with 2
+    rc = T.main(["--config", "pi0", "--tiny", "--data", str(dataset), "--out", str(out), "--resume",
+                 "--batch-size", str(BATCH), "--no-progress"])
+    assert rc == 2
+
+
+# ----------------------------------------------------------------------------- DDP
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rank_losses_of_first_step(dataset: Path, cfg: T.TrainConfig, world: int) -> list[float]:
+    """Each rank's loss at step 1, computed in this process (the reference of DDP's semantics)."""
+    ds = LeRobotV3Dataset(dataset, frame_cache="lru", transform=ImageAugmentation(), seed=cfg.seed)
+    policy = T._build_fresh(cfg, ds, cfg.policy_config())
+    policy.train()
+    losses = []
+    for rank in range(world):
+        plan = T.BatchPlan(len(ds), cfg.batch_size, cfg.seed, rank, world)
+        ds.set_epoch(0)
+        batch = torch.utils.data.default_collate([ds[i] for i in plan.epoch_batches(0)[0]])
+        torch.manual_seed(T.derive_seed(cfg.seed, T._STREAM_TORCH, 0, rank))
+        noise, t = T.flow_sample(policy, plan, 0, torch.device("cpu"))
+        with torch.no_grad():
+            losses.append(float(policy(batch, noise=noise, time=t)[0]))
+    return losses
+
+
+def test_ddp_two_gloo_processes_match_one_process(dataset, tmp_path):
+    steps = 3
+    args = ["--config", "forcevla2", "--tiny", "--data", str(dataset), "--steps", str(steps), "--batch-size",
+            str(BATCH), "--warmup", "1", "--save-every", str(steps), "--log-every", "1", "--num-workers", "0",
+            "--device", "cpu", "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc-per-node", "2",
+           "--master-addr", "127.0.0.1", "--master-port", str(_free_port()),
+           "-m", "fvla_drake.train", *args, "--out", str(tmp_path / "ddp")]
+    proc = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    ddp = tmp_path / "ddp"
+    assert T.last_checkpoint(ddp).name == T.step_dir_name(steps)
+    assert load_pretrained(ddp / T.FINAL_DIR).config.variant == "forcevla2"
+    state = torch.load(ddp / T.CHECKPOINTS_DIR / T.step_dir_name(steps) / T.TRAINING_STATE_FILE, weights_only=True)
+    assert state["world_size"] == 2
+
+    assert T.main([*args, "--out", str(tmp_path / "one")]) == 0
+    r2, r1 = read_csv(ddp / T.LOSS_CSV), read_csv(tmp_path / "one" / T.LOSS_CSV)
+    assert len(r2) == len(r1) == steps
+    l2, l1 = (np.array([float(r["loss"]) for r in rows]) for rows in (r2, r1))
+    np.testing.assert_allclose(l2, l1, rtol=DDP_LOSS_RTOL)
+    assert [r["lr"] for r in r2] == [r["lr"] for r in r1]
+    # step 1 is exact: the mean of the two ranks' losses on their halves of the global batch
+    cfg = make_cfg(dataset, tmp_path / "unused", steps=steps, warmup=1)
+    assert l2[0] == pytest.approx(float(np.mean(_rank_losses_of_first_step(dataset, cfg, 2))), rel=1e-5)
+    assert l1[0] == pytest.approx(_rank_losses_of_first_step(dataset, cfg, 1)[0], rel=1e-5)
