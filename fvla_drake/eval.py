@@ -43,9 +43,9 @@ def _init_worker(policy_name: str, execution: dict) -> None:
 
 
 def _run_trial(job: tuple) -> dict:
-    task, seed, perturb, html = job
+    task, seed, perturb, html, limit = job
     from fvla_drake.tasks.runner import run_episode
-    r = run_episode(task, seed, policy=_WORKER_POLICY, perturb=perturb, html=html)
+    r = run_episode(task, seed, policy=_WORKER_POLICY, perturb=perturb, html=html, time_limit_s=limit)
     s = dict(r.summary)
     s["policy"] = _WORKER_POLICY if isinstance(_WORKER_POLICY, str) else _WORKER_POLICY.name
     s["details"] = {k: (float(v) if isinstance(v, (int, float)) or hasattr(v, "__float__") else v)
@@ -99,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--temporal-ensemble", action="store_true")
     p.add_argument("--html-failures", action="store_true", help="write an HTML replay of every failed trial")
     p.add_argument("--name", default=None, help="row name in the table (default: the policy)")
+    p.add_argument("--time-limit", type=float, default=None, help="override the tasks' time limits, s (smoke tests)")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
@@ -137,7 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     elif log.exists():
         log.unlink()
     seeds = range(args.seed_start, args.seed_start + args.trials)
-    jobs = [(t, s, args.perturb, None) for t in tasks for s in seeds if (t, s) not in done]
+    if args.time_limit is not None and not args.time_limit > 0:
+        p.error("--time-limit must be > 0")
+    jobs = [(t, s, args.perturb, None, args.time_limit) for t in tasks for s in seeds if (t, s) not in done]
 
     from tqdm import tqdm
     t0 = time.perf_counter()
@@ -164,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         for e in episodes:
             if not e["success"]:
                 path = args.out / "replays" / f"{e['task']}_seed{e['seed']}.html"
-                _run_trial((e["task"], e["seed"], args.perturb, path))
+                _run_trial((e["task"], e["seed"], args.perturb, path, args.time_limit))
                 e["html"] = str(path)
     summary = summarize(episodes, tasks)
     summary.update({"policy": args.policy, "perturb": args.perturb, "trials_per_task": args.trials,
