@@ -19,6 +19,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from fvla_drake.config import ORIENTATION_HEMISPHERE_REF
 import pytest
 
 from fvla_drake.data.generate import (
@@ -111,10 +113,11 @@ def test_dataset_matches_an_independent_recording(reference):
     assert ep.length == len(frames)
     ee = np.stack([f["ee_pose"] for f in frames])
 
-    # state = [p, q (w >= 0), gripper]
+    # state = [p, q (reference hemisphere: q . q_ref >= 0, docs/conventions.md), gripper]
     np.testing.assert_allclose(ep.state[:, 0:3], ee[:, 0:3], atol=1e-6)
     assert_same_rotations(ep.state[:, 3:7], ee[:, 3:7], atol=1e-6)
-    assert np.all(ep.state[:, 3] >= 0.0)
+    assert np.all(ep.state[:, 3:7] @ np.asarray(ORIENTATION_HEMISPHERE_REF) >= 0.0)
+    assert np.all(np.abs(np.diff(ep.state[:, 3:7], axis=0)).max(axis=1) < 0.1)    # no sign flips
     np.testing.assert_allclose(ep.state[:, 7], [f["gripper_opening"][0] for f in frames], atol=1e-7)
 
     # force = the frame's contact wrench; history = the 30 sensor samples up to the frame
