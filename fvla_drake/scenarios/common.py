@@ -10,6 +10,11 @@ from pathlib import Path
 from fvla_drake.tasks import TASK_NAMES
 
 
+def task_perturbations(task_name: str) -> tuple[str, ...]:
+    from fvla_drake.tasks import get_task
+    return tuple(get_task(task_name).perturbations)
+
+
 def build_parser(task_name: str) -> argparse.ArgumentParser:
     from fvla_drake.tasks import get_task
     task = get_task(task_name)
@@ -20,7 +25,7 @@ def build_parser(task_name: str) -> argparse.ArgumentParser:
     p.add_argument("--policy", default="expert",
                    help="'expert' (the scripted hybrid force-position demonstrator) or a checkpoint directory")
     p.add_argument("--seed", type=int, default=0, help="trial seed: object poses and hidden parameters (default 0)")
-    p.add_argument("--perturb", default=None, choices=list(task.perturbations) or None,
+    p.add_argument("--perturb", default=None,
                    help="opt-in perturbation: " + (", ".join(task.perturbations) or "none for this task"))
     p.add_argument("--html", type=Path, default=None, help="replay path (default out/<task>_seed<seed>.html)")
     p.add_argument("--no-html", action="store_true", help="do not record a replay")
@@ -38,6 +43,9 @@ def main(task_name: str, argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
+    if args.perturb is not None and args.perturb not in task_perturbations(task_name):
+        parser.error(f"task '{task_name}' has no perturbation '{args.perturb}'; it has: "
+                     f"{', '.join(task_perturbations(task_name)) or 'none'}")
     from fvla_drake.tasks import get_task
     from fvla_drake.tasks.runner import run_episode
     task = get_task(task_name)

@@ -205,12 +205,12 @@ class ForcePath(Primitive):
         self._i = 0
 
     def step(self, obs, target, dt):
+        last = self._i == len(self.waypoints) - 1
         goal = self.waypoints[self._i]
         pose, reached = _advance_pose(target, goal, self.speed * dt, self.ang_speed * dt)
-        if reached and self._i < len(self.waypoints) - 1:
+        if reached and not last:
             self._i += 1
-        done = reached and self._i == len(self.waypoints) - 1
-        return Command(pose, np.array([0, 0, -self.force, 0, 0, 0])), done
+        return Command(pose, np.array([0, 0, -self.force, 0, 0, 0])), reached and last
 
 
 @dataclass
@@ -369,79 +369,38 @@ class SurfacePath(Primitive):
 
     Progress along the path is measured in the plane normal to the tool axis when the force axis
     is active: the pose target's component along that axis follows the measured tool (see
-    ScriptedExpert), so a waypoint's height on the force axis is never waited for. Done once the
-    last waypoint has been reached (the final segment is travelled too).
-
-    Face alignment (`align_gain` > 0, pressing only): a flat tool face (a sponge) that meets a
-    surface tilted from the plan touches it along one edge; the contact torque about the face's
-    centre F then says which way. Each step, while pressing, the tool turns about its own x and y
-    axes (those of `align_axes`) by `align_gain` rad per N m of that torque, at most
-    `align_step_rad` per step and `align_limit_rad` in all, about the face's centre (so the face
-    stays where it touches): the yielding wrist of an operator who feels the sponge rock.
-    `face_from_sensor_m` and `face_from_tcp_m` place F on the tool axis."""
+    ScriptedExpert), so a waypoint's height on the force axis is never waited for (a surface
+    tilted from the plan would otherwise hold the path at a waypoint for ever). Done once the
+    last waypoint has been reached: unlike ForcePath, the final segment is travelled too."""
 
     def __init__(self, waypoints: Sequence[np.ndarray], force: float, speed: float = 0.05, ang_speed: float = 0.5,
-                 ramp_s: float = 0.0, align_gain: float = 0.0, align_step_rad: float = 0.006,
-                 align_limit_rad: float = 0.2, align_axes: tuple[bool, bool] = (False, True),
-                 face_from_sensor_m: float = 0.0, face_from_tcp_m: float = 0.0):
+                 ramp_s: float = 0.0):
         self.waypoints = [np.asarray(w, dtype=float) for w in waypoints]
         if not self.waypoints:
             raise ValueError("SurfacePath needs at least one waypoint")
         self.goal = self.waypoints[-1]
         self.force, self.speed, self.ang_speed, self.ramp_s = float(force), speed, ang_speed, ramp_s
-        self.align_gain, self.align_step, self.align_limit = align_gain, align_step_rad, align_limit_rad
-        self.align_axes = np.array([float(align_axes[0]), float(align_axes[1])])
-        self.p_SF = np.array([0.0, 0.0, face_from_sensor_m])
-        self.p_EF = np.array([0.0, 0.0, face_from_tcp_m])
         self._i = 0
         self._t0 = None
-        self._R_path = None
-        self._R_off = np.eye(3)
-        """The alignment's rotation, in the tool frame: R_command = R_path R_off."""
-
-    @property
-    def alignment_rad(self) -> float:
-        """How far the face alignment has turned the tool off the path's orientation."""
-        return float(np.linalg.norm(pin.log3(self._R_off)))
-
-    def start(self, obs, target):
-        self._R_path = quat_wxyz_to_matrix(target[3:])
 
     def step(self, obs, target, dt):
         if self._t0 is None:
             self._t0 = obs.t
-            self._R_path = quat_wxyz_to_matrix(target[3:])
         pressing = abs(self.force) > FORCE_AXIS_THRESHOLD_N
-        # The path pose: the command's position (where the face's pivot correction is undone)
-        # with the path's own orientation.
-        R_cmd_prev = self._R_path @ self._R_off
-        p_path = target[:3] - (self._R_path - R_cmd_prev) @ self.p_EF
-        path = np.concatenate([p_path, matrix_to_quat_wxyz(self._R_path)])
         goal = self.waypoints[self._i].copy()
         if pressing:
-            axis = self._R_path[:, 2]
-            goal[:3] = goal[:3] + axis * float(axis @ (path[:3] - goal[:3]))
-        pose, reached = _advance_pose(path, goal, self.speed * dt, self.ang_speed * dt)
+            axis = quat_wxyz_to_matrix(target[3:])[:, 2]
+            goal[:3] = goal[:3] + axis * float(axis @ (target[:3] - goal[:3]))
+        pose, reached = _advance_pose(target, goal, self.speed * dt, self.ang_speed * dt)
         done = False
         if reached:
             if self._i < len(self.waypoints) - 1:
                 self._i += 1
             else:
                 done = True
-        self._R_path = quat_wxyz_to_matrix(pose[3:])
-        if pressing and self.align_gain > 0 and obs.force_along_tool() > FORCE_AXIS_THRESHOLD_N:
-            f_S, tau_S = obs.wrench[:3], obs.wrench[3:]
-            tau_F = tau_S - np.cross(self.p_SF, f_S)              # contact torque about the face centre
-            w = np.zeros(3)
-            w[:2] = np.clip(self.align_gain * tau_F[:2] * self.align_axes, -self.align_step, self.align_step)
-            R_off = self._R_off @ pin.exp3(w)
-            if np.linalg.norm(pin.log3(R_off)) <= self.align_limit:
-                self._R_off = R_off
-        R_cmd = self._R_path @ self._R_off
-        pose[:3] = pose[:3] + (self._R_path - R_cmd) @ self.p_EF
-        pose[3:] = matrix_to_quat_wxyz(R_cmd)
+        if not pressing:
+            return Command(pose), done
         elapsed = obs.t - self._t0
         f = self.force * min(1.0, (elapsed + dt) / self.ramp_s) if self.ramp_s > 0 else self.force
         f = math.copysign(max(abs(f), 1.5 * FORCE_AXIS_THRESHOLD_N), self.force)
-        wrench = np.array([0.0, 0.0, -f, 0.0, 0.0, 0.0]) if pressing else np.zeros(6)
-        return Command(pose, wrench), done
+        return Command(pose, np.array([0.0, 0.0, -f, 0.0, 0.0, 0.0])), done
