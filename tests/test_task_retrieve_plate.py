@@ -93,7 +93,7 @@ def test_every_demonstrator_pose_is_reachable():
         for dx in (-c.lane_x - c.lane_jitter, c.lane_x + c.lane_jitter):
             for dy in (-c.lane_y_extent, c.lane_y_extent):
                 for yaw in (-math.radians(c.plate_yaw_range_deg), 0.0, math.radians(c.plate_yaw_range_deg)):
-                    for z in (task.surface_z() - 0.04, task.surface_z() + 0.16):
+                    for z in (task.surface_z() - 0.04, task.surface_z() + 0.17):
                         inverse_kinematics(model, tool_pose([p["box_x"] + dx, p["box_y"] + dy, z], yaw),
                                            np.asarray(HOME_Q))
 
@@ -241,6 +241,40 @@ def test_a_probe_that_meets_nothing_reports_its_travel_exhausted():
 def test_while_learning_a_probe_takes_a_hard_push_for_contact():
     probe, k = _run_probe([0.5, 2.0, 9.0, 9.0])
     assert probe.found and k == 2
+
+
+def _run_vertical_probe(forces, moments=None, rise=1.4, moment=None):
+    """A SandProbe moving down against the given upward forces (and moments tau_x in S) per step."""
+    probe = SandProbe([0.0, 0.0, -1.0], 0.02, 0.05, limit=10.0, rise=rise, moment=moment, moment_arm=0.16,
+                      across=False)
+    target = np.concatenate([[0.5, 0.0, 0.15], TOOL_DOWN])
+    probe.start(_obs(0.0, target[:3], [0, 0, 0]), target)
+    for k, f in enumerate(forces):
+        obs = _obs(0.1 * k, target[:3], [0.0, 0.0, f])
+        if moments is not None:
+            obs.wrench[3] = moments[k]
+        cmd, done = probe.step(obs, target, 0.1)
+        target = cmd.pose
+        if done:
+            return probe, k
+    return probe, None
+
+
+def test_a_vertical_probe_ignores_the_growing_drag_and_feels_a_rigid_edge():
+    drag = [0.3 * k for k in range(12)]               # the sand's drag grows with depth: 0.3 N a step
+    probe, k = _run_vertical_probe(drag + [drag[-1] + 2.4])
+    assert probe.found and k == 12
+    probe, k = _run_vertical_probe([0.3 * k for k in range(40)])
+    assert not probe.found                            # travel exhausted: 5 cm at 2 cm/s
+
+
+def test_a_straddling_probe_feels_one_finger_on_the_edge_by_the_moment():
+    forces = [0.2 * k for k in range(8)]
+    moments = [0.0] * 7 + [0.06]                      # 2 N on one finger, 3 cm off the centre line
+    probe, k = _run_vertical_probe(forces, moments, rise=2.0, moment=0.04)
+    assert probe.found and k == 7
+    probe, k = _run_vertical_probe(forces, [0.01] * 8, rise=2.0, moment=0.04)
+    assert k is None                                  # symmetric drag: no contact yet
 
 
 def test_plate_geometry_from_touches():

@@ -67,8 +67,10 @@ class RetrievePlateConfig:
     box_x_range: tuple[float, float] = (0.53, 0.59)
     """Box centre x in W, m (seen by the cameras)."""
     box_y_range: tuple[float, float] = (-0.08, -0.02)
-    box_inner_size: tuple[float, float] = (0.28, 0.30)
-    """Inside of the box, x and y, m."""
+    box_inner_size: tuple[float, float] = (0.28, 0.36)
+    """Inside of the box, x and y, m: wide enough in y that the gripper's 12 cm base, turned by up
+    to 30 deg over a plate near the box's side, clears the walls (flush with the sand) when the
+    fingers reach deep."""
     wall_thickness: float = 0.01
     floor_thickness: float = 0.01
     sand_depth: float = 0.10
@@ -107,14 +109,14 @@ class RetrievePlateConfig:
     plate_floor_gap: float = 0.005
     """The buried plate's bottom edge lies this far above the box floor, m: the sand carries it."""
     plate_density: float = 2300.0
-    """kg/m^3 (ceramic): 0.23-0.29 kg."""
+    """kg/m^3 (ceramic): 0.22-0.28 kg."""
     plate_friction: tuple[float, float] = (0.6, 0.5)
     plate_foot_radius: float = 0.003
     """Collision spheres at the plate's four bottom corners, m ..."""
     plate_foot_protrusion: float = 0.0005
     """... standing out of its bottom face by this, m."""
     plate_rgba: tuple[float, float, float, float] = (0.92, 0.92, 0.88, 1.0)
-    plate_x_offset: float = 0.06
+    plate_x_offset: float = 0.05
     """Hidden: the plate centre's offset from the box centre, uniform in +-this along x, m."""
     plate_y_offset: float = 0.07
     """... and along y, m."""
@@ -141,7 +143,8 @@ class RetrievePlateConfig:
     entry_speed: float = 0.05
     """Vertical speed into the sand, m/s."""
     lane_x: float = 0.04
-    """The two sweep lanes run at box x +- this, m: each covers plates centred within +-6 cm of it."""
+    """The two sweep lanes run at box x +- this, m: each meets plates centred within +-6 cm of it
+    (at the largest yaw), so together they cover the box's +-5 cm."""
     lane_jitter: float = 0.005
     """Per-seed variation of the lanes' x, m."""
     lane_y_extent: float = 0.125
@@ -161,8 +164,9 @@ class RetrievePlateConfig:
     probe_limit_N: float = 8.0
     """While a lateral probe still learns, a resistance above this is contact (the fingers' sweep
     drag is at most ~5 N), N."""
-    vertical_probe_limit_N: float = 4.0
-    """The same for vertical probes (the pads' ends meet at most ~1.5 N of sand), N."""
+    vertical_probe_limit_N: float = 10.0
+    """A vertical probe stops at any resistance above this, N (the pads' ends meet at most ~5 N
+    of sand at the grasp depth, the sand bearing three times its drag)."""
     sand_tol_m: float = 0.006
     """Arrival tolerance of moves with the fingers in the sand (the drag makes the TCP lag), m."""
     air_tol_m: float = 0.004
@@ -179,18 +183,23 @@ class RetrievePlateConfig:
     """A probe that met nothing ends once the tool is this close to its end of travel, m ..."""
     probe_settle_s: float = 0.5
     """... or this long after its target got there, s."""
-    backoff_m: float = 0.03
+    backoff_m: float = 0.025
     """After a contact, back away from the plate by this, m."""
-    second_touch_shift_m: float = 0.04
+    second_touch_shift_m: float = 0.03
     """The second touch is this far along the lane line (towards the box centre), m; the grasp
-    goes between the two touches, so at least 2 cm from an end of the plate."""
+    goes between the two touches. With the plate centre within +-5 cm of the box centre, the
+    second touch lands at least 1.4 cm inside the plate's end even when the first was on the far
+    side of the plate's centre."""
     second_touch_speed: float = 0.03
     second_touch_extra_m: float = 0.02
     """Travel allowed past the expected face for the second touch, m."""
     top_probe_start_m: float = 0.005
     """The top-edge probe starts with the pads this far above the surface, m."""
     top_probe_speed: float = 0.02
-    top_probe_margin_N: float = 2.0
+    top_probe_rise_N: float = 1.4
+    """Contact when the upward force rises by this in one action step, N: the plate, carried by
+    the sand's bearing, loads the tool at the arm's 1200 N/m x 2 cm/s = 2.4 N per 0.1 s; the
+    sand's own drag grows by < 0.4 N per step."""
     grasp_clearance_m: float = 0.01
     """The open fingers start with their lower ends this far above the top edge, m."""
     grasp_opening_range: tuple[float, float] = (0.042, 0.05)
@@ -198,8 +207,14 @@ class RetrievePlateConfig:
     grasp_overlap_range: tuple[float, float] = (0.026, 0.032)
     """The pads' lower ends go this far below the top edge, m (per-seed)."""
     grasp_descend_speed: float = 0.03
-    grasp_margin_N: float = 2.5
-    """A finger landing on the edge while the fingers straddle it: vertical force above drag."""
+    straddle_rise_N: float = 2.0
+    """A finger landing on the edge: the upward force rises by this in one step, N (3.6 N per
+    0.1 s at 3 cm/s; the sand's drag < 0.6 N) ..."""
+    straddle_moment_Nm: float = 0.04
+    """... or loads one finger and not the other: this moment about the fingers' centre line, Nm
+    (1.5 N at 2.7 cm)."""
+    entry_rise_N: float = 3.0
+    """The same for the closed fingers entering the sand at `entry_speed` (6 N per step)."""
     open_wait_s: float = 0.3
     """Wait for the fingers to open, s."""
     close_wait_s: float = 0.9
@@ -216,8 +231,9 @@ class RetrievePlateConfig:
     """A missed grip re-finds the plate's face starting this far off its estimated plane, m."""
     max_grasp_retries: int = 2
     lift_speed_range: tuple[float, float] = (0.08, 0.11)
-    lift_margin_m: float = 0.02
-    """Lift the plate this much beyond the success clearance (for the tallest plate), m."""
+    lift_margin_m: float = 0.05
+    """Lift the plate this much beyond the success clearance (for the tallest plate hanging
+    straight), m: a plate gripped near one end hangs tilted, its far corner lower."""
     lift_settle_extra_s: float = 0.4
     """Hold the lifted plate this much longer than `hold_s`, s."""
     blocked_timeout_s: float = 1.0
@@ -260,6 +276,9 @@ def grasp_yaw_for_normal(m: np.ndarray) -> float:
 
 
 class RetrievePlate(Task):
+    """The task (see the module docstring): objects, the seeded draw, the sand, the monitor and
+    the two demonstrators. Every number is in `RetrievePlateConfig`."""
+
     name = "retrieve_plate"
     prompt = "find the plate buried in the sand and lift it out"
     subtasks = (
@@ -416,35 +435,44 @@ class RetrievePlate(Task):
 
 class SandProbe(Primitive):
     """A guarded move through a resisting medium: moves the pose target along the world direction
-    `direction` at `speed`, learns the medium's own resistance while it moves, and stops when the
-    sensed resistance exceeds it by `margin` N (a contact) or when `max_travel` m is covered.
+    `direction` at `speed` and stops at a contact (a resistance the medium alone does not give) or
+    when `max_travel` m is covered.
 
-    The resistance is the contact force that opposes the motion, -f_W . u, plus the force across
-    it, with f_W the F/T contact force (the environment's force on the tool) in W. After
-    `skip_s` of motion (acceleration transients), for `learn_s` it fits the opposing force as a
-    linear function of the travel (sand drag grows with depth on a vertical probe and is steady on
-    a level sweep) and averages the cross force; afterwards contact is declared when the opposing
-    force exceeds the fit by `margin`, or the cross force departs from its mean by `margin`.
-    While still learning, a resistance above `limit` N is contact. With `across=False` only the
-    opposing force counts (vertical probes: a finger rubbing a face is no contact from above).
+    The resistance is the contact force that opposes the motion, `along` = -f_W . u, plus the force
+    across it, with f_W the F/T contact force (the environment's force on the tool) in W. Contact is
+    declared by whichever of these criteria are enabled:
+    - `margin` (N, lateral sweeps at constant depth): after `skip_s` of motion (acceleration
+      transients), for `learn_s` the probe fits `along` as a linear function of the travel (the
+      sand's drag) and averages the cross force; afterwards contact is `along` above the fit by
+      `margin`, or (with `across`) the cross force off its mean by `margin`.
+    - `rise` (N, vertical probes, whose drag grows with depth): `along` rose by more than this
+      since the previous action step. The sand's drag grows by a fraction of that per step; a
+      rigid plate loads the tool at the arm's stiffness times the speed.
+    - `moment` (Nm, the open fingers straddling an edge): the sensed moment about the fingers'
+      centre line at their lower ends, |tau_x + z_c f_y| in S, exceeds this: one finger is loaded
+      and not the other (the sand's drag on the two is symmetric).
+    - `limit` (N): `along` above this (while still learning, for `margin`; always otherwise).
 
     Once the target has covered `max_travel`, it finishes when the measured travel is within
     `settle_tol` of it or `settle_s` later (the medium's drag makes the tool lag its target).
     Finishes (done) either way; `found` tells which, `contact_pose` is the measured TCP pose at the
-    contact and `contact_wrench` the sensed wrench (S) there. On contact the target is set to the
-    measured pose, which unloads the contact."""
+    contact and `contact_wrench` the sensed wrench (S) there; with `memory` it also writes them to
+    `memory.notes[key]` with `excess`, the part of `along` due to the contact. On contact the
+    target is set to the measured pose, which unloads the contact."""
 
-    def __init__(self, direction, speed: float, max_travel: float, margin: float, limit: float,
-                 skip_s: float, learn_s: float, pose: np.ndarray | None = None, key: str = "probe",
-                 memory: ExpertMemory | None = None, settle_tol: float = 0.008, settle_s: float = 0.5,
-                 across: bool = True):
+    def __init__(self, direction, speed: float, max_travel: float, limit: float, skip_s: float = 0.0,
+                 learn_s: float = 0.0, margin: float | None = None, rise: float | None = None,
+                 moment: float | None = None, moment_arm: float = 0.0, across: bool = True,
+                 pose: np.ndarray | None = None, key: str = "probe", memory: ExpertMemory | None = None,
+                 settle_tol: float = 0.008, settle_s: float = 0.5):
         d = np.asarray(direction, dtype=float)
         self.u = d / np.linalg.norm(d)
-        self.speed, self.max_travel, self.margin, self.limit = speed, max_travel, margin, limit
-        self.skip_s, self.learn_s = skip_s, learn_s
+        self.speed, self.max_travel, self.limit = speed, max_travel, limit
+        self.skip_s, self.learn_s, self.margin, self.use_across = skip_s, learn_s, margin, across
+        self.rise, self.moment, self.moment_arm = rise, moment, moment_arm
         self.settle_tol, self.settle_s = settle_tol, settle_s
         self.orientation = None if pose is None else np.asarray(pose, dtype=float)[3:]
-        self.key, self.memory, self.use_across = key, memory, across
+        self.key, self.memory = key, memory
         self.found = False
         self.contact_pose: np.ndarray | None = None
         self.contact_wrench: np.ndarray | None = None
@@ -452,6 +480,7 @@ class SandProbe(Primitive):
         self._t0 = None
         self._samples: list[tuple[float, float, np.ndarray]] = []
         self._fit = None
+        self._previous = None
         self._reached_at = None
 
     def start(self, obs, target):
@@ -468,6 +497,35 @@ class SandProbe(Primitive):
             self.memory.notes[self.key] = {"found": found, "pose": obs.ee_pose.copy(), "wrench": obs.wrench.copy(),
                                            "along": along, "excess": excess, "t": obs.t}
 
+    def _learn(self, elapsed: float, travel: float, along: float, across: np.ndarray) -> None:
+        if self._fit is not None or elapsed < self.skip_s:
+            return
+        self._samples.append((travel, along, across))
+        if elapsed >= self.skip_s + self.learn_s and len(self._samples) >= 2:
+            s = np.array([x for x, _, _ in self._samples])
+            f = np.array([y for _, y, _ in self._samples])
+            ds = s - s.mean()
+            slope = float(ds @ (f - f.mean()) / (ds @ ds)) if ds @ ds > 1e-12 else 0.0
+            self._fit = (float(f.mean() - slope * s.mean()), slope, np.mean([c for _, _, c in self._samples], axis=0))
+
+    def _contact(self, obs: Obs, travel: float, along: float, across: np.ndarray) -> tuple[bool, float]:
+        """(contact?, the contact's share of `along`)."""
+        contact, excess = along > self.limit, along
+        if self.margin is not None:
+            if self._fit is None:
+                contact |= self.use_across and float(np.linalg.norm(across)) > self.limit
+            else:
+                a0, slope, across0 = self._fit
+                excess = along - (a0 + slope * travel)
+                contact = excess > self.margin or (self.use_across
+                                                   and float(np.linalg.norm(across - across0)) > self.margin)
+        if self.rise is not None and self._previous is not None:
+            excess = along - self._previous
+            contact |= excess > self.rise
+        if self.moment is not None:
+            contact |= abs(float(obs.wrench[3] + self.moment_arm * obs.wrench[1])) > self.moment
+        return contact, excess
+
     def step(self, obs, target, dt):
         if self._t0 is None:
             self._t0 = obs.t
@@ -476,23 +534,10 @@ class SandProbe(Primitive):
         along = -float(f_W @ self.u)
         across = f_W + along * self.u
         travel = float((obs.p - self._start) @ self.u)
-        if self._fit is None and elapsed >= self.skip_s:
-            self._samples.append((travel, along, across))
-            if elapsed >= self.skip_s + self.learn_s and len(self._samples) >= 2:
-                s = np.array([x for x, _, _ in self._samples])
-                f = np.array([y for _, y, _ in self._samples])
-                ds = s - s.mean()
-                slope = float(ds @ (f - f.mean()) / (ds @ ds)) if ds @ ds > 1e-12 else 0.0
-                self._fit = (float(f.mean() - slope * s.mean()), slope,
-                             np.mean([c for _, _, c in self._samples], axis=0))
-        if self._fit is None:
-            excess = along
-            contact = along > self.limit or (self.use_across and float(np.linalg.norm(across)) > self.limit)
-        else:
-            a0, slope, across0 = self._fit
-            excess = along - (a0 + slope * travel)
-            contact = excess > self.margin or (self.use_across
-                                               and float(np.linalg.norm(across - across0)) > self.margin)
+        if self.margin is not None:
+            self._learn(elapsed, travel, along, across)
+        contact, excess = self._contact(obs, travel, along, across)
+        self._previous = along
         orientation = target[3:] if self.orientation is None else self.orientation
         if contact:
             self._record(True, obs, along, excess)
@@ -646,23 +691,25 @@ class PlateSearchPlan(_PlanBase):
         self.t_out = c.blocked_timeout_s
 
     # --- building blocks ---------------------------------------------------------------------
-    def probe(self, subtask: int, direction, speed: float, max_travel: float, margin: float, limit: float,
-              key: str, label: str, pose: np.ndarray | None = None, across: bool = True) -> Step:
+    def probe(self, subtask: int, direction, speed: float, max_travel: float, key: str, label: str,
+              pose: np.ndarray | None = None, **criteria) -> Step:
         c = self.cfg
-        return Step(subtask, lambda o, m: SandProbe(direction, speed, max_travel, margin, limit, c.probe_skip_s,
-                                                    c.probe_learn_s, pose=pose, key=key, memory=m, across=across,
-                                                    settle_tol=c.probe_settle_tol_m, settle_s=c.probe_settle_s),
-                    label)
+        return Step(subtask, lambda o, m: SandProbe(direction, speed, max_travel, pose=pose, key=key, memory=m,
+                                                    settle_tol=c.probe_settle_tol_m, settle_s=c.probe_settle_s,
+                                                    **criteria), label)
 
     def lateral_probe(self, subtask: int, direction, speed: float, max_travel: float, key: str, label: str) -> Step:
+        """Closed fingers swept at constant depth: contact beyond the learned sand drag."""
         c = self.cfg
-        return self.probe(subtask, direction, speed, max_travel, self.params["probe_margin"], c.probe_limit_N, key,
-                          label)
+        return self.probe(subtask, direction, speed, max_travel, key, label, limit=c.probe_limit_N,
+                          skip_s=c.probe_skip_s, learn_s=c.probe_learn_s, margin=self.params["probe_margin"])
 
-    def vertical_probe(self, subtask: int, speed: float, max_travel: float, margin: float, key: str, label: str,
-                       pose: np.ndarray) -> Step:
-        return self.probe(subtask, [0.0, 0.0, -1.0], speed, max_travel, margin, self.cfg.vertical_probe_limit_N, key,
-                          label, pose=pose, across=False)
+    def vertical_probe(self, subtask: int, speed: float, max_travel: float, rise: float, key: str, label: str,
+                       pose: np.ndarray, moment: float | None = None) -> Step:
+        """Downwards: contact when the resistance jumps (the sand's drag grows smoothly with depth)."""
+        return self.probe(subtask, [0.0, 0.0, -1.0], speed, max_travel, key, label, pose=pose,
+                          limit=self.cfg.vertical_probe_limit_N, rise=rise, moment=moment,
+                          moment_arm=TCP_Z + PAD_BELOW_TCP, across=False)
 
     def decide(self, subtask: int, fn, label: str) -> Step:
         return Step(subtask, lambda o, m: Decide(fn, m), label)
@@ -782,7 +829,7 @@ class PlateSearchPlan(_PlanBase):
         over = tool_pose([g[0], g[1], z0], yaw)
         return [self.move(2, up, "out of the sand", c.transfer_speed, c.air_tol_m, self.t_out),
                 self.move(2, over, "over the edge", c.transfer_speed, c.fine_tol_m, self.t_out, settle_s=c.settle_s),
-                self.vertical_probe(2, c.top_probe_speed, z0 - self.depth_z, c.top_probe_margin_N, "top",
+                self.vertical_probe(2, c.top_probe_speed, z0 - self.depth_z, c.top_probe_rise_N, "top",
                                     "touch the top edge", over),
                 self.decide(2, self.after_top_touch, "top edge felt?")]
 
@@ -800,8 +847,9 @@ class PlateSearchPlan(_PlanBase):
         mem.notes["z_grasp"] = self.grasp_height(z_top)
         travel = c.grasp_clearance_m + self.params["grasp_overlap"]
         return [*self.open_over_edge(plane["g"], plane["yaw"], z_top, self.t_out),
-                self.vertical_probe(3, c.grasp_descend_speed, travel, c.grasp_margin_N, "straddle", "straddle the edge",
-                                    self.above_edge(plane["g"], plane["yaw"], z_top)),
+                self.vertical_probe(3, c.grasp_descend_speed, travel, c.straddle_rise_N, "straddle",
+                                    "straddle the edge", self.above_edge(plane["g"], plane["yaw"], z_top),
+                                    moment=c.straddle_moment_Nm),
                 self.decide(3, self.after_straddle, "fingers around the edge?")]
 
     def after_straddle(self, obs: Obs, mem: ExpertMemory) -> None:
@@ -865,7 +913,7 @@ class PlateSearchPlan(_PlanBase):
                       self.move(subtask, up, "rise", c.transfer_speed, c.sand_tol_m, self.t_out, gripper=opening),
                       self.move(subtask, over, "beside the plate", c.transfer_speed, c.air_tol_m, self.t_out,
                                 gripper=0.0),
-                      self.vertical_probe(subtask, c.entry_speed, z_up - self.depth_z, c.top_probe_margin_N,
+                      self.vertical_probe(subtask, c.entry_speed, z_up - self.depth_z, c.entry_rise_N,
                                           "relocate_down", "into the sand", over),
                       self.decide(subtask, lambda o, m: self.after_relocate_descent(o, m, subtask, u, travel),
                                   "clear below?")])
