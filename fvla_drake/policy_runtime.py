@@ -46,8 +46,14 @@ def resolve_checkpoint(path_or_name: str) -> Path:
                      f"shipped: {', '.join(known) or 'none'})")
 
 
+INFERENCE_THREADS = 1
+"""torch intra-op threads inside a simulation. With 2, every small op took ~7 ms (its OpenMP pool
+fights the simulator's threads on 2 cores): closed-loop RTF 0.16 vs 1.59 with 1 (press_bottle,
+default forcevla2, cameras on, measured)."""
+
+
 def load_policy_for_scenarios(path_or_name: str, execution: PolicyExecutionConfig | None = None,
-                              threads: int | None = 2) -> LoadedPolicy:
+                              threads: int | None = INFERENCE_THREADS) -> LoadedPolicy:
     """Loads a checkpoint (CheckpointError, a ValueError, names what is wrong with it)."""
     import torch
     from fvla_drake.policy import load_pretrained
