@@ -20,7 +20,9 @@ p_SC = np.array([0.01, -0.02, 0.06])      # tool centre of mass in S
 R_WS = RollPitchYaw(0.4, -2.5, 0.9)        # an arbitrary sensor orientation
 
 
-def _build(config, F_ext_W=None, p_SAp=np.array([0.02, 0.01, 0.1])):
+def _build(config, F_ext_W=None, p_SAp=np.array([0.02, 0.01, 0.1]), make_push=None):
+    """The sensor between a welded sensor body and a tool; an optional constant external force
+    on the tool (or a `make_push(tool_body_index)` system that supplies the applied forces)."""
     builder = DiagramBuilder()
     plant, _ = AddMultibodyPlant(MultibodyPlantConfig(time_step=1e-3), builder)
     sensor = plant.AddRigidBody("sensor", SpatialInertia(0.3, np.zeros(3), UnitInertia.SolidSphere(0.03)))
@@ -31,7 +33,10 @@ def _build(config, F_ext_W=None, p_SAp=np.array([0.02, 0.01, 0.1])):
     ft = builder.AddSystem(ForceTorqueSensor(plant, weld, config))
     builder.Connect(plant.get_reaction_forces_output_port(), ft.get_input_port(0))
     builder.Connect(plant.get_body_poses_output_port(), ft.get_input_port(1))
-    if F_ext_W is not None:
+    if make_push is not None:
+        src = builder.AddSystem(make_push(tool.index()))
+        builder.Connect(src.get_output_port(), plant.get_applied_spatial_force_input_port())
+    elif F_ext_W is not None:
         push = ExternallyAppliedSpatialForce()
         push.body_index = tool.index()
         push.p_BoBq_B = p_SAp
@@ -129,21 +134,8 @@ class _StepPush(LeafSystem):
 def test_low_pass_filter_step_response():
     fc, rate, t_step = 30.0, 300.0, 0.1
     config = FTSensorConfig(noise_std=(0,) * 6, cutoff_hz=fc, rate_hz=rate)
-    # Built by hand with a stepped push (_build only takes a constant one).
-    builder = DiagramBuilder()
-    plant, _ = AddMultibodyPlant(MultibodyPlantConfig(time_step=1e-3), builder)
-    sensor = plant.AddRigidBody("sensor", SpatialInertia(0.3, np.zeros(3), UnitInertia.SolidSphere(0.03)))
-    tool = plant.AddRigidBody("tool", SpatialInertia(TOOL_MASS, p_SC, UnitInertia.SolidSphere(0.05).ShiftFromCenterOfMass(-p_SC)))
-    plant.WeldFrames(plant.world_frame(), sensor.body_frame(), RigidTransform(R_WS, [0.3, 0.1, 0.5]))
-    weld = plant.WeldFrames(sensor.body_frame(), tool.body_frame(), RigidTransform())
-    plant.Finalize()
-    ft = builder.AddSystem(ForceTorqueSensor(plant, weld, config))
-    builder.Connect(plant.get_reaction_forces_output_port(), ft.get_input_port(0))
-    builder.Connect(plant.get_body_poses_output_port(), ft.get_input_port(1))
-    push = builder.AddSystem(_StepPush(tool.index(), np.array([0, 0, 10.0, 0, 0, 0]), t_step))
-    builder.Connect(push.get_output_port(), plant.get_applied_spatial_force_input_port())
-    log = LogVectorOutput(ft.GetOutputPort("contact_wrench"), builder, 1 / rate)
-    sim = Simulator(builder.Build())
+    diagram, ft, _, log = _build(config, make_push=lambda body: _StepPush(body, np.array([0, 0, 10.0, 0, 0, 0]), t_step))
+    sim = Simulator(diagram)
     sim.AdvanceTo(0.4)
     data, t = log.FindLog(sim.get_context()).data(), log.FindLog(sim.get_context()).sample_times()
     R = R_WS.ToRotationMatrix().matrix()
