@@ -504,13 +504,8 @@ def _write_atomic(path: Path, text: str) -> None:
 
 def _publish_dir(tmp: Path, final: Path) -> None:
     """Move a finished directory into place (an existing one is moved aside, then deleted)."""
-    if final.exists():
-        old = final.parent / f".{final.name}.old-{uuid.uuid4().hex[:8]}"
-        os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, final)
+    from fvla_drake.policy.checkpoint import publish_directory
+    publish_directory(tmp, final)
     _fsync_dir(final.parent)
 
 

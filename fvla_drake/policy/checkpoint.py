@@ -56,6 +56,18 @@ class CheckpointError(ValueError):
     """A checkpoint directory that cannot be loaded; the message names the file and why."""
 
 
+def publish_directory(tmp: Path, final: Path) -> None:
+    """Moves a finished directory into place atomically (an existing one is moved aside, then
+    deleted), so a reader never sees a half-written checkpoint."""
+    if final.exists():
+        old = final.parent / f".{final.name}.old-{uuid.uuid4().hex[:8]}"
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+
+
 def save_pretrained(policy: ForceVLA2Policy, directory: str | Path, dtype: torch.dtype = torch.float32) -> Path:
     """Write `policy` to `directory` (created or replaced atomically).
 
@@ -90,13 +102,7 @@ def save_pretrained(policy: ForceVLA2Policy, directory: str | Path, dtype: torch
         save_file(tensors, str(tmp / WEIGHTS_FILE), metadata=metadata)
         save_stats(policy.stats, tmp / STATS_FILE)
         policy.tokenizer.save(tmp / TOKENIZER_FILE)
-        if directory.exists():
-            old = directory.parent / f".{directory.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(directory, old)
-            os.replace(tmp, directory)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, directory)
+        publish_directory(tmp, directory)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
