@@ -2,8 +2,23 @@
 
 Determinism: the encoder runs single-threaded (x264's output depends on its thread count, and
 the thread count is written into the stream's SEI) with fixed options and the container's
-`bitexact` flag, so the same frames give the same bytes with the same PyAV/FFmpeg build on any
-machine. `tests/test_data_lerobot_v3.py` checks it.
+`bitexact` flag, and the RGB <-> YUV conversions are done here in numpy (`rgb_to_yuv`,
+`yuv_to_rgb`), never by FFmpeg's swscale: PyAV 18's implicit swscale conversion of rgb24 frames
+picked one of two outputs on a loaded machine (2 distinct files in 600 encodes of the same
+frames, measured), which broke byte-identical datasets.
+
+Even so, single-threaded libx264 (core 165, FFmpeg 8.1.3 in PyAV 18.1.1) now and then emits
+another bitstream for the same input on a loaded machine: 7 of 1,500 encodes of one 21-frame
+clip, 3 distinct outliers, one of them 5 times, each a valid stream decoding to pixels up to 18
+levels off from the usual one (measured with 3 busy-loop processes on 2 cores; cause not found:
+the x264 options in the SEI are identical). `encode_video` therefore encodes until one output
+has come out twice (`_AGREEMENT`), which is the usual stream unless the same rare outlier comes
+out twice in a row (estimated ~1e-5 per video). Cost: about twice one encode. So the same frames
+give the same bytes with the same PyAV/FFmpeg build on any machine.
+`tests/test_data_lerobot_v3.py` checks it.
+
+Colour: ITU-R BT.601, limited ("TV") range, the default that players assume for untagged
+standard-definition H.264; the streams are tagged so.
 """
 
 from __future__ import annotations
@@ -83,11 +98,94 @@ class VideoConfig:
         }
 
 
-def encode_video(frames: np.ndarray, fps: float, config: VideoConfig) -> bytes:
-    """Encode `frames` [T, H, W, 3] uint8 RGB at `fps` (Hz) into mp4 bytes.
+# ITU-R BT.601 limited range: Y in [16, 235], Cb/Cr in [16, 240], from R'G'B' in [0, 255].
+_RGB_TO_YUV = np.array([
+    [65.481, 128.553, 24.966],
+    [-37.797, -74.203, 112.0],
+    [112.0, -93.786, -18.214],
+]) / 255.0
+_YUV_OFFSET = np.array([16.0, 128.0, 128.0])
+_YUV_TO_RGB = np.linalg.inv(_RGB_TO_YUV)
 
-    Frame i gets the presentation time i / fps (s). H and W must be even.
+
+def rgb_to_yuv(rgb: np.ndarray) -> np.ndarray:
+    """[..., 3] uint8 RGB -> [..., 3] uint8 Y'CbCr (BT.601, limited range), rounded to nearest."""
+    yuv = rgb.astype(np.float64) @ _RGB_TO_YUV.T + _YUV_OFFSET
+    return np.clip(np.rint(yuv), 0, 255).astype(np.uint8)
+
+
+def yuv_to_rgb(yuv: np.ndarray) -> np.ndarray:
+    """[..., 3] uint8 Y'CbCr (BT.601, limited range) -> [..., 3] uint8 RGB, clipped to [0, 255]."""
+    rgb = (yuv.astype(np.float64) - _YUV_OFFSET) @ _YUV_TO_RGB.T
+    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+
+
+def _yuv_frame(rgb: np.ndarray, pix_fmt: str) -> av.VideoFrame:
+    """An av.VideoFrame in `pix_fmt` (yuv444p or yuv420p) of one [H, W, 3] uint8 RGB image."""
+    yuv = rgb_to_yuv(rgb)
+    if pix_fmt == "yuv444p":
+        return av.VideoFrame.from_ndarray(np.ascontiguousarray(yuv.transpose(2, 0, 1)),
+                                          format="yuv444p")
+    if pix_fmt == "yuv420p":  # chroma: the rounded mean of each 2 x 2 block
+        H, W, _ = yuv.shape
+        c = yuv[..., 1:].astype(np.float64).reshape(H // 2, 2, W // 2, 2, 2).mean(axis=(1, 3))
+        c = np.clip(np.rint(c), 0, 255).astype(np.uint8)
+        planar = np.concatenate([yuv[..., 0].reshape(-1), c[..., 0].reshape(-1),
+                                 c[..., 1].reshape(-1)]).reshape(H * 3 // 2, W)
+        return av.VideoFrame.from_ndarray(planar, format="yuv420p")
+    raise ValueError(f"unsupported pixel format {pix_fmt!r} (yuv444p or yuv420p)")
+
+
+def _plane(plane, height: int, width: int) -> np.ndarray:
+    """One plane of a decoded frame as [height, width] uint8 (its line padding dropped)."""
+    buf = np.frombuffer(memoryview(plane), dtype=np.uint8)
+    return buf.reshape(-1, plane.line_size)[:height, :width]
+
+
+def _frame_rgb(frame: av.VideoFrame) -> np.ndarray:
+    """[H, W, 3] uint8 RGB of a decoded yuv444p / yuv420p frame, converted by `yuv_to_rgb`."""
+    H, W = frame.height, frame.width
+    fmt = frame.format.name
+    if fmt in ("yuv444p", "yuvj444p"):
+        yuv = np.stack([_plane(frame.planes[i], H, W) for i in range(3)], axis=-1)
+    elif fmt in ("yuv420p", "yuvj420p"):  # chroma: nearest-neighbour upsampling
+        h2, w2 = (H + 1) // 2, (W + 1) // 2
+        y = _plane(frame.planes[0], H, W)
+        cb, cr = (np.repeat(np.repeat(_plane(frame.planes[i], h2, w2), 2, 0), 2, 1)[:H, :W]
+                  for i in (1, 2))
+        yuv = np.stack([y, cb, cr], axis=-1)
+    else:
+        raise VideoDecodeError(f"unsupported decoded pixel format {fmt!r}")
+    return yuv_to_rgb(yuv)
+
+
+_AGREEMENT = 2
+"""`encode_video` returns the first bitstream that `_AGREEMENT` encodes produced (see the module
+docstring: libx264's rare nondeterminism under load)."""
+_MAX_ENCODES = 9
+
+
+def encode_video(frames: np.ndarray, fps: float, config: VideoConfig) -> bytes:
+    """Encode `frames` [T, H, W, 3] uint8 RGB at `fps` (Hz) into mp4 bytes, deterministically.
+
+    Frame i gets the presentation time i / fps (s). H and W must be even. The result is the
+    first bitstream that `_AGREEMENT` encodes agree on (the module docstring says why).
+
+    Raises:
+        RuntimeError: no two of `_MAX_ENCODES` encodes agreed (never seen).
     """
+    seen: dict[bytes, int] = {}
+    for _ in range(_MAX_ENCODES):
+        data = _encode_once(frames, fps, config)
+        seen[data] = seen.get(data, 0) + 1
+        if seen[data] >= _AGREEMENT:
+            return data
+    raise RuntimeError(f"encode_video: {_MAX_ENCODES} encodes of the same frames gave "
+                       f"{len(seen)} different bitstreams")
+
+
+def _encode_once(frames: np.ndarray, fps: float, config: VideoConfig) -> bytes:
+    """One encode of `frames` (`encode_video` without the agreement check)."""
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"encode_video: expected [T, H, W, 3] uint8, got {frames.shape} {frames.dtype}")
     T, H, W, _ = frames.shape
@@ -100,11 +198,13 @@ def encode_video(frames: np.ndarray, fps: float, config: VideoConfig) -> bytes:
         stream.pix_fmt = config.resolved_pix_fmt()
         stream.codec_context.thread_count = 1
         stream.codec_context.time_base = 1 / rate
+        stream.codec_context.color_range = 1  # AVCOL_RANGE_MPEG: limited range
+        stream.codec_context.colorspace = 6  # AVCOL_SPC_SMPTE170M: BT.601
         if codec == "mpeg4":  # fixed quantiser: the rate control may only pick qscale
             stream.codec_context.qmin = config.qscale
             stream.codec_context.qmax = config.qscale
         for i in range(T):
-            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frames[i]), format="rgb24")
+            vf = _yuv_frame(frames[i], stream.pix_fmt)
             vf.pts = i
             vf.time_base = 1 / rate
             for packet in stream.encode(vf):
@@ -153,7 +253,7 @@ def decode_video(
             stream = container.streams.video[0]
             stream.thread_type = "AUTO"
             for frame in container.decode(stream):
-                rgb = frame.to_ndarray(format="rgb24")
+                rgb = _frame_rgb(frame)
                 if out is not None:
                     if n >= out.shape[0]:
                         raise VideoDecodeError(f"{path}: more than {out.shape[0]} frames")
