@@ -2,7 +2,10 @@
 discrete contact approximation; with the contact-force statistics and the deepest penetration.
 
     python benchmarks/physics_convergence.py [--tasks all] [--seeds 10] [--workers 2]
-        [--out results/physics_convergence]
+        [--out results/physics_convergence] [--resume]
+
+Each finished trial is appended to OUT/episodes.jsonl at once, so `--resume` after a kill runs
+only the missing (task, seed, setting) trials.
 
 For each task and each plant setting it runs the hybrid demonstrator on the same seeds and
 reports the success rate, the peak and mean contact force measured by the F/T sensor while in
@@ -33,7 +36,7 @@ SETTINGS = {
 
 def _trial(job):
     task, seed, setting = job
-    from fvla_drake.config import PlantConfig, StationConfig
+    from fvla_drake.config import ControllerConfig, PlantConfig, StationConfig
     from fvla_drake.tasks.runner import run_episode
     plant = dataclasses.replace(PlantConfig(), **SETTINGS[setting])
     depth = [0.0]
@@ -53,11 +56,93 @@ def _trial(job):
             "failure": r.summary["failure"], "peak_force_N": float(f.max()) if f.size else 0.0,
             "mean_contact_force_N": float(f[contact].mean()) if contact.any() else 0.0,
             "max_force_jump_N": float(np.abs(np.diff(f)).max()) if f.size > 1 else 0.0,
+            "samples_over_overload": int((f > ControllerConfig().overload_force_N).sum()),
             "max_penetration_mm": depth[0] * 1e3, "wall_time_s": r.summary["wall_time_s"],
             "sim_time_s": r.summary["sim_time_s"]}
 
 
+REFERENCE = "lagged_1ms"
+"""The project's default plant (fvla_drake.config.PlantConfig): every other setting is compared
+with it, seed by seed."""
+FORCE_TOLERANCE = 0.10
+"""Issue 8's target: force statistics within 10 % of the reference."""
+EPISODES_FILE = "episodes.jsonl"
+
+
+def _key(r: dict) -> tuple:
+    return (r["task"], r["seed"], r["setting"])
+
+
+def load_done(path: Path) -> dict[tuple, dict]:
+    """The trials already in `path` (one JSON object per line; a torn last line is dropped)."""
+    done = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a kill mid-write: that trial runs again
+            done[_key(r)] = r
+    return done
+
+
+def _rel(a: float, b: float) -> float:
+    """(a - b) / b; 0 when both are 0."""
+    return 0.0 if a == b else (a - b) / b if b else float("inf")
+
+
+def summarise(rows: list[dict], settings: list[str], overload_N: float) -> tuple[list[dict], str]:
+    """Per (task, setting): success, force statistics and their paired change vs the reference."""
+    by = defaultdict(dict)
+    for r in rows:
+        by[(r["task"], r["setting"])][r["seed"]] = r
+    tasks = sorted({r["task"] for r in rows})
+    lines = ["| task | plant | trials | success | peak force (N) | Δ peak | mean contact force (N) | Δ mean "
+             "| max force jump (N/sample) | samples > overload | max penetration (mm) | RTF |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    summary = []
+    for task in tasks:
+        ref = by.get((task, REFERENCE), {})
+        for setting in settings:
+            rs = by.get((task, setting), {})
+            if not rs:
+                continue
+            seeds = sorted(rs)
+            paired = [s for s in seeds if s in ref]
+            peak = float(np.mean([rs[s]["peak_force_N"] for s in seeds]))
+            mean_f = float(np.mean([rs[s]["mean_contact_force_N"] for s in seeds]))
+            row = {"task": task, "setting": setting, "trials": len(seeds),
+                   "success_rate": float(np.mean([rs[s]["success"] for s in seeds])),
+                   "peak_force_N": peak, "mean_contact_force_N": mean_f,
+                   "max_force_jump_N": float(np.max([rs[s]["max_force_jump_N"] for s in seeds])),
+                   "samples_over_overload": int(sum(rs[s].get("samples_over_overload", 0) for s in seeds)),
+                   "max_penetration_mm": float(np.max([rs[s]["max_penetration_mm"] for s in seeds])),
+                   "rtf": float(sum(rs[s]["sim_time_s"] for s in seeds) / sum(rs[s]["wall_time_s"] for s in seeds))}
+            if setting != REFERENCE and paired:
+                ref_peak = float(np.mean([ref[s]["peak_force_N"] for s in paired]))
+                ref_mean = float(np.mean([ref[s]["mean_contact_force_N"] for s in paired]))
+                row["paired_seeds"] = len(paired)
+                row["peak_force_change"] = _rel(float(np.mean([rs[s]["peak_force_N"] for s in paired])), ref_peak)
+                row["mean_contact_force_change"] = _rel(
+                    float(np.mean([rs[s]["mean_contact_force_N"] for s in paired])), ref_mean)
+                row["success_change"] = float(np.mean([rs[s]["success"] for s in paired])
+                                              - np.mean([ref[s]["success"] for s in paired]))
+                row["forces_within_tolerance"] = bool(abs(row["peak_force_change"]) <= FORCE_TOLERANCE
+                                                      and abs(row["mean_contact_force_change"]) <= FORCE_TOLERANCE)
+            summary.append(row)
+
+            def pct(k):
+                return f"{100 * row[k]:+.1f} %" if k in row else "ref"
+            lines.append(
+                f"| {task} | {setting} | {len(seeds)} | {100 * row['success_rate']:.0f} % | {peak:.1f} | "
+                f"{pct('peak_force_change')} | {mean_f:.2f} | {pct('mean_contact_force_change')} | "
+                f"{row['max_force_jump_N']:.1f} | {row['samples_over_overload']} | "
+                f"{row['max_penetration_mm']:.2f} | {row['rtf']:.2f} |")
+    return summary, "\n".join(lines) + f"\n\nOverload limit: {overload_N:.0f} N (fvla_drake.config). Δ: paired change vs {REFERENCE} on the same seeds."
+
+
 def main(argv=None) -> int:
+    from fvla_drake.config import ControllerConfig
     from fvla_drake.tasks import TASK_NAMES
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", default="all")
@@ -66,39 +151,36 @@ def main(argv=None) -> int:
     p.add_argument("--settings", default=",".join(SETTINGS))
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1))
     p.add_argument("--out", type=Path, default=Path("results/physics_convergence"))
+    p.add_argument("--resume", action="store_true",
+                   help="keep the trials already in OUT/episodes.jsonl and run only the missing ones")
     args = p.parse_args(argv)
     tasks = list(TASK_NAMES) if args.tasks == "all" else args.tasks.split(",")
+    for t in tasks:
+        if t not in TASK_NAMES:
+            p.error(f"unknown task '{t}'; known: {', '.join(TASK_NAMES)}")
     settings = args.settings.split(",")
     for s in settings:
         if s not in SETTINGS:
             p.error(f"unknown setting '{s}'; known: {', '.join(SETTINGS)}")
-    jobs = [(t, s, k) for t in tasks for k in settings for s in range(args.seed_start, args.seed_start + args.seeds)]
-    from tqdm import tqdm
-    rows = []
-    with mp.get_context("spawn").Pool(args.workers) as pool:
-        for r in tqdm(pool.imap_unordered(_trial, jobs), total=len(jobs), desc="trials", file=sys.stderr):
-            rows.append(r)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    agg = defaultdict(list)
-    for r in rows:
-        agg[(r["task"], r["setting"])].append(r)
-    lines = ["| task | plant | success | peak force (N) | mean contact force (N) | max force jump (N/sample) | max penetration (mm) | RTF |",
-             "|---|---|---|---|---|---|---|---|"]
-    summary = []
-    for (task, setting), rs in sorted(agg.items()):
-        row = {"task": task, "setting": setting, "trials": len(rs),
-               "success_rate": float(np.mean([r["success"] for r in rs])),
-               "peak_force_N": float(np.mean([r["peak_force_N"] for r in rs])),
-               "mean_contact_force_N": float(np.mean([r["mean_contact_force_N"] for r in rs])),
-               "max_force_jump_N": float(np.max([r["max_force_jump_N"] for r in rs])),
-               "max_penetration_mm": float(np.max([r["max_penetration_mm"] for r in rs])),
-               "rtf": float(sum(r["sim_time_s"] for r in rs) / sum(r["wall_time_s"] for r in rs))}
-        summary.append(row)
-        lines.append(f"| {task} | {setting} | {100 * row['success_rate']:.0f} % | {row['peak_force_N']:.1f} | "
-                     f"{row['mean_contact_force_N']:.2f} | {row['max_force_jump_N']:.1f} | {row['max_penetration_mm']:.2f} | {row['rtf']:.2f} |")
+    log = args.out / EPISODES_FILE
+    if log.exists() and log.stat().st_size and not args.resume:
+        p.error(f"{log} exists: pass --resume to continue it, or choose another --out")
+    done = load_done(log) if args.resume else {}
+    # seed-major: a run cut short still covers every task and setting on the same seeds
+    jobs = [(t, s, k) for s in range(args.seed_start, args.seed_start + args.seeds)
+            for t in tasks for k in settings if (t, s, k) not in done]
+    from tqdm import tqdm
+    with open(log, "a" if args.resume else "w") as f, mp.get_context("spawn").Pool(args.workers) as pool:
+        for r in tqdm(pool.imap(_trial, jobs), total=len(jobs), desc="trials", file=sys.stderr):
+            f.write(json.dumps(r) + "\n")
+            f.flush()
+            done[_key(r)] = r
+    wanted = {(t, s, k) for t in tasks for s in range(args.seed_start, args.seed_start + args.seeds)
+              for k in settings}
+    rows = [r for k, r in sorted(done.items()) if k in wanted]
+    summary, table = summarise(rows, settings, ControllerConfig().overload_force_N)
     cmd = "python benchmarks/physics_convergence.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    table = "\n".join(lines)
     (args.out / "table.md").write_text(f"Command: `{cmd}`\n\n{table}\n")
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(table)
