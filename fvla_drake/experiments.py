@@ -1,0 +1,382 @@
+"""The paper's experiments on our benchmark, as one resumable sweep: train, evaluate, tabulate.
+
+    python -m fvla_drake.experiments plan   [--only main_table,...]      # what would run
+    python -m fvla_drake.experiments run    --data data/forcevla2_sim [--only ...]
+        [--main-steps 30000] [--ablation-steps 30000] [--trials 20] [--workers 2] [--threads 2]
+    python -m fvla_drake.experiments report [--only ...]                 # tables and plots
+
+Experiments (the paper's tables; `configuration.VARIANTS` holds each variant):
+
+| name        | paper        | rows                                                     | budget   |
+|-------------|--------------|----------------------------------------------------------|----------|
+| main_table  | Tab. 1       | pi0, pi05, acp, pi0_f, forcevla, forcevla2               | main     |
+| fp_me_cm    | Tab. 2       | pi0, fp, fp_me, fp_me_cm (= forcevla2)                   | ablation |
+| moe_input   | Tab. 3       | moe_state, moe_vm, moe_vm_fm (= forcevla2)               | ablation |
+| injection   | App. C       | inject_vlm, inject_me, inject_state_fusion (= forcevla2) | ablation |
+| robustness  | Sec. 5.3     | forcevla2, pi0 on press_bottle/base_drop, clean_vase/vase_rotate | main |
+
+Every method of one budget trains on the same data with the same steps, batch, schedule and
+seed (`fvla_drake.train`'s defaults): only `--config` differs. Rows marked "= forcevla2" are the
+same model as ForceVLA2 (the variant table says so), so they reuse its run of that budget.
+
+Resumable at every level: a run is `RUNS/<variant>-<steps>/` (`fvla_drake.train --resume`
+continues it exactly), an evaluation `RESULTS/<experiment>/eval/<row>/` (`fvla_drake.eval
+--resume` skips finished trials). A finished piece (a `final/` checkpoint; a `summary.json`
+with the asked trials) is skipped. Every command that ran is appended to
+`RESULTS/<experiment>/commands.sh` with its wall time.
+
+`report` writes `RESULTS/<experiment>/table.md` (the paper's layout, our numbers beside the
+paper's real-robot ones where it has them), `summary.json`, `success.png` (success per task and
+method) and, for the main table, the MoE routing weights (free space vs contact) from the logged
+gates of ForceVLA2's evaluation episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from fvla_drake.eval import EVAL_SEED_START, TASK_COLUMNS
+
+PAPER_MAIN_TABLE = {
+    # ForceVLA2 paper, Table 1 (real robot, 20 trials per task): average success rate, %.
+    "forcevla2": 66.0, "pi0": 18.0, "pi05": 31.0, "acp": 16.0, "pi0_f": 17.0, "forcevla": 35.0,
+}
+"""The paper's real-robot averages (Tab. 1), shown beside ours and never mixed with them."""
+ROW_NAMES = {
+    "pi0": "π0", "pi05": "π0.5", "acp": "ACP", "pi0_f": "π0 w/ F", "forcevla": "ForceVLA",
+    "forcevla2": "ForceVLA2", "fp": "FP", "fp_me": "FP + ME", "fp_me_cm": "FP + ME + CM",
+    "moe_state": "MoE in: state", "moe_vm": "MoE in: VM", "moe_vm_fm": "MoE in: VM + FM",
+    "inject_vlm": "inject: VLM", "inject_me": "inject: ME", "inject_state_fusion": "inject: ME + state",
+}
+PRIORITY = ("forcevla2", "pi0")
+"""Trained and evaluated first: the issue's minimum at the paper's budget."""
+SAME_AS_FORCEVLA2 = ("fp_me_cm", "moe_vm_fm", "inject_state_fusion")
+"""Variants whose config equals forcevla2's (configuration._FULL): they reuse its run."""
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    row: str                  # table row (a variant name, or variant@perturbation)
+    variant: str
+    tasks: tuple[str, ...] | None = None  # None: all five
+    perturb: str | None = None
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    paper: str
+    budget: str               # "main" or "ablation"
+    evaluations: tuple[Evaluation, ...]
+
+
+def _rows(*variants: str) -> tuple[Evaluation, ...]:
+    return tuple(Evaluation(v, v) for v in variants)
+
+
+EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
+    Experiment("main_table", "Tab. 1", "main",
+               _rows("pi0", "pi05", "acp", "pi0_f", "forcevla", "forcevla2")),
+    Experiment("fp_me_cm", "Tab. 2", "ablation", _rows("pi0", "fp", "fp_me", "fp_me_cm")),
+    Experiment("moe_input", "Tab. 3", "ablation", _rows("moe_state", "moe_vm", "moe_vm_fm")),
+    Experiment("injection", "App. C", "ablation",
+               _rows("inject_vlm", "inject_me", "inject_state_fusion")),
+    Experiment("robustness", "Sec. 5.3", "main", tuple(
+        Evaluation(f"{v}@{p}", v, (t,), p)
+        for v in ("forcevla2", "pi0")
+        for t, p in (("press_bottle", "base_drop"), ("clean_vase", "vase_rotate")))),
+)}
+
+
+class ExperimentError(RuntimeError):
+    """A sweep cannot go on (a command failed, an argument is wrong); the message says which."""
+
+
+@dataclass
+class Sweep:
+    """Where the runs and results live, and the budgets."""
+
+    data: Path | None = None
+    runs: Path = Path("runs")
+    results: Path = Path("results")
+    main_steps: int = 30_000
+    ablation_steps: int = 30_000
+    trials: int = 20
+    workers: int = 2
+    threads: int | None = None
+    python: str = sys.executable
+
+    def steps(self, experiment: Experiment) -> int:
+        return self.main_steps if experiment.budget == "main" else self.ablation_steps
+
+    @staticmethod
+    def trained_variant(variant: str) -> str:
+        return "forcevla2" if variant in SAME_AS_FORCEVLA2 else variant
+
+    def run_dir(self, variant: str, steps: int) -> Path:
+        return self.runs / f"{self.trained_variant(variant)}-{steps}"
+
+    def eval_dir(self, experiment: Experiment, ev: Evaluation) -> Path:
+        return self.results / experiment.name / "eval" / ev.row.replace("@", "-")
+
+    # ------------------------------------------------------------------ the plan
+    def train_command(self, variant: str, steps: int) -> list[str] | None:
+        """The training command, or None when the run is finished."""
+        run = self.run_dir(variant, steps)
+        if (run / "final").is_dir():
+            return None
+        cmd = [self.python, "-m", "fvla_drake.train", "--config", self.trained_variant(variant),
+               "--data", str(self.data) if self.data is not None else "DATA", "--out", str(run), "--steps", str(steps), "--no-progress"]
+        if self.threads:
+            cmd += ["--threads", str(self.threads)]
+        if (run / "checkpoints" / "last").exists():
+            cmd.append("--resume")
+        return cmd
+
+    def eval_command(self, experiment: Experiment, ev: Evaluation) -> list[str] | None:
+        """The evaluation command, or None when its summary holds the asked trials."""
+        out = self.eval_dir(experiment, ev)
+        summary = out / "summary.json"
+        if summary.is_file():
+            s = json.loads(summary.read_text())
+            if s.get("trials_per_task") == self.trials and all(
+                    v["trials"] == self.trials for v in s["per_task"].values()):
+                return None
+        cmd = [self.python, "-m", "fvla_drake.eval",
+               "--policy", str(self.run_dir(ev.variant, self.steps(experiment)) / "final"),
+               "--trials", str(self.trials), "--seed-start", str(EVAL_SEED_START),
+               "--workers", str(self.workers), "--name", ROW_NAMES.get(ev.variant, ev.variant),
+               "--out", str(out), "--resume"]
+        if ev.tasks:
+            cmd += ["--tasks", ",".join(ev.tasks)]
+        if ev.perturb:
+            cmd += ["--perturb", ev.perturb]
+        return cmd
+
+    def plan(self, names: list[str]) -> list[tuple[str, list[str]]]:
+        """(experiment, command) pairs still to run: each training once, each evaluation right
+        after the training it needs; ForceVLA2 and pi0 first (`PRIORITY`)."""
+        todo, seen = [], set()
+        for name in names:
+            exp = EXPERIMENTS[name]
+            order = sorted(exp.evaluations, key=lambda ev: (
+                PRIORITY.index(ev.variant) if ev.variant in PRIORITY else len(PRIORITY)))
+            for ev in order:
+                key = (self.trained_variant(ev.variant), self.steps(exp))
+                if key not in seen:
+                    seen.add(key)
+                    cmd = self.train_command(ev.variant, self.steps(exp))
+                    if cmd:
+                        todo.append((name, cmd))
+                cmd = self.eval_command(exp, ev)
+                if cmd:
+                    todo.append((name, cmd))
+        return todo
+
+    # ------------------------------------------------------------------ running
+    def run(self, names: list[str]) -> None:
+        # the plan is recomputed after every command: a finished training unlocks its evaluations
+        while True:
+            todo = self.plan(names)
+            if not todo:
+                return
+            name, cmd = todo[0]
+            if "fvla_drake.train" in cmd and self.data is None:
+                raise ExperimentError("--data is needed to train")
+            log = self.results / name / "commands.sh"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            print(f"[{name}] {shlex.join(cmd)}", flush=True)
+            t0 = time.perf_counter()
+            rc = subprocess.call(cmd)
+            with open(log, "a") as f:
+                f.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')}  exit {rc}  "
+                        f"{time.perf_counter() - t0:.0f} s\n{shlex.join(_portable(cmd))}\n")
+            if rc != 0:
+                raise ExperimentError(f"[{name}] exit {rc}: {shlex.join(cmd)} (rerun the sweep to resume)")
+
+    # ------------------------------------------------------------------ report
+    def report(self, names: list[str]) -> dict:
+        out = {}
+        for name in names:
+            exp = EXPERIMENTS[name]
+            rows = []
+            for ev in exp.evaluations:
+                path = self.eval_dir(exp, ev) / "summary.json"
+                if path.is_file():
+                    rows.append((ev, json.loads(path.read_text())))
+            if not rows:
+                continue
+            out[name] = write_report(self.results / name, exp, rows, self.steps(exp), self.trials)
+        return out
+
+
+def _portable(cmd: list[str]) -> list[str]:
+    """The command as a reader would type it (python, not this machine's interpreter path)."""
+    return ["python", *cmd[1:]] if cmd and cmd[0] == sys.executable else cmd
+
+
+def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dict]], steps: int,
+                 trials: int) -> dict:
+    """table.md, summary.json and success.png of one experiment from its evaluations."""
+    tasks = [t for t in TASK_COLUMNS if any(t in s["per_task"] for _, s in rows)]
+    main = exp.name == "main_table"
+    head = "| Method | " + " | ".join(TASK_COLUMNS[t] for t in tasks) + " | Avg. | overload |"
+    if main:
+        head += " paper (real robot) Avg. |"
+    lines = [head, "|---|" + "---|" * (len(tasks) + 2 + int(main))]
+    summary = {"experiment": exp.name, "paper": exp.paper, "steps": steps, "trials_per_task": trials,
+               "rows": {}}
+    for ev, s in rows:
+        cells = []
+        for t in tasks:
+            r = s["per_task"].get(t, {}).get("success_rate")
+            cells.append("-" if r is None else f"{100 * r:.1f}")
+        avg = s.get("average_success_rate")
+        name = ROW_NAMES.get(ev.variant, ev.variant) + (f" ({ev.perturb})" if ev.perturb else "")
+        line = f"| {name} | " + " | ".join(cells) + f" | {'-' if avg is None else f'{100 * avg:.1f}'} | {s.get('overload_failures', 0)} |"
+        if main:
+            line += f" {PAPER_MAIN_TABLE.get(ev.variant, '-')} |"
+        lines.append(line)
+        summary["rows"][ev.row] = {"variant": ev.variant, "perturb": ev.perturb,
+                                   "average_success_rate": avg, "per_task": s["per_task"],
+                                   "overload_failures": s.get("overload_failures", 0)}
+    text = [f"# {exp.name} ({exp.paper}), simulation", "",
+            f"{steps} training steps per method, {trials} trials per task on held-out seeds from "
+            f"{EVAL_SEED_START}. Success rates in %; overload = trials ended by the arm-overload "
+            "guard.", ""] + lines
+    if main:
+        text += ["", "The last column is the paper's real-robot average (Tab. 1), for comparison only."]
+        routing = routing_table(folder / "eval" / "forcevla2" / "episodes.jsonl")
+        if routing:
+            summary["routing"] = routing
+            text += ["", "## MoE routing (ForceVLA2, mean gate weight per expert)", "",
+                     "| task | frames free / contact | visual free → contact | state free → contact | force free → contact |",
+                     "|---|---|---|---|---|"]
+            for t, r in routing.items():
+                text.append(f"| {t} | {r['frames_free']} / {r['frames_in_contact']} | "
+                            + " | ".join(f"{_f(r[f'{k}_free'])} → {_f(r[f'{k}_contact'])}"
+                                         for k in ("visual", "state", "force")) + " |")
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "table.md").write_text("\n".join(text) + "\n")
+    (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plot_success(folder / "success.png", exp, rows, tasks)
+    return summary
+
+
+def _f(x) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def routing_table(episodes_jsonl: Path) -> dict:
+    """Frame-weighted mean routing weights per task (and 'all') from evaluation episodes."""
+    if not episodes_jsonl.is_file():
+        return {}
+    acc: dict[str, dict[str, float]] = {}
+    for line in episodes_jsonl.read_text().splitlines():
+        if not line.strip():
+            continue
+        e = json.loads(line)
+        r = e.get("details", {}).get("routing")
+        if not isinstance(r, dict):
+            continue
+        for task in (e["task"], "all"):
+            a = acc.setdefault(task, {"frames_free": 0, "frames_in_contact": 0})
+            for where, n in (("free", r["frames_free"]), ("contact", r["frames_in_contact"])):
+                for k in ("visual", "state", "force"):
+                    v = r.get(f"{k}_{where}")
+                    if v is not None:
+                        a[f"{k}_{where}_sum"] = a.get(f"{k}_{where}_sum", 0.0) + v * n
+            a["frames_free"] += r["frames_free"]
+            a["frames_in_contact"] += r["frames_in_contact"]
+    out = {}
+    for task, a in acc.items():
+        row = {"frames_free": a["frames_free"], "frames_in_contact": a["frames_in_contact"]}
+        for k in ("visual", "state", "force"):
+            for where, n in (("free", a["frames_free"]), ("contact", a["frames_in_contact"])):
+                s = a.get(f"{k}_{where}_sum")
+                row[f"{k}_{where}"] = round(s / n, 4) if s is not None and n else None
+        out[task] = row
+    return out
+
+
+def plot_success(path: Path, exp: Experiment, rows: list[tuple[Evaluation, dict]], tasks: list[str]) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(max(6, 1.4 * (len(tasks) + 1)), 3.2))
+    cols = tasks + ["avg"]
+    width = 0.8 / max(len(rows), 1)
+    for i, (ev, s) in enumerate(rows):
+        vals = [100 * (s["per_task"].get(t, {}).get("success_rate") or 0.0) for t in tasks]
+        vals.append(100 * (s.get("average_success_rate") or 0.0))
+        label = ROW_NAMES.get(ev.variant, ev.variant) + (f" ({ev.perturb})" if ev.perturb else "")
+        ax.bar(np.arange(len(cols)) + i * width - 0.4 + width / 2, vals, width, label=label)
+    ax.set_xticks(np.arange(len(cols)), [TASK_COLUMNS.get(t, t) for t in tasks] + ["Avg."])
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(f"{exp.name} ({exp.paper}) in simulation")
+    ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _names(only: str | None) -> list[str]:
+    if not only:
+        return list(EXPERIMENTS)
+    names = [n.strip() for n in only.split(",") if n.strip()]
+    bad = [n for n in names if n not in EXPERIMENTS]
+    if bad:
+        raise ExperimentError(f"unknown experiment(s) {', '.join(bad)}; known: {', '.join(EXPERIMENTS)}")
+    return names
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m fvla_drake.experiments", description=__doc__.split("\n")[0])
+    p.add_argument("action", choices=("plan", "run", "report"))
+    p.add_argument("--only", default=None, help="comma-separated experiments (default: all)")
+    p.add_argument("--data", type=Path, default=None, help="the dataset (needed to train)")
+    p.add_argument("--runs", type=Path, default=Path("runs"))
+    p.add_argument("--results", type=Path, default=Path("results"))
+    p.add_argument("--main-steps", type=int, default=30_000, help="the paper's budget (default 30000)")
+    p.add_argument("--ablation-steps", type=int, default=30_000)
+    p.add_argument("--trials", type=int, default=20, help="trials per task (the paper's 20)")
+    p.add_argument("--workers", type=int, default=2, help="evaluation worker processes")
+    p.add_argument("--threads", type=int, default=None, help="torch threads of a training run")
+    args = p.parse_args(argv)
+    try:
+        names = _names(args.only)
+        for k in ("main_steps", "ablation_steps", "trials", "workers"):
+            if getattr(args, k) < 1:
+                raise ExperimentError(f"--{k.replace('_', '-')} must be >= 1")
+        if args.data is not None and not (args.data / "meta" / "info.json").is_file():
+            raise ExperimentError(f"--data {args.data}: not a dataset (no meta/info.json)")
+        sweep = Sweep(data=args.data, runs=args.runs, results=args.results, main_steps=args.main_steps,
+                      ablation_steps=args.ablation_steps, trials=args.trials, workers=args.workers,
+                      threads=args.threads)
+        if args.action == "plan":
+            for name, cmd in sweep.plan(names):
+                print(f"[{name}] {shlex.join(_portable(cmd))}")
+        elif args.action == "run":
+            sweep.run(names)
+            sweep.report(names)
+        else:
+            for name, s in sweep.report(names).items():
+                print(f"{name}: {len(s['rows'])} rows -> {args.results / name / 'table.md'}")
+    except ExperimentError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

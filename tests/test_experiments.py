@@ -1,0 +1,101 @@
+"""The experiment sweep (fvla_drake.experiments): its plan follows the paper's tables, skips what
+is finished, reuses ForceVLA2's run for rows that are the same model, and its report tabulates
+evaluation summaries (with the routing weights) without inventing rows."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from fvla_drake.experiments import EXPERIMENTS, Sweep, main
+from fvla_drake.policy.configuration import make_config
+
+
+def sweep(tmp_path: Path, **kw) -> Sweep:
+    return Sweep(data=tmp_path / "ds", runs=tmp_path / "runs", results=tmp_path / "results",
+                 python="python", **kw)
+
+
+def fake_summary(out: Path, tasks: list[str], rate: float, trials: int = 20, routing=None) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    per_task = {t: {"trials": trials, "successes": int(rate * trials), "success_rate": rate,
+                    "failures": {"overload": trials - int(rate * trials)}} for t in tasks}
+    (out / "summary.json").write_text(json.dumps({
+        "per_task": per_task, "average_success_rate": rate, "trials_per_task": trials,
+        "overload_failures": sum(v["failures"]["overload"] for v in per_task.values())}))
+    if routing:
+        (out / "episodes.jsonl").write_text("".join(
+            json.dumps({"task": t, "details": {"routing": r}}) + "\n" for t, r in routing))
+
+
+def test_rows_that_equal_forcevla2_are_the_same_model():
+    full = make_config("forcevla2")
+    for v in ("fp_me_cm", "moe_vm_fm", "inject_state_fusion"):
+        other = make_config(v)
+        assert {k: x for k, x in vars(other).items() if k != "variant"} == \
+               {k: x for k, x in vars(full).items() if k != "variant"}, v
+
+
+def test_plan_trains_forcevla2_and_pi0_first_and_each_run_once(tmp_path):
+    s = sweep(tmp_path, main_steps=300, ablation_steps=100)
+    plan = s.plan(list(EXPERIMENTS))
+    trains = [c for _, c in plan if "fvla_drake.train" in c]
+    outs = [c[c.index("--out") + 1] for c in trains]
+    assert len(outs) == len(set(outs))
+    assert Path(outs[0]).name == "forcevla2-300" and Path(outs[1]).name == "pi0-300"
+    assert all(c[c.index("--steps") + 1] == Path(o).name.rsplit("-", 1)[1] for c, o in zip(trains, outs))
+    # the ablation rows equal to forcevla2 evaluate forcevla2's ablation-budget run
+    evals = {c[c.index("--out") + 1]: c for _, c in plan if "fvla_drake.eval" in c}
+    for row in ("fp_me_cm/eval/fp_me_cm", "moe_input/eval/moe_vm_fm", "injection/eval/inject_state_fusion"):
+        cmd = evals[str(tmp_path / "results" / row)]
+        assert cmd[cmd.index("--policy") + 1] == str(tmp_path / "runs/forcevla2-100/final")
+    # each evaluation comes after the training it needs
+    index = {tuple(c): i for i, (_, c) in enumerate(plan)}
+    for _, c in plan:
+        if "fvla_drake.eval" in c:
+            run = str(Path(c[c.index("--policy") + 1]).parent)
+            tr = [i for t, i in index.items() if "fvla_drake.train" in t and t[t.index("--out") + 1] == run]
+            assert all(i < index[tuple(c)] for i in tr)
+
+
+def test_finished_pieces_are_skipped_and_interrupted_runs_resume(tmp_path):
+    s = sweep(tmp_path, main_steps=300)
+    (tmp_path / "runs/forcevla2-300/final").mkdir(parents=True)
+    (tmp_path / "runs/pi0-300/checkpoints").mkdir(parents=True)
+    (tmp_path / "runs/pi0-300/checkpoints/last").symlink_to(".")
+    fake_summary(tmp_path / "results/main_table/eval/forcevla2", ["press_bottle"], 1.0)
+    plan = [c for _, c in s.plan(["main_table"])]
+    assert not any("forcevla2-300" in " ".join(c) for c in plan)
+    pi0 = next(c for c in plan if "fvla_drake.train" in c)
+    assert pi0[pi0.index("--out") + 1].endswith("pi0-300") and "--resume" in pi0
+    # a summary with other trials than asked is not finished
+    fake_summary(tmp_path / "results/main_table/eval/forcevla2", ["press_bottle"], 1.0, trials=5)
+    assert any("--out" in c and c[c.index("--out") + 1].endswith("eval/forcevla2") for _, c in s.plan(["main_table"]))
+
+
+def test_report_tabulates_rows_and_routing(tmp_path):
+    s = sweep(tmp_path)
+    tasks = ["press_bottle", "clean_board"]
+    free = {"frames_free": 10, "frames_in_contact": 30, "visual_free": 0.6, "state_free": 0.3,
+            "force_free": 0.1, "visual_contact": 0.2, "state_contact": 0.3, "force_contact": 0.5}
+    fake_summary(tmp_path / "results/main_table/eval/forcevla2", tasks, 0.9,
+                 routing=[("press_bottle", free), ("clean_board", free)])
+    fake_summary(tmp_path / "results/main_table/eval/pi0", tasks, 0.25)
+    out = s.report(["main_table"])["main_table"]
+    assert set(out["rows"]) == {"forcevla2", "pi0"}
+    table = (tmp_path / "results/main_table/table.md").read_text()
+    assert "| ForceVLA2 | 90.0 | 90.0 | 90.0 | 4 | 66.0 |" in table
+    assert "| π0 | 25.0 | 25.0 | 25.0 | 30 | 18.0 |" in table
+    assert out["routing"]["all"]["force_contact"] == 0.5 and out["routing"]["all"]["frames_in_contact"] == 60
+    assert (tmp_path / "results/main_table/success.png").read_bytes()[:4] == b"\x89PNG"
+    assert s.report(["injection"]) == {}  # nothing evaluated: no table
+
+
+def test_cli_errors_exit_2(tmp_path, capsys):
+    assert main(["plan", "--only", "main_table,nope"]) == 2
+    assert "unknown experiment(s) nope" in capsys.readouterr().err
+    assert main(["run", "--data", str(tmp_path), "--results", str(tmp_path)]) == 2
+    assert "not a dataset" in capsys.readouterr().err
+    assert main(["plan", "--trials", "0"]) == 2
