@@ -7,7 +7,8 @@ Objects (written here, primitives only):
 - the gear: a rim (a 12-gon of boxes, 60 mm across corners), 11 spokes and a bore with 0.5 mm
   radial clearance (the spokes' inner faces form a 12-gon whose inscribed radius is the shaft's
   plus 0.5 mm) and one key slot where the twelfth spoke is missing. The slot admits the key
-  within about +-3 degrees. Visual teeth are drawn round the rim; collision uses the rim.
+  within about +-6.5 degrees (a 2-D overlap check of the spoke and key boxes at the config
+  sizes). Visual teeth are drawn round the rim; collision uses the rim.
 - the neighbour gear: fixed beside the shaft at the distance where the teeth mesh (teeth are
   visual only: meshing is the right seat on the shaft, not tooth contact).
 

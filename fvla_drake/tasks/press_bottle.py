@@ -2,7 +2,7 @@
 
 Objects (written here, primitives only): a bottle body on a stand that can drop (prismatic
 joint, held by a stiff drive), and a cap on a prismatic joint with a linear spring: pressing
-the cap compresses the bottle. The spring's stiffness is drawn per seed over a 4x range and is
+the cap compresses the bottle. The spring's stiffness is drawn per seed over an 8x range and is
 invisible to the cameras, so the press depth that gives the right force differs from trial to
 trial: a position-only press at a nominal depth lands outside the force window for most seeds.
 
