@@ -41,6 +41,10 @@ class PressBottleConfig:
     force_window_N: tuple[float, float] = (17.0, 23.0)
     """Success window of the pressing force: 20 N +- 15 %."""
     target_force_N: float = 20.0
+    """The press force the demonstrator aims at (the force prompt's "about 20 N")."""
+    target_jitter_N: float = 0.5
+    """The demonstrator's aim varies per seed uniformly within target +- this (a teleoperator
+    is not exact either)."""
     hold_s: float = 1.0
     """The force must stay in the window this long (issue: >= 1 s)."""
     min_compression_m: float = 0.003
@@ -72,8 +76,8 @@ class PressBottle(Task):
     subtasks = (
         Subtask("approach", "move above the bottle cap"),
         Subtask("touch", "lower the gripper until it touches the cap", contact=True, force_range_N=(0.0, 2.0)),
-        Subtask("press", "press the bottle down with about 20 N and hold it", contact=True,
-                force_range_N=(0.0, 20.0), dwell_s=1.2),
+        Subtask("press", f"press the bottle down with about {CFG.target_force_N:.0f} N and hold it",
+                contact=True, force_range_N=(0.0, CFG.target_force_N), dwell_s=1.2),
         Subtask("release", "release the bottle and lift the gripper"),
     )
     perturbations = ("base_drop",)
@@ -95,7 +99,8 @@ class PressBottle(Task):
             # demonstrator variation: approach height and speed, the pressing force it aims for
             "approach_clearance": float(rng.uniform(0.05, 0.09)),
             "descend_speed": float(rng.uniform(0.02, 0.035)),
-            "press_force": float(rng.uniform(19.5, 20.5)),
+            "press_force": float(rng.uniform(CFG.target_force_N - CFG.target_jitter_N,
+                                              CFG.target_force_N + CFG.target_jitter_N)),
             "start_xy": (float(rng.uniform(0.45, 0.55)), float(rng.uniform(-0.08, 0.08))),
         }
 
