@@ -90,11 +90,34 @@ def test_base_drop_perturbation_drops_the_stand_and_the_demonstrator_still_succe
 
 
 def test_scenario_command_prints_the_summary_as_its_last_line(capsys):
-    assert scenario_main("press_bottle", ["--seed", "2", "--no-html", "--quiet"]) == 0
+    assert scenario_main("press_bottle", ["--seed", "2", "--policy", "expert", "--no-html", "--quiet"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(summary) == {"task", "seed", "policy", "perturb", "success", "failure", "sim_time_s", "wall_time_s",
                             "max_force_N", "subtasks_completed", "subtasks_total"}
     assert summary["task"] == "press_bottle" and summary["seed"] == 2 and summary["success"]
+
+
+def test_scenario_runs_the_position_only_demonstrator(capsys):
+    assert scenario_main("press_bottle", ["--seed", "2", "--policy", "expert_position_only",
+                                          "--no-html", "--quiet"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["policy"] == "expert_position_only"
+
+
+def test_scenario_default_is_the_shipped_forcevla2_when_present(tmp_path, monkeypatch):
+    import fvla_drake.policy_runtime as runtime
+    from fvla_drake.scenarios.common import SHIPPED_DEFAULT, build_parser
+
+    monkeypatch.setattr(runtime, "CHECKPOINTS_DIR", tmp_path)
+    assert build_parser("press_bottle").parse_args([]).policy == "expert"
+    (tmp_path / SHIPPED_DEFAULT).mkdir()
+    assert build_parser("press_bottle").parse_args([]).policy == SHIPPED_DEFAULT
+
+
+def test_scenario_names_a_missing_checkpoint(capsys):
+    with pytest.raises(SystemExit) as e:
+        scenario_main("press_bottle", ["--policy", "no_such_checkpoint", "--no-html", "--quiet"])
+    assert e.value.code == 2 and "no_such_checkpoint" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv", [["--perturb", "nope"], ["--seed", "-3"], ["--bogus"]])

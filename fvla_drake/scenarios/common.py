@@ -15,6 +15,18 @@ def task_perturbations(task_name: str) -> tuple[str, ...]:
     return tuple(get_task(task_name).perturbations)
 
 
+SCRIPTED_POLICIES = ("expert", "expert_position_only")
+"""The scripted demonstrators (fvla_drake.tasks.expert): hybrid, and the position-only variant."""
+SHIPPED_DEFAULT = "forcevla2"
+"""The checkpoint a scenario runs by default once it ships in fvla_drake/checkpoints/."""
+
+
+def default_policy() -> str:
+    """The shipped ForceVLA2 when the package holds it, otherwise the hybrid demonstrator."""
+    from fvla_drake.policy_runtime import CHECKPOINTS_DIR
+    return SHIPPED_DEFAULT if (CHECKPOINTS_DIR / SHIPPED_DEFAULT).is_dir() else "expert"
+
+
 def build_parser(task_name: str) -> argparse.ArgumentParser:
     from fvla_drake.tasks import get_task
     task = get_task(task_name)
@@ -22,8 +34,11 @@ def build_parser(task_name: str) -> argparse.ArgumentParser:
         prog=f"python -m fvla_drake.scenarios.{task_name}",
         description=f"Run one trial of {task_name}: '{task.prompt}'. Prints progress, writes a Meshcat "
                     "HTML replay, and ends with one JSON line (the trial's summary).")
-    p.add_argument("--policy", default="expert",
-                   help="'expert' (the scripted hybrid force-position demonstrator) or a checkpoint directory")
+    default = default_policy()
+    p.add_argument("--policy", default=default,
+                   help="'expert' (the scripted hybrid force-position demonstrator), "
+                        "'expert_position_only', a shipped checkpoint's name or a checkpoint directory "
+                        f"(default: {default})")
     p.add_argument("--seed", type=int, default=0, help="trial seed: object poses and hidden parameters (default 0)")
     p.add_argument("--perturb", default=None,
                    help="opt-in perturbation: " + (", ".join(task.perturbations) or "none for this task"))
@@ -50,11 +65,8 @@ def main(task_name: str, argv: list[str] | None = None) -> int:
     from fvla_drake.tasks.runner import run_episode
     task = get_task(task_name)
     policy = args.policy
-    if policy != "expert":
-        try:
-            from fvla_drake.policy_runtime import load_policy_for_scenarios
-        except ImportError:
-            parser.error(f"--policy {policy!r}: only 'expert' is available in this version")
+    if policy not in SCRIPTED_POLICIES:
+        from fvla_drake.policy_runtime import load_policy_for_scenarios
         try:
             policy = load_policy_for_scenarios(policy)
         except ValueError as e:
