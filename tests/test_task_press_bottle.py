@@ -60,12 +60,12 @@ def test_an_overload_fault_fails_the_trial(built):
     assert not out.success and out.failure == "overload"
 
 
-def test_stiffness_is_hidden_and_drawn_over_a_4x_range():
+def test_stiffness_is_hidden_and_drawn_over_an_8x_range():
     task = get_task("press_bottle")
     ks = [task.sample(s).params["stiffness"] for s in range(200)]
     lo, hi = task.cfg.stiffness_range_N_per_m
-    assert hi / lo >= 4 and min(ks) >= lo and max(ks) <= hi
-    assert max(ks) / min(ks) > 4
+    assert hi / lo >= 8 and min(ks) >= lo and max(ks) <= hi
+    assert max(ks) / min(ks) > 6
     assert task.sample(7).params == task.sample(7).params      # seeded
     with pytest.raises(ValueError, match="no perturbation 'shake'"):
         task.sample(0, "shake")
