@@ -48,6 +48,9 @@ SKILL_PRECEDENCE = ("Grasp", "Push", "Wipe", "Rotate")
 """Order in which overlapping definitions are tested (first match wins); else Explore."""
 AXES_FORCE = ("fx", "fy", "fz")
 AXES_TORQUE = ("tx", "ty", "tz")
+ACTIVE_LEVEL = 0.02
+"""A normalised axis value counts as 'active' above this magnitude (2 N, 0.3 Nm): the histograms'
+sign summary (`active_fraction`, `negative_share_of_active`) ignores sensor noise around 0."""
 PAPER_EXPLORE_FRACTION = 0.4562
 """Appendix B: "the Foca-Dataset is dominated by Explore (45.62 %)"."""
 
@@ -167,8 +170,12 @@ def compute_statistics(root: str | Path, bins: int = 100, th: SkillThresholds = 
         for j, ax in enumerate(AXES_FORCE + AXES_TORQUE):
             c, clipped = _hist(f[:, j], bins)
             group = "force_histograms" if j < 3 else "torque_histograms"
+            active = np.abs(f[:, j]) > ACTIVE_LEVEL
             entry[group][ax] = {"counts": c, "clipped_fraction": clipped,
-                                "mean": float(f[:, j].mean()), "std": float(f[:, j].std())}
+                                "mean": float(f[:, j].mean()), "std": float(f[:, j].std()),
+                                "active_fraction": float(active.mean()) if f.size else 0.0,
+                                "negative_share_of_active": float((f[active, j] < 0).mean())
+                                if active.any() else None}
         entry["skills"] = {s: {"frames": int(counts[k]),
                                "fraction": float(counts[k] / max(1, counts.sum()))}
                            for k, s in enumerate(SKILLS)}
