@@ -222,6 +222,19 @@ def test_resume_after_kill_is_byte_identical(reference, tmp_path):
     assert tree(out) == ref_tree
 
 
+def test_recycled_workers_write_the_same_dataset(reference, tmp_path, monkeypatch):
+    """A worker replaced after every episode (WORKER_MAX_EPISODES = 1: the memory bound of long
+    runs) writes byte for byte the dataset of long-lived workers."""
+    import fvla_drake.data.generate as gen
+
+    _, ref_tree = reference
+    monkeypatch.setattr(gen, "WORKER_MAX_EPISODES", 1)
+    out = tmp_path / "recycled"
+    assert main(["--tasks", TASK, "--episodes-per-task", str(EPISODES), "--out", str(out),
+                 "--seed", str(SEED), "--workers", "1", "--no-progress"]) == 0
+    assert tree(out) == ref_tree
+
+
 def test_demonstrator_failing_every_seed_names_task_and_seeds(tmp_path, monkeypatch):
     import fvla_drake.tasks.runner as runner
     from fvla_drake.data.generate import EpisodeJob, GenerationError, default_spec, generate_episode

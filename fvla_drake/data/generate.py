@@ -716,6 +716,14 @@ def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: in
     }
 
 
+WORKER_MAX_EPISODES = 25
+"""A worker process is replaced after this many episodes. Each episode builds a new station
+(plant, VTK renderer, cameras) and some of it outlives the episode: the first full run grew each
+worker to 12 GB RSS over ~420 episodes (~28 MB per episode, measured with ps; the machine has
+24 GB), so a long run would have been killed for memory. Episodes are pure functions of their
+seeds (tests/test_determinism.py, tests/test_data_generate.py), so recycling changes no byte."""
+
+
 def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool) -> list[dict[str, Any]]:
     """Run the jobs in a spawn process pool under a progress bar; first failure stops the rest
     (episodes already running still finish and commit)."""
@@ -727,7 +735,8 @@ def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool) 
     error: BaseException | None = None
     bar = tqdm(total=total, initial=total - len(jobs), desc="episodes", unit="ep",
                disable=not progress, file=sys.stderr, dynamic_ncols=True)
-    executor = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
+    executor = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx,
+                                   max_tasks_per_child=WORKER_MAX_EPISODES)
     try:
         futures = {executor.submit(generate_episode, job): job for job in jobs}
         for fut in as_completed(futures):
