@@ -28,6 +28,10 @@ EVAL_SEED_START = 1_000_000
 TASK_COLUMNS = {"press_bottle": "Press bottle", "clean_vase": "Clean vase", "clean_board": "Clean board",
                 "retrieve_plate": "Retri. plate", "assemble_gears": "Assem. gears"}
 
+WORKER_MAX_TRIALS = 25
+"""A worker process is replaced after this many trials: a station with cameras leaves ~28 MB
+behind per episode (fvla_drake.data.generate.WORKER_MAX_EPISODES says how it was measured)."""
+
 _WORKER_POLICY = None
 
 
@@ -150,7 +154,9 @@ def main(argv: list[str] | None = None) -> int:
             results = map(_run_trial, jobs)
             pool = None
         else:
-            pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker, initargs=(args.policy, execution))
+            pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker,
+                                                initargs=(args.policy, execution),
+                                                maxtasksperchild=WORKER_MAX_TRIALS)
             results = pool.imap_unordered(_run_trial, jobs)
         for e in results:
             done[(e["task"], e["seed"])] = e
