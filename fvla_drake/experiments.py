@@ -25,6 +25,10 @@ continues it exactly), an evaluation `RESULTS/<experiment>/eval/<row>/` (`fvla_d
 with the asked trials) is skipped. Every command that ran is appended to
 `RESULTS/<experiment>/commands.sh` with its wall time.
 
+After pi0's evaluation the main table also runs `fvla_drake.traces` (force tracking of ForceVLA2
+and pi0 on the same evaluation seed per task, ForceVLA2's routing weights over each episode) into
+`RESULTS/main_table/traces/`.
+
 `report` writes `RESULTS/<experiment>/table.md` (the paper's layout, our numbers beside the
 paper's real-robot ones where it has them), `summary.json`, `success.png` (success per task and
 method) and, for the main table, the MoE routing weights (free space vs contact) from the logged
@@ -160,6 +164,23 @@ class Sweep:
             cmd += ["--perturb", ev.perturb]
         return cmd
 
+    def traces_command(self, experiment: Experiment) -> list[str] | None:
+        """Force and routing traces of ForceVLA2 and pi0 on one evaluation seed per task
+        (`fvla_drake.traces`), or None when OUT/traces.json holds every task."""
+        from fvla_drake.traces import TASKS
+        out = self.results / experiment.name / "traces"
+        done = out / "traces.json"
+        if done.is_file():
+            try:
+                if set(TASKS) <= set(json.loads(done.read_text()).get("tasks", {})):
+                    return None
+            except json.JSONDecodeError:
+                pass
+        cmd = [self.python, "-m", "fvla_drake.traces"]
+        for v in PRIORITY:
+            cmd += ["--policy", f"{ROW_NAMES[v]}={self.run_dir(v, self.steps(experiment)) / 'final'}"]
+        return cmd + ["--seed", str(EVAL_SEED_START), "--out", str(out)]
+
     def plan(self, names: list[str]) -> list[tuple[str, list[str]]]:
         """(experiment, command) pairs still to run: each training once, each evaluation right
         after the training it needs; ForceVLA2 and pi0 first (`PRIORITY`)."""
@@ -178,6 +199,10 @@ class Sweep:
                 cmd = self.eval_command(exp, ev)
                 if cmd:
                     todo.append((name, cmd))
+                if name == "main_table" and ev.variant == PRIORITY[-1]:
+                    cmd = self.traces_command(exp)
+                    if cmd:
+                        todo.append((name, cmd))
         return todo
 
     # ------------------------------------------------------------------ running

@@ -67,7 +67,7 @@ def test_finished_pieces_are_skipped_and_interrupted_runs_resume(tmp_path):
     (tmp_path / "runs/pi0-300/checkpoints/last").symlink_to(".")
     fake_summary(tmp_path / "results/main_table/eval/forcevla2", ["press_bottle"], 1.0)
     plan = [c for _, c in s.plan(["main_table"])]
-    assert not any("forcevla2-300" in " ".join(c) for c in plan)
+    assert not any("forcevla2-300" in " ".join(c) for c in plan if "fvla_drake.traces" not in c)
     pi0 = next(c for c in plan if "fvla_drake.train" in c)
     assert pi0[pi0.index("--out") + 1].endswith("pi0-300") and "--resume" in pi0
     # a summary with other trials than asked is not finished
@@ -99,3 +99,21 @@ def test_cli_errors_exit_2(tmp_path, capsys):
     assert main(["run", "--data", str(tmp_path), "--results", str(tmp_path)]) == 2
     assert "not a dataset" in capsys.readouterr().err
     assert main(["plan", "--trials", "0"]) == 2
+
+
+def test_traces_follow_pi0_and_are_skipped_once_complete(tmp_path):
+    from fvla_drake.traces import TASKS
+    s = sweep(tmp_path, main_steps=300)
+    plan = [c for _, c in s.plan(["main_table"])]
+    i_tr = next(i for i, c in enumerate(plan) if "fvla_drake.traces" in c)
+    i_pi0_eval = next(i for i, c in enumerate(plan) if "fvla_drake.eval" in c and c[c.index("--out") + 1].endswith("eval/pi0"))
+    i_pi05 = next(i for i, c in enumerate(plan) if "fvla_drake.train" in c and c[c.index("--out") + 1].endswith("pi05-300"))
+    assert i_pi0_eval < i_tr < i_pi05
+    cmd = plan[i_tr]
+    assert cmd.count("--policy") == 2 and cmd[cmd.index("--policy") + 1].endswith("runs/forcevla2-300/final")
+    out = tmp_path / "results/main_table/traces"
+    out.mkdir(parents=True)
+    (out / "traces.json").write_text(json.dumps({"tasks": {t: {} for t in TASKS[:2]}}))
+    assert any("fvla_drake.traces" in c for _, c in s.plan(["main_table"]))
+    (out / "traces.json").write_text(json.dumps({"tasks": {t: {} for t in TASKS}}))
+    assert not any("fvla_drake.traces" in c for _, c in s.plan(["main_table"]))
