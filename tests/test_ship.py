@@ -1,0 +1,78 @@
+"""fvla_drake.ship: a trained run becomes the package's checkpoint, with its model card."""
+
+from __future__ import annotations
+
+import json
+import pytest
+import torch
+
+from fvla_drake.policy import load_pretrained
+from fvla_drake.policy.configuration import tiny_config
+from fvla_drake.policy.modeling import build_policy
+from fvla_drake.policy.normalize import compute_stats
+from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
+from fvla_drake.ship import main
+
+
+@pytest.fixture
+def run(tmp_path):
+    torch.manual_seed(0)
+    cfg = tiny_config("forcevla2")
+    data = synthetic_batch(cfg, 16, torch.Generator().manual_seed(0))
+    stats = compute_stats({k: v.numpy() for k, v in data.items() if isinstance(v, torch.Tensor)})
+    policy = build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats).eval()
+    policy.save_pretrained(tmp_path / "runs/forcevla2-300/final")
+    (tmp_path / "runs/forcevla2-300/config.json").write_text(json.dumps({
+        "command": ["python", "-m", "fvla_drake.train", "--config", "forcevla2", "--steps", "300"],
+        "train": {"steps": 300, "batch_size": 32, "seed": 42, "augment": True},
+        "dataset": {"episodes": 10, "frames": 900, "fingerprint": "abc123"}, "device": "cpu"}))
+    return tmp_path / "runs/forcevla2-300", policy
+
+
+def _same_outputs(a, b, atol):
+    gen = torch.Generator().manual_seed(1)
+    batch = synthetic_batch(a.config, 2, gen)
+    pa = a.predict_action_chunk(batch, generator=torch.Generator().manual_seed(7))
+    pb = b.predict_action_chunk(batch, generator=torch.Generator().manual_seed(7))
+    return all(torch.allclose(pa[k], pb[k], atol=atol) for k in pa if isinstance(pa[k], torch.Tensor))
+
+
+@pytest.mark.parametrize("dtype, atol", [("float32", 0.0), ("float16", 5e-2)])
+def test_ship_writes_a_loadable_checkpoint_and_its_card(tmp_path, run, dtype, atol, capsys):
+    path, policy = run
+    to = tmp_path / "pkg/checkpoints/forcevla2"
+    ev = tmp_path / "results/eval"
+    ev.mkdir(parents=True)
+    (ev / "summary.json").write_text(json.dumps({"trials_per_task": 20, "per_task": {
+        "press_bottle": {"trials": 20, "successes": 19, "success_rate": 0.95, "failures": {"overload": 1}}},
+        "average_success_rate": 0.95}))
+    (ev / "table.md").write_text("| Method | Press bottle | Avg. |\n|---|---|---|\n| ForceVLA2 | 95.0 | 95.0 |\n")
+    assert main(["--run", str(path), "--to", str(to), "--dtype", dtype, "--eval", str(ev)]) == 0
+    shipped = load_pretrained(to, variant="forcevla2")
+    assert _same_outputs(policy, shipped, atol)
+    card = (to / "MODEL_CARD.md").read_text()
+    assert "--steps 300" in card and "abc123" in card and "| ForceVLA2 | 95.0 |" in card and "overload 1" in card
+    assert f"weights stored as {dtype}" in card
+    assert "shipped" in capsys.readouterr().out
+
+
+def test_float16_halves_the_weights(tmp_path, run):
+    path, _ = run
+    assert main(["--run", str(path), "--to", str(tmp_path / "a")]) == 0
+    assert main(["--run", str(path), "--to", str(tmp_path / "b"), "--dtype", "float16"]) == 0
+    a, b = ((tmp_path / d / "model.safetensors").stat().st_size for d in "ab")
+    assert b < 0.6 * a
+
+
+def test_unfinished_or_malformed_runs_are_refused(tmp_path, run, capsys):
+    path, _ = run
+    assert main(["--run", str(tmp_path / "runs/pi0-300"), "--to", str(tmp_path / "x")]) == 2
+    assert "no final/ checkpoint" in capsys.readouterr().err
+    assert main(["--run", str(path), "--to", str(tmp_path / "x"), "--dtype", "bfloat16"]) == 2
+    assert "--dtype" in capsys.readouterr().err
+    assert main(["--run", str(path), "--to", str(tmp_path / "x"), "--eval", str(tmp_path / "none")]) == 2
+    assert "no summary.json" in capsys.readouterr().err
+    (path / "final/config.json").write_text("{not json")
+    assert main(["--run", str(path), "--to", str(tmp_path / "x")]) == 2
+    assert "config.json" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
