@@ -182,10 +182,8 @@ class AssembleGears(Task):
             plant.RegisterCollisionGeometry(gear, X, Box(spoke_len, spoke_w, t), f"gear_spoke_{k}", friction)
         return [disc]
 
-    @staticmethod
-    def _gear_visual(plant, body, X_BG: RigidTransform, radius: float, teeth: int, rgba, name: str) -> None:
-        c = CFG
-        t = c.gear_thickness
+    def _gear_visual(self, plant, body, X_BG: RigidTransform, radius: float, teeth: int, rgba, name: str) -> None:
+        t = self.cfg.gear_thickness
         plant.RegisterVisualGeometry(body, X_BG, Cylinder(radius, t * 0.95), f"{name}_disc", rgba)
         tooth = Box(0.004, 0.004, t * 0.95)
         for k in range(teeth):

@@ -23,7 +23,6 @@ SUCCESS = "none"
 FAILURE_OVERLOAD = "overload"
 """The controller's latched overload fault: the paper's "arm overload"."""
 FAILURE_TIMEOUT = "timeout"
-FAILURE_DROPPED = "object_dropped"
 FAILURE_INVALID = "invalid_command"
 
 EXPERT_MODES = ("hybrid", "position_only")
