@@ -9,7 +9,8 @@ only the missing (task, seed, setting) trials.
 
 For each task and each plant setting it runs the hybrid demonstrator on the same seeds and
 reports the success rate, the peak and mean contact force measured by the F/T sensor while in
-contact (|f| > 2 N), the deepest point-contact penetration seen (sampled at 100 Hz), and the
+contact (|f| > 2 N), the deepest point-contact penetration seen (sampled at the 10 Hz action
+rate, so a brief impact between samples can be deeper), and the
 largest step-to-step jump of the sensed force (a numerical impact spike shows up there). The
 controller runs at 1 kHz in every setting; only the plant's step changes. Last line: JSON.
 """
@@ -91,6 +92,18 @@ def _rel(a: float, b: float) -> float:
     return 0.0 if a == b else (a - b) / b if b else float("inf")
 
 
+def mcnemar_p(b: int, c: int) -> float:
+    """Exact two-sided McNemar p-value of paired binary outcomes: b trials succeed only in the
+    reference, c only in the other setting (under H0 each discordant pair goes either way with
+    probability 1/2)."""
+    from math import comb
+    n = b + c
+    if n == 0:
+        return 1.0
+    k = min(b, c)
+    return min(1.0, 2.0 * sum(comb(n, i) for i in range(k + 1)) / 2.0 ** n)
+
+
 def summarise(rows: list[dict], settings: list[str], overload_N: float) -> tuple[list[dict], str]:
     """Per (task, setting): success, force statistics and their paired change vs the reference."""
     by = defaultdict(dict)
@@ -98,8 +111,8 @@ def summarise(rows: list[dict], settings: list[str], overload_N: float) -> tuple
         by[(r["task"], r["setting"])][r["seed"]] = r
     tasks = sorted({r["task"] for r in rows})
     lines = ["| task | plant | trials | success | peak force (N) | Δ peak | mean contact force (N) | Δ mean "
-             "| max force jump (N/sample) | samples > overload | max penetration (mm) | RTF |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| max force jump (N/sample) | samples > overload | max penetration (mm) | RTF | McNemar p |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     summary = []
     for task in tasks:
         ref = by.get((task, REFERENCE), {})
@@ -127,6 +140,11 @@ def summarise(rows: list[dict], settings: list[str], overload_N: float) -> tuple
                     float(np.mean([rs[s]["mean_contact_force_N"] for s in paired])), ref_mean)
                 row["success_change"] = float(np.mean([rs[s]["success"] for s in paired])
                                               - np.mean([ref[s]["success"] for s in paired]))
+                only_ref = sum(bool(ref[s]["success"]) and not rs[s]["success"] for s in paired)
+                only_this = sum(bool(rs[s]["success"]) and not ref[s]["success"] for s in paired)
+                row["discordant"] = [int(only_ref), int(only_this)]
+                row["mcnemar_p"] = mcnemar_p(only_ref, only_this)
+                row["success_within_noise"] = bool(row["mcnemar_p"] >= 0.05)
                 row["forces_within_tolerance"] = bool(abs(row["peak_force_change"]) <= FORCE_TOLERANCE
                                                       and abs(row["mean_contact_force_change"]) <= FORCE_TOLERANCE)
             summary.append(row)
@@ -137,8 +155,14 @@ def summarise(rows: list[dict], settings: list[str], overload_N: float) -> tuple
                 f"| {task} | {setting} | {len(seeds)} | {100 * row['success_rate']:.0f} % | {peak:.1f} | "
                 f"{pct('peak_force_change')} | {mean_f:.2f} | {pct('mean_contact_force_change')} | "
                 f"{row['max_force_jump_N']:.1f} | {row['samples_over_overload']} | "
-                f"{row['max_penetration_mm']:.2f} | {row['rtf']:.2f} |")
-    return summary, "\n".join(lines) + f"\n\nOverload limit: {overload_N:.0f} N (fvla_drake.config). Δ: paired change vs {REFERENCE} on the same seeds."
+                f"{row['max_penetration_mm']:.2f} | {row['rtf']:.2f} | "
+                + (f"{row['mcnemar_p']:.2g} ({row['discordant'][0]}/{row['discordant'][1]})" if "mcnemar_p" in row else "ref")
+                + " |")
+    notes = (f"Overload limit: {overload_N:.0f} N (fvla_drake.config). Δ: paired change vs {REFERENCE} on the "
+             "same seeds. McNemar p: exact paired test of the success rates (b/c: seeds that succeed only "
+             f"with {REFERENCE} / only with the other setting); p >= 0.05: unchanged within the seeds' noise. "
+             "Penetration is sampled at the 10 Hz action rate.")
+    return summary, "\n".join(lines) + "\n\n" + notes
 
 
 def main(argv=None) -> int:
