@@ -74,10 +74,12 @@ GRAVITY = 9.81
 class PlantConfig:
     """The MultibodyPlant's discretisation and contact model.
 
-    Chosen by measurement (results/station_contact_choice.md and benchmarks/sim_speed.py):
-    discrete at the controller's 1 kHz so that every torque sample meets one plant step;
-    point contact with the `lagged` approximation, Drake's recommended discrete model: a first
-    prototype saw SAP give a 76 N impact spike with point contact where lagged gave 14 N, and
+    Chosen by measurement (results/physics_convergence/table.md, benchmarks/sim_speed.py):
+    discrete at the controller's 1 kHz so that every torque sample meets one plant step (half
+    the step changes no task's success and the mean contact force by < 1 %); point contact
+    with the `lagged` approximation: a first prototype saw SAP give a 76 N impact spike with
+    point contact where lagged gave 14 N, and the demonstrators with SAP see spikes to ~62 N
+    and lose clean_board (the convergence table), and
     hydroelastic contact would need compliant meshes on every object for no accuracy we need at
     this resolution (and is not replayed in Meshcat HTML).
     """
