@@ -53,6 +53,16 @@ PAPER_MAIN_TABLE = {
     "forcevla2": 66.0, "pi0": 18.0, "pi05": 31.0, "acp": 16.0, "pi0_f": 17.0, "forcevla": 35.0,
 }
 """The paper's real-robot averages (Tab. 1), shown beside ours and never mixed with them."""
+PAPER_MAIN_TABLE_PER_TASK = {
+    # ForceVLA2 paper, Table 1: press bottle, clean vase, clean board, retrieve plate, assemble gears (%).
+    "pi0": (35.0, 20.0, 35.0, 0.0, 0.0), "pi05": (45.0, 30.0, 45.0, 15.0, 20.0),
+    "acp": (25.0, 30.0, 25.0, 0.0, 0.0), "pi0_f": (30.0, 25.0, 20.0, 10.0, 0.0),
+    "forcevla": (70.0, 25.0, 55.0, 15.0, 10.0), "forcevla2": (80.0, 75.0, 70.0, 35.0, 70.0),
+}
+"""Per task, in `TASK_COLUMNS` order (the tasks are the paper's; the robot and the world are not)."""
+README_BEGIN = "<!-- experiments:main_table -->"
+README_END = "<!-- /experiments:main_table -->"
+"""`report` rewrites the README between these two lines (and nothing else) with the main table."""
 ROW_NAMES = {
     "pi0": "π0", "pi05": "π0.5", "acp": "ACP", "pi0_f": "π0 w/ F", "forcevla": "ForceVLA",
     "forcevla2": "ForceVLA2", "fp": "FP", "fp_me": "FP + ME", "fp_me_cm": "FP + ME + CM",
@@ -241,6 +251,20 @@ class Sweep:
             out[name] = write_report(self.results / name, exp, rows, self.steps(exp), self.trials)
         return out
 
+    def update_readme(self, readme: Path, summary: dict) -> bool:
+        """Rewrites the README's main-table block (between README_BEGIN and README_END) from the
+        main table's summary; False (README untouched) when the README has no such block."""
+        if not readme.is_file():
+            return False
+        text = readme.read_text()
+        if README_BEGIN not in text or README_END not in text:
+            return False
+        head, rest = text.split(README_BEGIN, 1)
+        _, tail = rest.split(README_END, 1)
+        block = readme_block(summary, (self.results / "main_table").as_posix())
+        readme.write_text(head + README_BEGIN + "\n" + block + README_END + tail)
+        return True
+
 
 def _portable(cmd: list[str]) -> list[str]:
     """The command as a reader would type it (python, not this machine's interpreter path)."""
@@ -278,6 +302,11 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
             "guard.", ""] + lines
     if main:
         text += ["", "The last column is the paper's real-robot average (Tab. 1), for comparison only."]
+        margin = margin_over_pi0(summary["rows"])
+        if margin:
+            summary["margin_over_pi0"] = margin
+            text += ["", "ForceVLA2 minus π0 (points): " + ", ".join(
+                f"{TASK_COLUMNS.get(t, 'Avg.')} {m:+.1f}" for t, m in margin.items())]
         routing = routing_table(folder / "eval" / "forcevla2" / "episodes.jsonl")
         if routing:
             summary["routing"] = routing
@@ -293,6 +322,53 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
     (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot_success(folder / "success.png", exp, rows, tasks)
     return summary
+
+
+def readme_block(summary: dict, folder: str) -> str:
+    """The README's main table: our simulation success per task with the paper's real-robot
+    number in parentheses, the averages side by side, and the overload failures."""
+    tasks = list(TASK_COLUMNS)
+    lines = [f"Simulation: {summary['trials_per_task']} trials per task on held-out seeds, "
+             f"{summary['steps']} training steps per method, written by "
+             "`python -m fvla_drake.experiments report` from "
+             f"[`{folder}`]({folder}/table.md). In parentheses: the paper's real-robot Table 1 "
+             "(another robot, another world: for orientation, not a like-for-like comparison).", "",
+             "| Method | " + " | ".join(TASK_COLUMNS[t] for t in tasks)
+             + " | Avg. (sim) | Avg. (paper, real) | overload failures (sim) |",
+             "|---|" + "---|" * (len(tasks) + 3)]
+    order = [v for v in ("pi0", "pi05", "acp", "pi0_f", "forcevla", "forcevla2") if v in summary["rows"]]
+    for v in order:
+        r = summary["rows"][v]
+        paper = PAPER_MAIN_TABLE_PER_TASK.get(v)
+        cells = []
+        for i, t in enumerate(tasks):
+            rate = r["per_task"].get(t, {}).get("success_rate")
+            ours = "-" if rate is None else f"{100 * rate:.1f}"
+            cells.append(f"{ours} ({paper[i]:.1f})" if paper else ours)
+        avg = r.get("average_success_rate")
+        lines.append(f"| {ROW_NAMES.get(v, v)} | " + " | ".join(cells)
+                     + f" | {'-' if avg is None else f'{100 * avg:.1f}'} | {PAPER_MAIN_TABLE.get(v, '-')} | "
+                     f"{r.get('overload_failures', 0)} |")
+    margin = summary.get("margin_over_pi0")
+    if margin:
+        lines += ["", "ForceVLA2 minus π0, points (simulation): " + ", ".join(
+            f"{TASK_COLUMNS.get(t, 'Avg.')} {m:+.1f}" for t, m in margin.items()) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def margin_over_pi0(rows: dict) -> dict[str, float]:
+    """ForceVLA2's success minus pi0's per task and on average, in points (tasks both evaluated)."""
+    if "forcevla2" not in rows or "pi0" not in rows:
+        return {}
+    a, b = rows["forcevla2"], rows["pi0"]
+    out = {}
+    for t in TASK_COLUMNS:
+        ra, rb = (r["per_task"].get(t, {}).get("success_rate") for r in (a, b))
+        if ra is not None and rb is not None:
+            out[t] = round(100 * (ra - rb), 1)
+    if a.get("average_success_rate") is not None and b.get("average_success_rate") is not None:
+        out["avg"] = round(100 * (a["average_success_rate"] - b["average_success_rate"]), 1)
+    return out
 
 
 def _f(x) -> str:
@@ -377,6 +453,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trials", type=int, default=20, help="trials per task (the paper's 20)")
     p.add_argument("--workers", type=int, default=2, help="evaluation worker processes")
     p.add_argument("--threads", type=int, default=None, help="torch threads of a training run")
+    p.add_argument("--readme", type=Path, default=Path("README.md"),
+                   help="README whose main-table block the report rewrites (default README.md; "
+                        "untouched without the block's markers)")
     args = p.parse_args(argv)
     try:
         names = _names(args.only)
@@ -391,12 +470,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.action == "plan":
             for name, cmd in sweep.plan(names):
                 print(f"[{name}] {shlex.join(_portable(cmd))}")
-        elif args.action == "run":
-            sweep.run(names)
-            sweep.report(names)
         else:
-            for name, s in sweep.report(names).items():
+            if args.action == "run":
+                sweep.run(names)
+            reports = sweep.report(names)
+            for name, s in reports.items():
                 print(f"{name}: {len(s['rows'])} rows -> {args.results / name / 'table.md'}")
+            if "main_table" in reports and args.readme is not None and sweep.update_readme(args.readme, reports["main_table"]):
+                print(f"main_table -> {args.readme} (between {README_BEGIN} and {README_END})")
     except ExperimentError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

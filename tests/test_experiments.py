@@ -117,3 +117,27 @@ def test_traces_follow_pi0_and_are_skipped_once_complete(tmp_path):
     assert any("fvla_drake.traces" in c for _, c in s.plan(["main_table"]))
     (out / "traces.json").write_text(json.dumps({"tasks": {t: {} for t in TASKS}}))
     assert not any("fvla_drake.traces" in c for _, c in s.plan(["main_table"]))
+
+
+def test_report_writes_the_readme_block_and_the_margin_over_pi0(tmp_path, capsys):
+    from fvla_drake.experiments import README_BEGIN, README_END
+    tasks = ["press_bottle", "clean_board"]
+    fake_summary(tmp_path / "results/main_table/eval/forcevla2", tasks, 0.9)
+    fake_summary(tmp_path / "results/main_table/eval/pi0", tasks, 0.25)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# title\n\nbefore\n{README_BEGIN}\nold text\n{README_END}\nafter\n")
+    assert main(["report", "--only", "main_table", "--results", str(tmp_path / "results"),
+                 "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert text.startswith("# title\n\nbefore\n") and text.endswith(f"{README_END}\nafter\n")
+    assert "old text" not in text
+    assert "| ForceVLA2 | 90.0 (80.0) | - (75.0) | 90.0 (70.0) | - (35.0) | - (70.0) | 90.0 | 66.0 | 4 |" in text
+    assert "| π0 | 25.0 (35.0) |" in text and "Press bottle +65.0" in text and "Avg. +65.0" in text
+    summary = json.loads((tmp_path / "results/main_table/summary.json").read_text())
+    assert summary["margin_over_pi0"] == {"press_bottle": 65.0, "clean_board": 65.0, "avg": 65.0}
+    # a README without the markers is left alone
+    plain = tmp_path / "PLAIN.md"
+    plain.write_text("# nothing to fill\n")
+    assert main(["report", "--only", "main_table", "--results", str(tmp_path / "results"),
+                 "--readme", str(plain)]) == 0
+    assert plain.read_text() == "# nothing to fill\n"
