@@ -1,0 +1,112 @@
+"""Offline check of a checkpoint on recorded demonstrations: would the force-prompt supervisor
+advance where the demonstrator did, and how close are the predicted actions?
+
+    python benchmarks/offline_policy_check.py CHECKPOINT --data data/forcevla2_sim
+        [--episodes-per-task 10] [--seed 0] [--threads 2]
+
+For a seeded sample of episodes per task it runs the policy on
+
+- every frame within `END_WINDOW` frames of the end of each subtask but the last: the supervisor
+  advances when the predicted s_t reaches its 0.9 threshold, so "advances" counts the subtask
+  ends where some frame of that window predicts s_t >= 0.9 (the demonstrator's own label is
+  >= 0.9 there in every episode of our dataset but assemble_gears' last subtask);
+- `EARLY_FRAMES` frames per episode sampled where the label is below 0.5: "early" counts those
+  predicting s_t >= 0.9, an advance far too soon;
+
+and compares the first `replan_every` actions of each predicted chunk with the recorded ones:
+position (mm) and, for hybrid variants, commanded force (N). The frames are training frames: this
+measures the fit, not generalisation (the closed-loop evaluation on held-out seeds does that).
+Last line: JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+END_WINDOW = 5
+EARLY_FRAMES = 20
+THRESHOLD = 0.9
+EXECUTED = 5
+"""Actions executed per chunk (PolicyExecutionConfig.replan_every's default)."""
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--episodes-per-task", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--batch", type=int, default=64)
+    args = p.parse_args(argv)
+
+    import torch
+
+    from fvla_drake.data.reader import LeRobotV3Dataset
+    from fvla_drake.policy import load_pretrained
+
+    torch.set_num_threads(args.threads)
+    policy = load_pretrained(args.checkpoint).eval()
+    ds = LeRobotV3Dataset(args.data, chunk_size=policy.config.chunk_size, verify=False)
+    rng = np.random.default_rng(args.seed)
+    d = ds.data
+    by_task = defaultdict(list)
+    for e, ep in enumerate(ds.episodes):
+        by_task[ep.task_name].append(e)
+
+    results = {}
+    for task, eps in sorted(by_task.items()):
+        pick = rng.choice(eps, size=min(args.episodes_per_task, len(eps)), replace=False)
+        end_groups, early_idx = [], []
+        for e in pick:
+            lo = ds.episodes[e].from_index
+            hi = lo + ds.episodes[e].length
+            sub = np.asarray(d["subtask_index"][lo:hi])
+            label = np.asarray(d["transition"][lo:hi])
+            for s in np.unique(sub)[:-1]:
+                last = lo + int(np.flatnonzero(sub == s)[-1])
+                end_groups.append(list(range(max(lo, last - END_WINDOW + 1), last + 1)))
+            low = np.flatnonzero(label < 0.5) + lo
+            if low.size:
+                early_idx += list(rng.choice(low, size=min(EARLY_FRAMES, low.size), replace=False))
+        frames = sorted({i for g in end_groups for i in g} | set(int(i) for i in early_idx))
+        pred_s, pos_err, force_err = {}, [], []
+        for k in range(0, len(frames), args.batch):
+            idx = frames[k:k + args.batch]
+            samples = [ds[i] for i in idx]
+            batch = {key: (torch.stack([s[key] for s in samples]) if isinstance(samples[0][key], torch.Tensor)
+                           else [s[key] for s in samples]) for key in samples[0]}
+            with torch.no_grad():
+                out = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(args.seed + k))
+            for j, i in enumerate(idx):
+                pred_s[i] = float(out["transition"][j])
+            a_hat, a = out["action"][:, :EXECUTED].numpy(), batch["action"][:, :EXECUTED].numpy()
+            valid = ~batch["action_is_pad"][:, :EXECUTED].numpy()
+            pos_err.append(1e3 * np.linalg.norm(a_hat[..., :3] - a[..., :3], axis=-1)[valid])
+            force_err.append(np.linalg.norm(a_hat[..., 7:10] - a[..., 7:10], axis=-1)[valid])
+        advances = [max(pred_s[i] for i in g) >= THRESHOLD for g in end_groups]
+        early = [pred_s[int(i)] >= THRESHOLD for i in early_idx]
+        pe, fe = np.concatenate(pos_err), np.concatenate(force_err)
+        results[task] = {
+            "episodes": int(len(pick)), "subtask_ends": len(end_groups),
+            "advances_at_subtask_end": round(float(np.mean(advances)), 3) if advances else None,
+            "early_advance_frames": round(float(np.mean(early)), 3) if early else None,
+            "position_error_mm": {"median": round(float(np.median(pe)), 2), "p90": round(float(np.percentile(pe, 90)), 2)},
+            "force_error_N": {"median": round(float(np.median(fe)), 2), "p90": round(float(np.percentile(fe, 90)), 2)},
+        }
+        r = results[task]
+        print(f"{task:15s} advances {r['advances_at_subtask_end']} of {r['subtask_ends']} ends, early "
+              f"{r['early_advance_frames']}, position error median {r['position_error_mm']['median']} mm, "
+              f"force error median {r['force_error_N']['median']} N", flush=True)
+    print(json.dumps({"checkpoint": str(args.checkpoint), "variant": policy.config.variant, "per_task": results}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
