@@ -32,8 +32,16 @@ import numpy as np
 END_WINDOW = 5
 EARLY_FRAMES = 20
 THRESHOLD = 0.9
+SWEEP = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+"""Supervisor thresholds tabulated (advances at subtask ends vs early advances)."""
 EXECUTED = 5
 """Actions executed per chunk (PolicyExecutionConfig.replan_every's default)."""
+
+
+def _quantiles(x: np.ndarray) -> dict | None:
+    if not len(x):
+        return None
+    return {f"p{q}": round(float(np.percentile(x, q)), 3) for q in (10, 50, 90)}
 
 
 def main(argv=None) -> int:
@@ -61,6 +69,8 @@ def main(argv=None) -> int:
         by_task[ep.task_name].append(e)
 
     results = {}
+    pooled_peak: list[float] = []
+    pooled_early: list[float] = []
     for task, eps in sorted(by_task.items()):
         pick = rng.choice(eps, size=min(args.episodes_per_task, len(eps)), replace=False)
         end_groups, early_idx = [], []
@@ -90,8 +100,10 @@ def main(argv=None) -> int:
             valid = ~batch["action_is_pad"][:, :EXECUTED].numpy()
             pos_err.append(1e3 * np.linalg.norm(a_hat[..., :3] - a[..., :3], axis=-1)[valid])
             force_err.append(np.linalg.norm(a_hat[..., 7:10] - a[..., 7:10], axis=-1)[valid])
-        advances = [max(pred_s[i] for i in g) >= THRESHOLD for g in end_groups]
-        early = [pred_s[int(i)] >= THRESHOLD for i in early_idx]
+        peak_at_end = np.array([max(pred_s[i] for i in g) for g in end_groups])
+        early_s = np.array([pred_s[int(i)] for i in early_idx])
+        advances = list(peak_at_end >= THRESHOLD)
+        early = list(early_s >= THRESHOLD)
         pe, fe = np.concatenate(pos_err), np.concatenate(force_err)
         results[task] = {
             "episodes": int(len(pick)), "subtask_ends": len(end_groups),
@@ -99,12 +111,26 @@ def main(argv=None) -> int:
             "early_advance_frames": round(float(np.mean(early)), 3) if early else None,
             "position_error_mm": {"median": round(float(np.median(pe)), 2), "p90": round(float(np.percentile(pe, 90)), 2)},
             "force_error_N": {"median": round(float(np.median(fe)), 2), "p90": round(float(np.percentile(fe, 90)), 2)},
+            "peak_s_at_subtask_end": _quantiles(peak_at_end),
+            "s_where_label_below_0.5": _quantiles(early_s),
+            "threshold_sweep": {f"{th:.1f}": {"advances": round(float(np.mean(peak_at_end >= th)), 3) if len(peak_at_end) else None,
+                                              "early": round(float(np.mean(early_s >= th)), 3) if len(early_s) else None}
+                                for th in SWEEP},
         }
+        pooled_peak.extend(peak_at_end.tolist())
+        pooled_early.extend(early_s.tolist())
         r = results[task]
         print(f"{task:15s} advances {r['advances_at_subtask_end']} of {r['subtask_ends']} ends, early "
               f"{r['early_advance_frames']}, position error median {r['position_error_mm']['median']} mm, "
               f"force error median {r['force_error_N']['median']} N", flush=True)
-    print(json.dumps({"checkpoint": str(args.checkpoint), "variant": policy.config.variant, "per_task": results}))
+    pk, er = np.array(pooled_peak), np.array(pooled_early)
+    sweep = {f"{th:.1f}": {"advances": round(float(np.mean(pk >= th)), 3), "early": round(float(np.mean(er >= th)), 3)}
+             for th in SWEEP} if pk.size and er.size else {}
+    for th, v in sweep.items():
+        print(f"threshold {th}: advances at {100 * v['advances']:.0f} % of subtask ends, "
+              f"early on {100 * v['early']:.1f} % of frames with label < 0.5")
+    print(json.dumps({"checkpoint": str(args.checkpoint), "variant": policy.config.variant, "per_task": results,
+                      "threshold_sweep": sweep}))
     return 0
 
 
