@@ -99,8 +99,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed-start", type=int, default=EVAL_SEED_START)
     p.add_argument("--perturb", default=None, help="a perturbation of the chosen task(s)")
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1))
-    p.add_argument("--replan-every", type=int, default=5)
+    from fvla_drake.systems.policy_system import PolicyExecutionConfig
+    defaults = PolicyExecutionConfig()
+    p.add_argument("--replan-every", type=int, default=defaults.replan_every,
+                   help=f"a new chunk every K action steps (default {defaults.replan_every})")
     p.add_argument("--temporal-ensemble", action="store_true")
+    p.add_argument("--transition-at-replan-only", action="store_true",
+                   help="evaluate s_t only with each new chunk, not on every action step")
+    p.add_argument("--no-replan-on-prompt-change", action="store_true",
+                   help="finish the current chunk when the force prompt changes")
     p.add_argument("--html-failures", action="store_true", help="write an HTML replay of every failed trial")
     p.add_argument("--name", default=None, help="row name in the table (default: the policy)")
     p.add_argument("--time-limit", type=float, default=None, help="override the tasks' time limits, s (smoke tests)")
@@ -122,7 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     if not scripted and args.seed_start < EVAL_SEED_START:
         p.error(f"--seed-start {args.seed_start} overlaps the dataset's seeds (< {EVAL_SEED_START}); "
                 "evaluation seeds must be held out")
-    execution = {"replan_every": args.replan_every, "temporal_ensemble": args.temporal_ensemble}
+    execution = {"replan_every": args.replan_every, "temporal_ensemble": args.temporal_ensemble,
+                 "transition_every_step": not args.transition_at_replan_only,
+                 "replan_on_prompt_change": not args.no_replan_on_prompt_change}
     if not scripted:
         try:                                    # fail here, once, with a clear message
             from fvla_drake.policy_runtime import resolve_checkpoint
@@ -133,6 +142,17 @@ def main(argv: list[str] | None = None) -> int:
 
     args.out.mkdir(parents=True, exist_ok=True)
     log = args.out / "episodes.jsonl"
+    # what the trials in OUT were run with: a resumed run must match it, or its table would mix two
+    settings = {"policy": args.policy, "perturb": args.perturb, "execution": execution,
+                "time_limit": args.time_limit}
+    settings_path = args.out / "run.json"
+    if args.resume and log.exists() and settings_path.is_file():
+        old = json.loads(settings_path.read_text())
+        diff = [f"{k}: {old.get(k)!r} -> {v!r}" for k, v in settings.items() if old.get(k) != v]
+        if diff:
+            p.error(f"--resume: {args.out} holds trials run with other settings ({'; '.join(diff)}); "
+                    "use another --out or drop --resume to start over")
+    settings_path.write_text(json.dumps(settings, indent=1) + "\n")
     done = {}
     if args.resume and log.exists():
         for line in log.read_text().splitlines():

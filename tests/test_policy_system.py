@@ -93,6 +93,12 @@ def test_eval_of_the_scripted_expert_writes_the_paper_table(tmp_path, capsys):
     assert "| Press bottle | Avg. |" in (tmp_path / "table.md").read_text()
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 1 and json.loads(lines[0])["seed"] == 1_000_000
+    # resuming with another policy would mix two policies' trials in one table: refused
+    with pytest.raises(SystemExit) as e:
+        eval_main(["--policy", "expert_position_only", "--tasks", "press_bottle", "--trials", "2",
+                   "--workers", "1", "--out", str(tmp_path), "--resume"])
+    assert e.value.code == 2 and "other settings" in capsys.readouterr().err
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 1
 
 
 @pytest.mark.parametrize("argv,message", [
@@ -106,3 +112,42 @@ def test_eval_rejects_bad_arguments(tmp_path, capsys, argv, message):
         eval_main(argv + ["--out", str(tmp_path)])
     assert e.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_transition_is_evaluated_every_step_between_chunks():
+    sys_, ctx = _system(replan_every=5)
+    ctx = _run(sys_, ctx, 1.05)
+    mem = ctx.get_abstract_state(0).get_value()
+    assert mem.inferences == 3 and mem.head_evaluations == 8      # the other 8 of 11 steps
+    off, ctx_off = _system(replan_every=5, transition_every_step=False)
+    assert _run(off, ctx_off, 1.05).get_abstract_state(0).get_value().head_evaluations == 0
+    # the light path gives the chunk's own s_t and gates for the same observation
+    policy = sys_._policy
+    batch, _ = sys_._batch(ctx, mem)
+    full = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
+    light = policy.predict_transition(batch)
+    torch.testing.assert_close(light["transition"], full["transition"])
+    for k in ("visual", "state", "force"):
+        torch.testing.assert_close(light["gates"][k], full["gates"][k])
+
+
+def test_a_new_force_prompt_starts_a_new_chunk_at_once():
+    sys_, ctx = _system(replan_every=5)
+    sim = Simulator(sys_, ctx)
+    sim.AdvanceTo(0.25)                                   # steps 0, 1, 2: one chunk
+    mem = sim.get_context().get_abstract_state(0).get_value()
+    assert mem.inferences == 1
+    sys_.GetInputPort("force_prompt").FixValue(sim.get_mutable_context(), PROMPT)
+    sim.AdvanceTo(0.35)                                   # step 3 sees the new prompt
+    mem = sim.get_context().get_abstract_state(0).get_value()
+    assert mem.inferences == 2 and mem.chunk_prompt == PROMPT
+    sim.AdvanceTo(0.75)                                   # steps 4-7: the schedule restarts from step 3
+    assert sim.get_context().get_abstract_state(0).get_value().inferences == 2
+    sim.AdvanceTo(0.85)                                   # step 8 = 3 + 5
+    assert sim.get_context().get_abstract_state(0).get_value().inferences == 3
+
+
+def test_position_only_variants_skip_the_per_step_heads():
+    sys_, ctx = _system("pi0", replan_every=5)
+    mem = _run(sys_, ctx, 1.05).get_abstract_state(0).get_value()
+    assert mem.inferences == 3 and mem.head_evaluations == 0

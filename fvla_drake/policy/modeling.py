@@ -8,6 +8,8 @@ call:
   load-balancing loss), info = floats to log;
 - ``predict_action_chunk(batch, generator=None) -> {"action": [B, H, 14], "transition": [B],
   "gates": {"visual", "state", "force"} each [B]}`` (ACP adds ``"acp"`` [B, H, 12]);
+- ``predict_transition(batch) -> {"transition", "gates"}``: the same two from the conditioning
+  alone (no flow steps), for the closed loop's every-step transition check;
 - ``save_pretrained(dir)`` / `load_pretrained(dir)` (see checkpoint.py).
 
 Data flow (ForceVLA2, the default):
@@ -431,6 +433,26 @@ class ForceVLA2Policy(nn.Module):
             t = torch.full((bsz,), 1.0 - k / steps, device=device)
             x = x + dt * self.model.velocity(x, t, cond)
         out = self.processor.postprocess_actions(x)
+        out.update(self._heads(cond, bsz, device))
+        return out
+
+    @torch.no_grad()
+    def predict_transition(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        """The transition head and the routing weights alone: the conditioning, no flow steps.
+
+        The same ``transition`` and ``gates`` as `predict_action_chunk` on the same batch (both
+        come from the conditioning, which draws no noise), at a fraction of its cost: the closed
+        loop evaluates it at every action step between chunks.
+        """
+        inputs = self.processor.prepare_inputs(batch)
+        cond = self.model.encode(inputs, train=False)
+        return self._heads(cond, inputs.images.shape[0], self.processor.device)
+
+    @staticmethod
+    def _heads(cond: Conditioning, bsz: int, device: torch.device) -> dict[str, Any]:
+        """``transition`` [B] (zeros without the head) and ``gates`` {name: [B]} (NaN without
+        the cross-scale MoE) from the conditioning."""
+        out: dict[str, Any] = {}
         if cond.transition_logit is not None:
             out["transition"] = torch.sigmoid(cond.transition_logit)
         else:

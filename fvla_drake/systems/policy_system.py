@@ -24,6 +24,14 @@ class PolicyExecutionConfig:
     """ACT-style temporal ensembling: average, for the current step, the predictions of every
     stored chunk, weighted exp(-ensemble_decay * age in steps)."""
     ensemble_decay: float = 0.1
+    transition_every_step: bool = True
+    """Between chunks, run the transition head (the conditioning, no flow steps:
+    `predict_transition`) on every action step's observation, so the supervisor sees s_t at the
+    10 Hz of the dataset's labels. False: s_t only with each new chunk (every `replan_every`
+    steps), which can step over the few frames where s_t peaks at a subtask's end."""
+    replan_on_prompt_change: bool = True
+    """Start a new chunk on the step the force prompt changes (the supervisor advanced the
+    subtask), instead of finishing a chunk predicted for the previous subtask."""
     seed: int = 0
     """Seeds the flow sampler's noise: inference k uses Generator(seed * 1_000_003 + k)."""
     acp_inner_stiffness: float = 1200.0
@@ -55,9 +63,12 @@ class PolicySystem(LeafSystem):
     @endsystem
 
     Rate: an unrestricted periodic update at the action rate (10 Hz) with offset 1 ms (after
-    the camera sample of that instant). Every `replan_every` steps it runs one inference
-    (conditioning once, 10 flow steps) on the observation and turns the chunk, relative to the
-    current state, into absolute targets; in between it executes the stored chunk. The
+    the camera sample of that instant). Every `replan_every` steps, and on the step the force
+    prompt changes, it runs one inference (conditioning once, 10 flow steps) on the observation
+    and turns the chunk, relative to the current state, into absolute targets; in between it
+    executes the stored chunk and, for variants with a transition head or the cross-scale MoE,
+    evaluates s_t and the routing weights on each step's observation (conditioning only), so
+    the supervisor sees s_t at the action rate. The
     SetpointInterpolator downstream removes the steps between action steps. The selection of
     force axes is the controller's: by the paper's rule, from the target wrench. Position-only
     variants predict no force, so every axis stays position-controlled. ACP's prediction
@@ -78,6 +89,9 @@ class PolicySystem(LeafSystem):
         self._prompt = str(task_prompt)
         self._variant = policy.config.variant
         self._acp = self._variant == "acp"
+        cfg = policy.config
+        self._heads_per_step = bool(getattr(cfg, "predict_transition", False)) or bool(getattr(cfg, "cross_moe", False))
+        """Whether the per-step head evaluation has anything to report (s_t or the gates)."""
         self._history = bool(getattr(policy.config, "uses_force_history", False)) or self._acp
         self._cams = tuple(camera_names)
         for name in self._cams:
@@ -138,8 +152,13 @@ class PolicySystem(LeafSystem):
         mem: _Memory = state.get_mutable_abstract_state(self._mem).get_value()
         out = state.get_mutable_discrete_state(self._out).get_mutable_value()
         k = mem.step
-        replan = self._exec.temporal_ensemble or k % self._exec.replan_every == 0
+        prompt = self._prompt_port.Eval(context)
+        replan = (self._exec.temporal_ensemble or mem.since_replan >= self._exec.replan_every
+                  or not mem.chunks
+                  or (self._exec.replan_on_prompt_change and prompt != mem.chunk_prompt))
         if replan:
+            mem.since_replan = 0
+            mem.chunk_prompt = prompt
             batch, st = self._batch(context, mem)
             gen = torch.Generator().manual_seed(self._exec.seed * 1_000_003 + mem.inferences)
             with torch.no_grad():
@@ -157,6 +176,15 @@ class PolicySystem(LeafSystem):
             mem.transition = float(pred["transition"][0])
             g = pred.get("gates") or {}
             mem.gates = [float(g[n][0]) if n in g else float("nan") for n in ("visual", "state", "force")]
+        elif self._exec.transition_every_step and self._heads_per_step:
+            batch, _ = self._batch(context, mem)
+            with torch.no_grad():
+                pred = self._policy.predict_transition(batch)
+            mem.head_evaluations += 1
+            mem.transition = float(pred["transition"][0])
+            g = pred.get("gates") or {}
+            mem.gates = [float(g[n][0]) if n in g else float("nan") for n in ("visual", "state", "force")]
+        mem.since_replan += 1
         # The targets for this step: from the newest chunk, or the ensemble of stored chunks.
         entries = [(k - start, c) for start, c in mem.chunks if 0 <= k - start < len(c["gripper"])]
         if not entries:
@@ -200,6 +228,12 @@ class _Memory:
     last_pose: np.ndarray
     step: int = 0
     inferences: int = 0
+    """Chunks predicted (full inference: conditioning and flow steps)."""
+    head_evaluations: int = 0
+    """Per-step transition/gate evaluations between chunks (conditioning only)."""
+    since_replan: int = 0
+    chunk_prompt: str | None = None
+    """The force prompt the newest chunk was predicted with."""
     transition: float = 0.0
     gates: list = None
     chunks: list = None
