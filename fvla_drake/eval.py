@@ -25,6 +25,10 @@ from pathlib import Path
 
 EVAL_SEED_START = 1_000_000
 """First evaluation seed. Dataset seeds are below it (fvla_drake.data.generate refuses them)."""
+DEV_SEED_START = 2_000_000
+"""First seed of development checks (a checkpoint's progress, a closed-loop setting under test):
+disjoint from the training seeds and from the reported evaluation's EVAL_SEED_START + trials,
+so nothing is ever chosen by looking at the seeds a table reports."""
 TASK_COLUMNS = {"press_bottle": "Press bottle", "clean_vase": "Clean vase", "clean_board": "Clean board",
                 "retrieve_plate": "Retri. plate", "assemble_gears": "Assem. gears"}
 
