@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     pooled_early: list[float] = []
     for task, eps in sorted(by_task.items()):
         pick = rng.choice(eps, size=min(args.episodes_per_task, len(eps)), replace=False)
-        end_groups, early_idx = [], []
+        end_groups, early_idx, end_subtask = [], [], []
         for e in pick:
             lo = ds.episodes[e].from_index
             hi = lo + ds.episodes[e].length
@@ -82,6 +82,7 @@ def main(argv=None) -> int:
             for s in np.unique(sub)[:-1]:
                 last = lo + int(np.flatnonzero(sub == s)[-1])
                 end_groups.append(list(range(max(lo, last - END_WINDOW + 1), last + 1)))
+                end_subtask.append(int(s))
             low = np.flatnonzero(label < 0.5) + lo
             if low.size:
                 early_idx += list(rng.choice(low, size=min(EARLY_FRAMES, low.size), replace=False))
@@ -112,6 +113,10 @@ def main(argv=None) -> int:
             "position_error_mm": {"median": round(float(np.median(pe)), 2), "p90": round(float(np.percentile(pe, 90)), 2)},
             "force_error_N": {"median": round(float(np.median(fe)), 2), "p90": round(float(np.percentile(fe, 90)), 2)},
             "peak_s_at_subtask_end": _quantiles(peak_at_end),
+            "advances_by_subtask": {str(k): round(float(np.mean(peak_at_end[np.array(end_subtask) == k] >= THRESHOLD)), 3)
+                                    for k in sorted(set(end_subtask))},
+            "median_peak_s_by_subtask": {str(k): round(float(np.median(peak_at_end[np.array(end_subtask) == k])), 3)
+                                         for k in sorted(set(end_subtask))},
             "s_where_label_below_0.5": _quantiles(early_s),
             "threshold_sweep": {f"{th:.1f}": {"advances": round(float(np.mean(peak_at_end >= th)), 3) if len(peak_at_end) else None,
                                               "early": round(float(np.mean(early_s >= th)), 3) if len(early_s) else None}
