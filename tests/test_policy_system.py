@@ -151,3 +151,17 @@ def test_position_only_variants_skip_the_per_step_heads():
     sys_, ctx = _system("pi0", replan_every=5)
     mem = _run(sys_, ctx, 1.05).get_abstract_state(0).get_value()
     assert mem.inferences == 3 and mem.head_evaluations == 0
+
+
+def test_transition_threshold_is_validated_and_reaches_the_supervisor(tmp_path):
+    with pytest.raises(ValueError, match="transition_threshold"):
+        _system(transition_threshold=1.5)
+    from fvla_drake.policy_runtime import LoadedPolicy
+    from fvla_drake.tasks.runner import run_episode
+    torch.manual_seed(0)
+    policy = build_policy(tiny_config("forcevla2"), prompts=[PROMPT]).eval()
+    loaded = LoadedPolicy("tiny", tmp_path, policy, PolicyExecutionConfig(transition_threshold=0.55))
+    seen = []
+    run_episode("press_bottle", 1_000_000, policy=loaded, time_limit_s=0.2,
+                on_step=lambda t, parts: seen.append(parts["supervisor"]._threshold))
+    assert seen and set(seen) == {0.55}

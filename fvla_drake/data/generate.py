@@ -57,6 +57,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from fvla_drake.config import RATES, default_cameras
+from fvla_drake.systems.force_prompt_supervisor import DEFAULT_TRANSITION_THRESHOLD
 from fvla_drake.data.episode import Episode
 from fvla_drake.data.lerobot_v3 import (
     JOURNAL_DIR,
@@ -91,7 +92,7 @@ GENERATION_CONFIG_PATH = f"{JOURNAL_DIR}/generate.json"
 GENERATION_ENTRIES_DIR = f"{JOURNAL_DIR}/generate"
 CONFIG_FORMAT = 1
 
-END_TRANSITION_WARN_BELOW = 0.9
+END_TRANSITION_WARN_BELOW = DEFAULT_TRANSITION_THRESHOLD
 """A subtask whose s_hat_t at its last frame is below this is reported (generation log, summary):
 the force-prompt supervisor advances when the predicted s_t reaches 0.9 (its default
 threshold), so a policy trained on such labels may never leave that subtask."""

@@ -11,6 +11,10 @@ from pydrake.systems.framework import LeafSystem
 
 from fvla_drake.config import RATES
 
+DEFAULT_TRANSITION_THRESHOLD = 0.9
+"""s_t at which the subtask advances (paper section 3.2.2: "when it exceeds a threshold", no
+value given); a learned policy's own value lives in its PolicyExecutionConfig."""
+
 
 class ForcePromptSupervisor(LeafSystem):
     """Holds the current subtask of a task's list and advances it on the transition indicator.
@@ -32,7 +36,7 @@ class ForcePromptSupervisor(LeafSystem):
     predicted s_t), so recorded and learned prompts come from one place.
     """
 
-    def __init__(self, force_prompts: Sequence[str], threshold: float = 0.9, rate_hz: float = RATES.frame_hz,
+    def __init__(self, force_prompts: Sequence[str], threshold: float = DEFAULT_TRANSITION_THRESHOLD, rate_hz: float = RATES.frame_hz,
                  offset: float = 0.0):
         super().__init__()
         prompts = [str(p) for p in force_prompts]

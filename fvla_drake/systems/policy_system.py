@@ -11,6 +11,7 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageRgba8U
 
 from fvla_drake.config import CAMERA_NAMES, RATES
+from fvla_drake.systems.force_prompt_supervisor import DEFAULT_TRANSITION_THRESHOLD
 
 
 @dataclass
@@ -29,6 +30,10 @@ class PolicyExecutionConfig:
     `predict_transition`) on every action step's observation, so the supervisor sees s_t at the
     10 Hz of the dataset's labels. False: s_t only with each new chunk (every `replan_every`
     steps), which can step over the few frames where s_t peaks at a subtask's end."""
+    transition_threshold: float = DEFAULT_TRANSITION_THRESHOLD
+    """The ForcePromptSupervisor advances the subtask when s_t reaches this (paper section 3.2.2:
+    "when it exceeds a threshold", no value given). A checkpoint's own value is chosen on
+    held-out development demonstrations, never on evaluation seeds."""
     replan_on_prompt_change: bool = True
     """Start a new chunk on the step the force prompt changes (the supervisor advanced the
     subtask), instead of finishing a chunk predicted for the previous subtask."""
@@ -42,6 +47,8 @@ class PolicyExecutionConfig:
             raise ValueError(f"replan_every must be >= 1, got {self.replan_every}")
         if not (self.ensemble_decay >= 0 and math.isfinite(self.ensemble_decay)):
             raise ValueError(f"ensemble_decay must be >= 0, got {self.ensemble_decay}")
+        if not (0.0 < self.transition_threshold <= 1.0):
+            raise ValueError(f"transition_threshold must be in (0, 1], got {self.transition_threshold}")
 
 
 class PolicySystem(LeafSystem):

@@ -135,7 +135,10 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
     builder.Connect(agent.GetOutputPort("action"), interp.get_input_port())
     for name in ("target_pose", "target_wrench", "gripper_command"):
         builder.Connect(interp.GetOutputPort(name), st.GetInputPort(name))
-    supervisor = builder.AddNamedSystem("supervisor", ForcePromptSupervisor(task.force_prompts(), offset=COMMAND_OFFSET_S))
+    execution = getattr(policy, "execution", None)     # a learned policy's: its supervisor threshold
+    threshold = {"threshold": float(execution.transition_threshold)} if execution is not None else {}
+    supervisor = builder.AddNamedSystem("supervisor", ForcePromptSupervisor(task.force_prompts(), offset=COMMAND_OFFSET_S,
+                                                                            **threshold))
     builder.Connect(agent.GetOutputPort("transition"), supervisor.get_input_port())
     if agent.HasInputPort("force_prompt"):
         builder.Connect(supervisor.GetOutputPort("force_prompt"), agent.GetInputPort("force_prompt"))
