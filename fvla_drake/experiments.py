@@ -48,18 +48,17 @@ from pathlib import Path
 
 from fvla_drake.eval import EVAL_SEED_START, TASK_COLUMNS
 
-PAPER_MAIN_TABLE = {
-    # ForceVLA2 paper, Table 1 (real robot, 20 trials per task): average success rate, %.
-    "forcevla2": 66.0, "pi0": 18.0, "pi05": 31.0, "acp": 16.0, "pi0_f": 17.0, "forcevla": 35.0,
-}
-"""The paper's real-robot averages (Tab. 1), shown beside ours and never mixed with them."""
 PAPER_MAIN_TABLE_PER_TASK = {
-    # ForceVLA2 paper, Table 1: press bottle, clean vase, clean board, retrieve plate, assemble gears (%).
+    # ForceVLA2 paper, Table 1 (real robot, 20 trials per task), success rate in %:
+    # press bottle, clean vase, clean board, retrieve plate, assemble gears.
     "pi0": (35.0, 20.0, 35.0, 0.0, 0.0), "pi05": (45.0, 30.0, 45.0, 15.0, 20.0),
     "acp": (25.0, 30.0, 25.0, 0.0, 0.0), "pi0_f": (30.0, 25.0, 20.0, 10.0, 0.0),
     "forcevla": (70.0, 25.0, 55.0, 15.0, 10.0), "forcevla2": (80.0, 75.0, 70.0, 35.0, 70.0),
 }
 """Per task, in `TASK_COLUMNS` order (the tasks are the paper's; the robot and the world are not)."""
+PAPER_MAIN_TABLE = {v: round(sum(r) / len(r), 1) for v, r in PAPER_MAIN_TABLE_PER_TASK.items()}
+"""The paper's real-robot averages (its Avg. column: 66.0, 18.0, 31.0, 16.0, 17.0, 35.0), shown
+beside ours and never mixed with them."""
 README_BEGIN = "<!-- experiments:main_table -->"
 README_END = "<!-- /experiments:main_table -->"
 """`report` rewrites the README between these two lines (and nothing else) with the main table."""
@@ -305,8 +304,7 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
         margin = margin_over_pi0(summary["rows"])
         if margin:
             summary["margin_over_pi0"] = margin
-            text += ["", "ForceVLA2 minus π0 (points): " + ", ".join(
-                f"{TASK_COLUMNS.get(t, 'Avg.')} {m:+.1f}" for t, m in margin.items())]
+            text += ["", "ForceVLA2 minus π0 (points): " + margin_text(margin)]
         routing = routing_table(folder / "eval" / "forcevla2" / "episodes.jsonl")
         if routing:
             summary["routing"] = routing
@@ -336,7 +334,7 @@ def readme_block(summary: dict, folder: str) -> str:
              "| Method | " + " | ".join(TASK_COLUMNS[t] for t in tasks)
              + " | Avg. (sim) | Avg. (paper, real) | overload failures (sim) |",
              "|---|" + "---|" * (len(tasks) + 3)]
-    order = [v for v in ("pi0", "pi05", "acp", "pi0_f", "forcevla", "forcevla2") if v in summary["rows"]]
+    order = [ev.variant for ev in EXPERIMENTS["main_table"].evaluations if ev.variant in summary["rows"]]
     for v in order:
         r = summary["rows"][v]
         paper = PAPER_MAIN_TABLE_PER_TASK.get(v)
@@ -351,9 +349,12 @@ def readme_block(summary: dict, folder: str) -> str:
                      f"{r.get('overload_failures', 0)} |")
     margin = summary.get("margin_over_pi0")
     if margin:
-        lines += ["", "ForceVLA2 minus π0, points (simulation): " + ", ".join(
-            f"{TASK_COLUMNS.get(t, 'Avg.')} {m:+.1f}" for t, m in margin.items()) + "."]
+        lines += ["", "ForceVLA2 minus π0, points (simulation): " + margin_text(margin) + "."]
     return "\n".join(lines) + "\n"
+
+
+def margin_text(margin: dict[str, float]) -> str:
+    return ", ".join(f"{TASK_COLUMNS.get(t, 'Avg.')} {m:+.1f}" for t, m in margin.items())
 
 
 def margin_over_pi0(rows: dict) -> dict[str, float]:

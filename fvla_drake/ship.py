@@ -17,11 +17,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
+from fvla_drake.data.lerobot_v3 import atomic_write_bytes
 from fvla_drake.policy_runtime import CHECKPOINTS_DIR
 
 MAX_SHIPPED_MB = 50.0
@@ -104,11 +103,7 @@ def ship(run: Path, to: Path, dtype: str = "float32", eval_dir: Path | None = No
         raise ShipError(f"{to}: {size:.1f} MB is over the {MAX_SHIPPED_MB:g} MB limit (try --dtype float16)")
     card = model_card(run, to, dtype, num_parameters, eval_dir)
     card += f"\nSize on disk: {size:.2f} MB.\n"
-    fd, tmp = tempfile.mkstemp(dir=to, prefix=".MODEL_CARD.", suffix=".md")
-    with os.fdopen(fd, "w") as f:
-        f.write(card)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, to / "MODEL_CARD.md")
+    atomic_write_bytes(to / "MODEL_CARD.md", card.encode())
     return to
 
 

@@ -23,14 +23,14 @@ closed loop is deterministic for a seed). A task already in DIR/traces.json is k
 from __future__ import annotations
 
 import argparse
+import io
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from fvla_drake.data.lerobot_v3 import atomic_write_bytes
 from fvla_drake.eval import EVAL_SEED_START
 
 TASKS = ("press_bottle", "clean_vase", "clean_board", "retrieve_plate", "assemble_gears")
@@ -81,17 +81,11 @@ def trace_trial(task: str, seed: int, policy) -> dict:
     return out
 
 
-def _write_atomic(path: Path, write) -> None:
+def _save_png(fig, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        os.chmod(tmp, 0o644)
-        write(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def plot_force_traces(data: dict, path: Path) -> None:
@@ -115,7 +109,7 @@ def plot_force_traces(data: dict, path: Path) -> None:
         ax.legend(fontsize=6, ncol=2, loc="upper left")
     axes[-1, 0].set_xlabel("time (s); thin lines: subtask switches")
     fig.tight_layout()
-    _write_atomic(path, lambda p: fig.savefig(p, dpi=110, format="png"))
+    _save_png(fig, path)
     plt.close(fig)
 
 
@@ -147,7 +141,7 @@ def plot_routing(data: dict, path: Path, contact_force_N: float) -> bool:
         ax.legend(fontsize=6, ncol=4, loc="upper left")
     axes[-1, 0].set_xlabel("time (s)")
     fig.tight_layout()
-    _write_atomic(path, lambda p: fig.savefig(p, dpi=110, format="png"))
+    _save_png(fig, path)
     plt.close(fig)
     return True
 
@@ -199,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
             s = tr["summary"]
             print(f"{task} seed {args.seed} {name}: success={s['success']} failure={s['failure']} "
                   f"max_force={s['max_force_N']} N", flush=True)
-        _write_atomic(out_json, lambda p: p.write_text(json.dumps(data, ensure_ascii=False) + "\n"))
+        args.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out_json, (json.dumps(data, ensure_ascii=False) + "\n").encode())
     data["tasks"] = {t: data["tasks"][t] for t in TASKS if t in data["tasks"]}
     plot_force_traces(data, args.out / "force_traces.png")
     plot_routing(data, args.out / "routing_episode.png", CONTACT_FORCE_N)

@@ -96,8 +96,7 @@ class PolicySystem(LeafSystem):
         self._prompt = str(task_prompt)
         self._variant = policy.config.variant
         self._acp = self._variant == "acp"
-        cfg = policy.config
-        self._heads_per_step = bool(getattr(cfg, "predict_transition", False)) or bool(getattr(cfg, "cross_moe", False))
+        self._heads_per_step = bool(policy.config.predict_transition or policy.config.cross_moe)
         """Whether the per-step head evaluation has anything to report (s_t or the gates)."""
         self._history = bool(getattr(policy.config, "uses_force_history", False)) or self._acp
         self._cams = tuple(camera_names)
@@ -180,17 +179,11 @@ class PolicySystem(LeafSystem):
             mem.chunks.append((k, chunk))
             keep = 1 if not self._exec.temporal_ensemble else int(np.ceil(3.0 / max(self._exec.ensemble_decay, 1e-3)))
             mem.chunks = [c for c in mem.chunks if k - c[0] < len(c[1]["gripper"])][-keep:]
-            mem.transition = float(pred["transition"][0])
-            g = pred.get("gates") or {}
-            mem.gates = [float(g[n][0]) if n in g else float("nan") for n in ("visual", "state", "force")]
+            _store_heads(mem, pred)
         elif self._exec.transition_every_step and self._heads_per_step:
             batch, _ = self._batch(context, mem)
-            with torch.no_grad():
-                pred = self._policy.predict_transition(batch)
+            _store_heads(mem, self._policy.predict_transition(batch))
             mem.head_evaluations += 1
-            mem.transition = float(pred["transition"][0])
-            g = pred.get("gates") or {}
-            mem.gates = [float(g[n][0]) if n in g else float("nan") for n in ("visual", "state", "force")]
         mem.since_replan += 1
         # The targets for this step: from the newest chunk, or the ensemble of stored chunks.
         entries = [(k - start, c) for start, c in mem.chunks if 0 <= k - start < len(c["gripper"])]
@@ -251,6 +244,13 @@ class _Memory:
         self.gates = [float("nan")] * 3 if self.gates is None else self.gates
         self.chunks = [] if self.chunks is None else self.chunks
         self.history = [] if self.history is None else self.history
+
+
+def _store_heads(mem: _Memory, pred: dict) -> None:
+    """s_t and the mean routing weights (NaN where the variant has none) of a prediction."""
+    mem.transition = float(pred["transition"][0])
+    g = pred.get("gates") or {}
+    mem.gates = [float(g[n][0]) if n in g else float("nan") for n in ("visual", "state", "force")]
 
 
 def _mean_quat(quats, weights) -> np.ndarray:
