@@ -92,3 +92,21 @@ def test_quaternion_helpers():
     c = quat_canonical(-a)
     assert np.all(c[:, 0] >= 0)
     np.testing.assert_allclose(np.abs(np.sum(c * a, axis=1)), 1.0, atol=1e-12)
+
+
+def test_prompt_time_restarts_with_each_subtask_and_episode():
+    from fvla_drake.data.episode import prompt_time
+
+    sub = np.array([0, 0, 0, 1, 1, 2, 0, 0, 1])
+    t = np.array([0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.0, 0.1, 0.2])
+    start = np.zeros(9, bool)
+    start[6] = True                                       # a second episode, again in subtask 0
+    np.testing.assert_allclose(prompt_time(sub, t, start), [0, 0.1, 0.2, 0, 0.1, 0, 0, 0.1, 0], atol=1e-6)
+    # without the episode boundary, 2 -> 0 is still a change of subtask
+    np.testing.assert_allclose(prompt_time(sub, t)[6:], [0, 0.1, 0], atol=1e-6)
+    # same subtask across an episode boundary: only the boundary restarts the clock
+    np.testing.assert_allclose(prompt_time(np.zeros(4, int), np.array([0, .1, 0, .1]), np.array([1, 0, 1, 0], bool)),
+                               [0, 0.1, 0, 0.1], atol=1e-6)
+    assert prompt_time(np.zeros(0, int), np.zeros(0)).shape == (0,)
+    with pytest.raises(ValueError, match="equal 1-D"):
+        prompt_time(sub, t[:-1])

@@ -213,6 +213,12 @@ def test_sample_layout_and_action_chunk(dataset):
     assert isinstance(s["task"], str) and isinstance(s["force_prompt"], str)
     assert int(s["episode_index"]) == 1 and int(s["frame_index"]) == 5
     assert s["transition"].dtype == torch.float32 and s["transition"].dim() == 0
+    # s since the frame's subtask started, within the episode
+    first, ep_start = idx, dataset.episodes[1].from_index
+    while first > ep_start and dataset.data["subtask_index"][first - 1] == dataset.data["subtask_index"][idx]:
+        first -= 1
+    want = float(dataset.data["timestamp"][idx] - dataset.data["timestamp"][first])
+    assert s["observation.prompt_time"].dim() == 0 and abs(float(s["observation.prompt_time"]) - want) < 1e-6
 
     ep = make_episode(1, 0)
     T = ep.length

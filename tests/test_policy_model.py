@@ -130,6 +130,8 @@ def _perturbed(batch: dict, key: str) -> dict:
         out["force_prompt"][0] = "wipe the board clicks"
     elif key == "state":
         out["observation.state"] = batch["observation.state"] + 0.5
+    elif key == "prompt_time":
+        out["observation.prompt_time"] = batch["observation.prompt_time"] * 0.1 + 0.2
     return out
 
 
@@ -145,7 +147,8 @@ def test_absent_inputs_are_absent(variant):
         return policy.predict_action_chunk(b, noise=noise)
 
     ref = predict(batch)
-    uses = {"force": cfg.uses_force, "force_prompt": cfg.use_force_prompt, "state": True}
+    uses = {"force": cfg.uses_force, "force_prompt": cfg.use_force_prompt, "state": True,
+            "prompt_time": cfg.prompt_time_input}
     for key, used in uses.items():
         out = predict(_perturbed(batch, key))
         same = torch.equal(out["action"], ref["action"]) and torch.equal(out["transition"], ref["transition"])
@@ -155,6 +158,41 @@ def test_absent_inputs_are_absent(variant):
         assert torch.equal(predict(stripped)["action"], ref["action"])
     if not cfg.use_force_prompt:
         assert torch.equal(predict({k: v for k, v in batch.items() if k != "force_prompt"})["action"], ref["action"])
+    if not cfg.prompt_time_input:
+        assert torch.equal(predict({k: v for k, v in batch.items() if k != "observation.prompt_time"})["action"],
+                           ref["action"])
+    else:
+        with pytest.raises(KeyError, match="observation.prompt_time"):
+            predict({k: v for k, v in batch.items() if k != "observation.prompt_time"})
+
+
+def test_prompt_time_features_and_variants():
+    from fvla_drake.policy.configuration import VARIANTS, make_config
+
+    for name in VARIANTS:
+        cfg = make_config(name)
+        # every variant that reads the force prompt also reads how long it has been on
+        assert cfg.prompt_time_input == cfg.use_force_prompt, name
+    policy, batch = make_policy("forcevla2")
+    feats = policy.processor.prompt_time_features(torch.tensor([0.0, 2.0, 4.0, 10.0, 30.0]))
+    torch.testing.assert_close(feats, torch.tensor([[-1.0, -1.0], [0.0, -0.8], [1.0, -0.6], [1.0, 0.0], [1.0, 1.0]]))
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="prompt_time"):
+            policy.processor.prompt_time_features(torch.tensor([bad]))
+    with pytest.raises(ValueError, match=r"must be \[B\]"):
+        policy.predict_action_chunk({**batch, "observation.prompt_time": batch["observation.prompt_time"][:, None]})
+
+
+def test_config_without_prompt_time_loads_as_trained():
+    """A config.json written before prompt_time_input existed describes a model without it."""
+    from fvla_drake.policy.configuration import PolicyConfig, make_config
+
+    d = make_config("forcevla2").to_dict()
+    del d["prompt_time_input"], d["prompt_time_scales_s"]
+    old = PolicyConfig.from_dict(d)
+    assert not old.prompt_time_input and old.state_input_dim == old.state_dim
+    with pytest.raises(ValueError, match="prompt_time_input needs use_force_prompt"):
+        make_config("pi0", prompt_time_input=True)
 
 
 @pytest.mark.parametrize("variant", ["forcevla2", "forcevla", "pi05"])
@@ -248,7 +286,8 @@ def test_normalisation():
     torch.testing.assert_close(inputs.force, batch["observation.force"] / torch.tensor(FORCE_SCALE))
     mean = torch.tensor(stats["observation.state"]["mean"], dtype=torch.float32)
     std = torch.tensor(stats["observation.state"]["std"], dtype=torch.float32)
-    torch.testing.assert_close(inputs.state, (batch["observation.state"] - mean) / std)
+    torch.testing.assert_close(inputs.state[:, :8], (batch["observation.state"] - mean) / std)
+    torch.testing.assert_close(inputs.state[:, 8:], proc.prompt_time_features(batch["observation.prompt_time"]))
     target, valid = proc.prepare_targets(batch)
     assert valid.all()
     back = proc.postprocess_actions(target)["action"]

@@ -147,6 +147,21 @@ def test_a_new_force_prompt_starts_a_new_chunk_at_once():
     assert sim.get_context().get_abstract_state(0).get_value().inferences == 3
 
 
+def test_prompt_time_counts_action_steps_since_the_prompt_changed():
+    sys_, ctx = _system(replan_every=5)
+    sim = Simulator(sys_, ctx)
+    sim.AdvanceTo(0.25)                                   # steps 0, 1, 2 under the first prompt
+    mem = sim.get_context().get_abstract_state(0).get_value()
+    batch, _ = sys_._batch(sim.get_context(), mem)
+    np.testing.assert_allclose(batch["observation.prompt_time"].numpy(), [0.3], rtol=1e-6)
+    sys_.GetInputPort("force_prompt").FixValue(sim.get_mutable_context(), PROMPT)
+    sim.AdvanceTo(0.55)                                   # steps 3, 4, 5 under the new one
+    mem = sim.get_context().get_abstract_state(0).get_value()
+    assert mem.prompt == PROMPT and mem.prompt_since_step == 3
+    batch, _ = sys_._batch(sim.get_context(), mem)        # what step 6 will see
+    np.testing.assert_allclose(batch["observation.prompt_time"].numpy(), [0.3], rtol=1e-6)
+
+
 def test_position_only_variants_skip_the_per_step_heads():
     sys_, ctx = _system("pi0", replan_every=5)
     mem = _run(sys_, ctx, 1.05).get_abstract_state(0).get_value()

@@ -16,6 +16,9 @@ array has the episode length T as its first axis; frames are at `RATES.frame_hz`
 | force_prompt | T strings | str | the current subtask's force prompt |
 | task | one string | str | the task prompt (constant over the episode) |
 
+Derived by the reader, not stored: `observation.prompt_time` [T] float32, s since the current
+force prompt started (`prompt_time`).
+
 Episode metadata: `task_name` (the task's registry name, e.g. "press_bottle"), `seed` (the
 episode's randomisation seed), `success` (the task's success check at the end), and `metadata`,
 a free dict of JSON scalars (int, float, bool, str) such as the controller's peak force.
@@ -220,3 +223,32 @@ class Episode:
             raise ValueError(
                 f"{name}: value {float(values[i]):.6g} at frame {i} is outside [{lo:.6g}, {hi:.6g}]"
             )
+
+
+def prompt_time(subtask_index: np.ndarray, timestamp: np.ndarray, episode_start: np.ndarray | None = None) -> np.ndarray:
+    """Seconds since the current force prompt started, per frame: `timestamp` minus the
+    timestamp of the first frame of the frame's run of equal `subtask_index` (0 on that frame).
+
+    This is what the ForcePromptSupervisor's clock gives a policy in closed loop (the time
+    since it last advanced the subtask; `observation.prompt_time` of the data contract).
+
+    Args:
+        subtask_index: [N] int, one or several episodes back to back.
+        timestamp: [N] s.
+        episode_start: [N] bool, True on each episode's first frame (default: frame 0 only).
+
+    Returns:
+        [N] float32, >= 0.
+    """
+    s = np.asarray(subtask_index)
+    t = np.asarray(timestamp, dtype=np.float64)
+    if s.shape != t.shape or s.ndim != 1:
+        raise ValueError(f"subtask_index {s.shape} and timestamp {t.shape} must be equal 1-D shapes")
+    start = np.zeros(s.shape, dtype=bool)
+    if s.size:
+        start[0] = True
+        start[1:] = s[1:] != s[:-1]
+    if episode_start is not None:
+        start |= np.asarray(episode_start, dtype=bool)
+    first = np.maximum.accumulate(np.where(start, np.arange(s.size), 0)) if s.size else np.zeros(0, int)
+    return np.maximum(t - t[first], 0.0).astype(np.float32)

@@ -43,7 +43,7 @@ import torch
 from torch.utils.data import Dataset
 
 from fvla_drake.config import CAMERA_NAMES, CHUNK_SIZE
-from fvla_drake.data.episode import Episode
+from fvla_drake.data.episode import Episode, prompt_time
 from fvla_drake.data.lerobot_v3 import (
     CODEBASE_VERSION,
     DATA_SCHEMA,
@@ -122,6 +122,7 @@ class LeRobotV3Dataset(Dataset):
     | observation.state | [8] | float32 |
     | observation.force | [6] | float32 (N, Nm) |
     | observation.force_history | [30, 6] | float32 |
+    | observation.prompt_time | [] | float32 (s since the current force prompt started) |
     | action | [H_chunk, 14] | float32, relative to the state at t |
     | action_is_pad | [H_chunk] | bool |
     | transition | [] | float32 |
@@ -189,6 +190,10 @@ class LeRobotV3Dataset(Dataset):
             raise DatasetError(f"episodes hold {self.num_frames} frames, info.json says "
                                f"{self.info['total_frames']}", path=self.root / INFO_PATH)
         self._load_numeric()
+        starts = np.zeros(self.num_frames, dtype=bool)
+        starts[self._ep_from[self._ep_len > 0]] = True
+        self.prompt_time = prompt_time(self.data["subtask_index"], self.data["timestamp"], starts)
+        """[N] float32: s since the current force prompt started (`observation.prompt_time`)."""
         if verify:
             self.verify_videos()
         self._mm: dict[str, np.memmap] | None = None
@@ -528,6 +533,7 @@ class LeRobotV3Dataset(Dataset):
             "observation.state": torch.from_numpy(d["observation.state"][index].copy()),
             "observation.force": torch.from_numpy(d["observation.force"][index].copy()),
             "observation.force_history": torch.from_numpy(d["observation.force_history"][index].copy()),
+            "observation.prompt_time": torch.tensor(float(self.prompt_time[index]), dtype=torch.float32),
             "task": self.episodes[ep].task,
             "force_prompt": self.force_prompts[self._prompt_codes[index]],
             "subtask_index": torch.tensor(int(d["subtask_index"][index]), dtype=torch.int64),

@@ -30,6 +30,11 @@ Pathway fields, in the words of the paper (section 3):
 - ``force_fusion``: ``"limoe"`` is ForceVLA's fusion: one force token after the VLM, a
   self-attention block and a 4-expert top-1 MoE with residual, whose last H outputs are ADDED
   to the action expert's outputs before the action projection.
+- ``prompt_time_input``: the time since the current force prompt started (the supervisor's
+  own clock, which a real controller has) is appended to the state vector, one feature per
+  entry of ``prompt_time_scales_s``. Without it a subtask that ends after holding a force for a
+  while (press_bottle's press-and-hold) has no observable end: the force history covers 0.1 s.
+  Our addition to the paper's inputs, for the variants that read the force prompt.
 - ``time_conditioning``: ``"mlp"`` (pi0: the flow time embedding is concatenated to each
   action token and mixed by an MLP) or ``"adarms"`` (pi0.5: adaptive RMSNorm with gated
   residuals in every action-expert layer).
@@ -80,6 +85,7 @@ PATHWAY_FIELDS: tuple[str, ...] = (
     "time_conditioning",
     "action_space",
     "predict_transition",
+    "prompt_time_input",
     "state_norm",
     "force_norm",
     "action_norm",
@@ -130,6 +136,11 @@ class PolicyConfig:
     time_conditioning: Literal["mlp", "adarms"] = "mlp"
     action_space: Literal["hybrid", "position", "acp"] = "hybrid"
     predict_transition: bool = True
+    prompt_time_input: bool = True
+    prompt_time_scales_s: tuple[float, ...] = (4.0, 20.0)
+    """Time since the force prompt started, t_p (s), enters as one feature per scale T:
+    2 min(t_p / T, 1) - 1 in [-1, 1]. 4 s resolves holds and short contact subtasks (median
+    subtask 1.3-6 s in the dataset), 20 s the long wipe (clean_board: 12-17 s)."""
 
     # --- sizes (chosen with benchmarks/policy_speed.py for 2 CPU cores) -------------------
     vision_channels: tuple[int, ...] = (32, 64, 128)
@@ -233,6 +244,7 @@ class PolicyConfig:
         self.camera_names = tuple(self.camera_names)
         self.vision_channels = tuple(int(c) for c in self.vision_channels)
         self.cond_tokens = tuple(self.cond_tokens)
+        self.prompt_time_scales_s = tuple(float(t) for t in self.prompt_time_scales_s)
         self.optimizer_betas = tuple(float(b) for b in self.optimizer_betas)  # type: ignore[assignment]
 
     # --- derived quantities ---------------------------------------------------------------
@@ -282,8 +294,14 @@ class PolicyConfig:
         return ACP_ACTION_DIM if self.action_space == "acp" else len(self.action_indices)
 
     @property
+    def prompt_time_dim(self) -> int:
+        """Features of the time since the force prompt started (0 without it)."""
+        return len(self.prompt_time_scales_s) if self.prompt_time_input else 0
+
+    @property
     def state_input_dim(self) -> int:
-        return self.state_dim + (self.force_dim if self.force_in_state_vector else 0)
+        """Width of the network's state vector: [state; (wrench); (prompt-time features)]."""
+        return self.state_dim + (self.force_dim if self.force_in_state_vector else 0) + self.prompt_time_dim
 
     # --- checks ---------------------------------------------------------------------------
     def validate(self) -> "PolicyConfig":
@@ -324,6 +342,16 @@ class PolicyConfig:
             errors.append(f"vlm_force_tokens must be in [0, {self.force_history_len}]")
         if self.predict_transition and not self.use_force_prompt:
             errors.append("predict_transition needs use_force_prompt (s_t switches the force prompt)")
+        if self.prompt_time_input:
+            if not self.use_force_prompt:
+                errors.append("prompt_time_input needs use_force_prompt (the time since the force prompt started)")
+            if self.state_encoding == "prompt_bins" or (
+                self.state_encoding == "multimodal_encoder" and "state" not in self.cond_tokens
+            ):
+                errors.append("prompt_time_input rides in the state vector: needs the suffix state token or "
+                              "the multimodal encoder with 'state' in cond_tokens")
+            if not self.prompt_time_scales_s or any(not (t > 0 and math.isfinite(t)) for t in self.prompt_time_scales_s):
+                errors.append(f"prompt_time_scales_s must be positive seconds, got {self.prompt_time_scales_s}")
         if self.moe_gating == "topk" and not 1 <= self.moe_top_k <= len(COND_GROUPS):
             errors.append(f"moe_top_k must be in [1, {len(COND_GROUPS)}]")
         if not 1 <= self.limoe_top_k <= self.limoe_num_experts:
@@ -354,11 +382,15 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PolicyConfig":
-        """Inverse of `to_dict`; unknown or missing keys raise ValueError naming them."""
+        """Inverse of `to_dict`; unknown or missing keys raise ValueError naming them.
+
+        A field added after a checkpoint was written (`ADDED_FIELDS`) takes the value that
+        reproduces the behaviour the checkpoint was trained with."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
             raise ValueError(f"unknown config fields {unknown}")
+        data = {**{k: v for k, v in ADDED_FIELDS.items() if k not in data}, **data}
         missing = sorted(names - set(data))
         if missing:
             raise ValueError(f"missing config fields {missing}")
@@ -366,6 +398,14 @@ class PolicyConfig:
 
     def pathway(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name in PATHWAY_FIELDS}
+
+
+ADDED_FIELDS: dict[str, Any] = {
+    "prompt_time_input": False,
+    "prompt_time_scales_s": (4.0, 20.0),
+}
+"""Fields added after CONFIG_FORMAT_VERSION 1 was first written, with the value that an older
+config.json (which lacks them) was trained with."""
 
 
 @dataclass(frozen=True)
@@ -383,6 +423,7 @@ class Variant:
 _POSITION_BASELINE: dict[str, Any] = dict(
     use_force_prompt=False,
     predict_transition=False,
+    prompt_time_input=False,
     state_encoding="suffix_token",
     force_in_encoder_state=False,
     cond_tokens=("visual",),
@@ -433,6 +474,7 @@ _ALL_VARIANTS: tuple[Variant, ...] = (
             _POSITION_BASELINE,
             use_force_prompt=True,
             predict_transition=True,
+            prompt_time_input=True,
             action_space="hybrid",
         ),
     ),
@@ -547,6 +589,7 @@ def variant_table_markdown() -> str:
         ("time", "time_conditioning"),
         ("actions", "action_space"),
         ("s_t", "predict_transition"),
+        ("t_p", "prompt_time_input"),
         ("norm s/f/a", None),
     ]
     header = "| variant | paper | " + " | ".join(c for c, _ in cols) + " | summary |"

@@ -17,7 +17,8 @@ Data flow (ForceVLA2, the default):
 1. VLM expert. Each view -> conv encoder -> 6 x 6 tokens (+ 2-D position and camera
    embeddings) = Z_v; the tokens of [task; SEP; force prompt] -> embedding + position = Z_l;
    a bidirectional transformer over E_in = [Z_v; Z_l] gives E (eq. 1).
-2. Multimodal encoder. E_P = phi_P(p), E_F = phi_F(f_raw) (eqs. 2-3); E_state = [E_P; E_F];
+2. Multimodal encoder. E_P = phi_P([p; tau_p]) (tau_p: the time since the force prompt
+   started, `prompt_time_input`), E_F = phi_F(f_raw) (eqs. 2-3); E_state = [E_P; E_F];
    E'_state = CrossAttn(E_state, E) (eq. 4); E_cond = [E; E'_state; E_F] (eq. 5).
 3. Cross-scale MoE: E_MoE = sum_m w_m Expert_m(E_cond), m in {visual, state, force} (eq. 6),
    projected to the action expert's width. This is the conditioning, computed once per
@@ -117,7 +118,7 @@ class FlowMatchingVLA(nn.Module):
         self.uses_encoder = cfg.state_encoding == "multimodal_encoder"
         if self.uses_encoder:
             if "state" in cfg.cond_tokens:
-                self.phi_P = nn.Linear(cfg.state_dim, d)
+                self.phi_P = nn.Linear(cfg.state_input_dim, d)
                 self.encoder = nn.ModuleList(
                     CrossAttentionBlock(d, cfg.vlm_heads, cfg.mlp_ratio, cfg.norm_eps, cfg.norm_type) for _ in range(cfg.encoder_depth)
                 )
@@ -215,7 +216,7 @@ class FlowMatchingVLA(nn.Module):
                 if name == "visual":
                     tokens, tok_valid = E, valid
                 elif name == "state":
-                    e_p = self.phi_P(inputs.state[:, : cfg.state_dim])[:, None, :]
+                    e_p = self.phi_P(inputs.state)[:, None, :]
                     e_state = torch.cat([e_p, e_f], dim=1) if cfg.force_in_encoder_state else e_p
                     mask = None if bool(valid.all()) else valid[:, None, None, :]
                     for block in self.encoder:

@@ -14,6 +14,7 @@ observation.images.{cam}         [B, 3, H, W]    uint8 RGB, or float in [0, 1]
 observation.state                [B, 8]          p_WE (m), q_WE (wxyz), gripper opening (m)
 observation.force                [B, 6]          contact wrench in S (N, Nm)
 observation.force_history        [B, T, 6]       300 Hz wrench samples, oldest first (ACP)
+observation.prompt_time          [B]             s since the current force prompt started
 task                             list[str]       task prompt
 force_prompt                     list[str]       the current subtask's force prompt
 action                           [B, H, 14]      targets relative to the chunk's first state
@@ -50,6 +51,7 @@ from fvla_drake.policy.tokenizer import WordTokenizer, state_bin_token
 
 IMAGE_KEY_PREFIX = "observation.images."
 FORCE_HISTORY_KEY = "observation.force_history"
+PROMPT_TIME_KEY = "observation.prompt_time"
 TASK_KEY = "task"
 FORCE_PROMPT_KEY = "force_prompt"
 ACTION_PAD_KEY = "action_is_pad"
@@ -67,7 +69,8 @@ class PolicyInputs:
     text_valid: Tensor
     """[B, L] bool, False on padding."""
     state: Tensor
-    """[B, state_input_dim] normalised state (with the wrench appended for pi0 w/ F)."""
+    """[B, state_input_dim] normalised state (with the wrench appended for pi0 w/ F, and the
+    prompt-time features for variants with ``prompt_time_input``)."""
     force: Tensor | None
     """[B, 6] normalised wrench, None when the variant has no force input."""
     force_history: Tensor | None
@@ -169,7 +172,7 @@ class PolicyProcessor(nn.Module):
     def _tensor(self, value: Any, key: str, shape_tail: tuple[int, ...]) -> Tensor:
         t = torch.as_tensor(value, device=self.device)
         if tuple(t.shape[1:]) != shape_tail:
-            raise ValueError(f"{key!r} must be [B, {', '.join(map(str, shape_tail))}], got {tuple(t.shape)}")
+            raise ValueError(f"{key!r} must be [{', '.join(['B', *map(str, shape_tail)])}], got {tuple(t.shape)}")
         return t.to(torch.float32)
 
     def _images(self, batch: Mapping[str, Any]) -> Tensor:
@@ -193,6 +196,14 @@ class PolicyProcessor(nn.Module):
 
     def normalize_state(self, state: Tensor) -> Tensor:
         return (state - self.state_center) / self.state_scale
+
+    def prompt_time_features(self, t_p: Tensor) -> Tensor:
+        """[B] seconds since the force prompt started -> [B, len(scales)] in [-1, 1]:
+        2 min(t_p / T, 1) - 1 for each scale T of `prompt_time_scales_s`."""
+        if torch.any(~torch.isfinite(t_p)) or torch.any(t_p < 0):
+            raise ValueError(f"{PROMPT_TIME_KEY!r} must be finite seconds >= 0")
+        scales = torch.tensor(self.config.prompt_time_scales_s, dtype=torch.float32, device=t_p.device)
+        return 2.0 * torch.clamp(t_p.to(torch.float32)[:, None] / scales, max=1.0) - 1.0
 
     def normalize_force(self, force: Tensor) -> Tensor:
         return (force - self.force_center) / self.force_scale
@@ -264,7 +275,11 @@ class PolicyProcessor(nn.Module):
         tokens, valid = self.tokenize(tasks, force_prompts, state_norm if cfg.state_encoding == "prompt_bins" else None)
         state_in = state_norm
         if cfg.force_in_state_vector:
-            state_in = torch.cat([state_norm, force_norm], dim=-1)
+            state_in = torch.cat([state_in, force_norm], dim=-1)
+        if cfg.prompt_time_input:
+            why = f"variant {cfg.variant!r} reads the time since the force prompt started"
+            t_p = self._tensor(_require(batch, PROMPT_TIME_KEY, why), PROMPT_TIME_KEY, ()).reshape(bsz)
+            state_in = torch.cat([state_in, self.prompt_time_features(t_p)], dim=-1)
         return PolicyInputs(images, tokens, valid, state_in, force_norm, history)
 
     # --- targets ------------------------------------------------------------------------------

@@ -67,4 +67,5 @@ def synthetic_batch(config: PolicyConfig, batch_size: int, generator: torch.Gene
     )
     batch["action_is_pad"] = torch.zeros(b, h, dtype=torch.bool)
     batch["transition"] = torch.rand(b, generator=generator)
+    batch["observation.prompt_time"] = 8.0 * torch.rand(b, generator=generator)
     return batch

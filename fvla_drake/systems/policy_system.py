@@ -61,7 +61,8 @@ class PolicySystem(LeafSystem):
     - ee_pose         (7: p_WE m, q_WE wxyz)
     - contact_wrench  (6: N, Nm in S; also sampled at 300 Hz for variants with a force history)
     - gripper_opening (1: m)
-    - force_prompt    (abstract str: from the ForcePromptSupervisor)
+    - force_prompt    (abstract str: from the ForcePromptSupervisor; the time since it last
+                       changed is the policy's observation.prompt_time)
     output_ports:
     - action          (14: absolute [target pose (7), target contact wrench in S (6), gripper (1)])
     - transition      (1: the predicted s_t, to the supervisor)
@@ -92,6 +93,7 @@ class PolicySystem(LeafSystem):
         execution = execution or PolicyExecutionConfig()
         execution.validate()
         self._exec = execution
+        self._rate_hz = float(rate_hz)
         self._policy = policy
         self._prompt = str(task_prompt)
         self._variant = policy.config.variant
@@ -144,6 +146,10 @@ class PolicySystem(LeafSystem):
             batch["observation.force_history"] = torch.from_numpy(hist)[None]
         batch["task"] = [self._prompt]
         batch["force_prompt"] = [self._prompt_port.Eval(context)]
+        # the supervisor's clock: s since the force prompt last changed, in action steps
+        # (the dataset's observation.prompt_time is frame-quantised the same way)
+        batch["observation.prompt_time"] = torch.tensor([(mem.step - mem.prompt_since_step) / self._rate_hz],
+                                                        dtype=torch.float32)
         return batch, state
 
     def _sample_force(self, context, state) -> None:
@@ -159,6 +165,8 @@ class PolicySystem(LeafSystem):
         out = state.get_mutable_discrete_state(self._out).get_mutable_value()
         k = mem.step
         prompt = self._prompt_port.Eval(context)
+        if prompt != mem.prompt:
+            mem.prompt, mem.prompt_since_step = prompt, k
         replan = (self._exec.temporal_ensemble or mem.since_replan >= self._exec.replan_every
                   or not mem.chunks
                   or (self._exec.replan_on_prompt_change and prompt != mem.chunk_prompt))
@@ -234,6 +242,9 @@ class _Memory:
     since_replan: int = 0
     chunk_prompt: str | None = None
     """The force prompt the newest chunk was predicted with."""
+    prompt: str | None = None
+    prompt_since_step: int = 0
+    """The current force prompt and the action step on which it started."""
     transition: float = 0.0
     gates: list = None
     chunks: list = None
