@@ -110,8 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--temporal-ensemble", action="store_true")
     p.add_argument("--transition-at-replan-only", action="store_true",
                    help="evaluate s_t only with each new chunk, not on every action step")
-    p.add_argument("--transition-threshold", type=float, default=defaults.transition_threshold,
-                   help=f"s_t at which the supervisor advances the subtask (default {defaults.transition_threshold})")
+    p.add_argument("--transition-threshold", type=float, default=None,
+                   help="s_t at which the supervisor advances the subtask (default: the checkpoint's "
+                        f"execution.json, from `python -m fvla_drake.calibrate`, else {defaults.transition_threshold})")
     p.add_argument("--no-replan-on-prompt-change", action="store_true",
                    help="finish the current chunk when the force prompt changes")
     p.add_argument("--html-failures", action="store_true", help="write an HTML replay of every failed trial")
@@ -131,23 +132,28 @@ def main(argv: list[str] | None = None) -> int:
                 p.error(f"task '{t}' has no perturbation '{args.perturb}'")
     if args.trials < 1 or args.workers < 1 or args.replan_every < 1:
         p.error("--trials, --workers and --replan-every must be >= 1")
-    if not 0.0 < args.transition_threshold <= 1.0:
+    if args.transition_threshold is not None and not 0.0 < args.transition_threshold <= 1.0:
         p.error(f"--transition-threshold must be in (0, 1], got {args.transition_threshold}")
     scripted = args.policy in ("expert", "expert_position_only")
     if not scripted and args.seed_start < EVAL_SEED_START:
         p.error(f"--seed-start {args.seed_start} overlaps the dataset's seeds (< {EVAL_SEED_START}); "
                 "evaluation seeds must be held out")
-    execution = {"replan_every": args.replan_every, "temporal_ensemble": args.temporal_ensemble,
-                 "transition_every_step": not args.transition_at_replan_only,
-                 "transition_threshold": args.transition_threshold,
-                 "replan_on_prompt_change": not args.no_replan_on_prompt_change}
+    stored = {}
     if not scripted:
         try:                                    # fail here, once, with a clear message
-            from fvla_drake.policy_runtime import resolve_checkpoint
+            from fvla_drake.policy_runtime import read_execution, resolve_checkpoint
             from fvla_drake.policy.checkpoint import read_config
             read_config(resolve_checkpoint(args.policy))
+            stored = read_execution(resolve_checkpoint(args.policy))
         except ValueError as e:
             p.error(f"--policy {args.policy!r}: {e}")
+    threshold = args.transition_threshold
+    if threshold is None:
+        threshold = stored.get("transition_threshold", defaults.transition_threshold)
+    execution = {"replan_every": args.replan_every, "temporal_ensemble": args.temporal_ensemble,
+                 "transition_every_step": not args.transition_at_replan_only,
+                 "transition_threshold": threshold,
+                 "replan_on_prompt_change": not args.no_replan_on_prompt_change}
 
     args.out.mkdir(parents=True, exist_ok=True)
     log = args.out / "episodes.jsonl"

@@ -1,7 +1,7 @@
 """The paper's experiments on our benchmark, as one resumable sweep: train, evaluate, tabulate.
 
     python -m fvla_drake.experiments plan   [--only main_table,...]      # what would run
-    python -m fvla_drake.experiments run    --data data/forcevla2_sim [--only ...]
+    python -m fvla_drake.experiments run    --data data/forcevla2_sim --dev-data data/forcevla2_dev [--only ...]
         [--main-steps 30000] [--ablation-steps 30000] [--trials 20] [--workers 2] [--threads 2]
     python -m fvla_drake.experiments report [--only ...]                 # tables and plots
 
@@ -18,6 +18,10 @@ Experiments (the paper's tables; `configuration.VARIANTS` holds each variant):
 Every method of one budget trains on the same data with the same steps, batch, schedule and
 seed (`fvla_drake.train`'s defaults): only `--config` differs. Rows marked "= forcevla2" are the
 same model as ForceVLA2 (the variant table says so), so they reuse its run of that budget.
+
+Variants with a transition head get their supervisor threshold from `fvla_drake.calibrate` on
+the held-out development demonstrations of `--dev-data` (RUN/final/execution.json) between
+their training and their evaluation; evaluation seeds are never used to choose it.
 
 Resumable at every level: a run is `RUNS/<variant>-<steps>/` (`fvla_drake.train --resume`
 continues it exactly), an evaluation `RESULTS/<experiment>/eval/<row>/` (`fvla_drake.eval
@@ -117,6 +121,8 @@ class Sweep:
     """Where the runs and results live, and the budgets."""
 
     data: Path | None = None
+    dev_data: Path | None = None
+    """Held-out development demonstrations for `fvla_drake.calibrate`."""
     runs: Path = Path("runs")
     results: Path = Path("results")
     main_steps: int = 30_000
@@ -152,6 +158,18 @@ class Sweep:
         if (run / "checkpoints" / "last").exists():
             cmd.append("--resume")
         return cmd
+
+    def calibrate_command(self, variant: str, steps: int) -> list[str] | None:
+        """The threshold calibration of a run with a transition head, or None (no head, or
+        RUN/final/execution.json written)."""
+        from fvla_drake.policy.configuration import make_config
+        from fvla_drake.policy_runtime import EXECUTION_FILE
+        final = self.run_dir(variant, steps) / "final"
+        if not make_config(self.trained_variant(variant)).predict_transition or (final / EXECUTION_FILE).is_file():
+            return None
+        dev = str(self.dev_data) if self.dev_data is not None else "DEV_DATA"
+        return [self.python, "-m", "fvla_drake.calibrate", str(final), "--data", dev, "--write",
+                "--out", str(final.parent / "calibration.json"), "--no-progress"]
 
     def eval_command(self, experiment: Experiment, ev: Evaluation) -> list[str] | None:
         """The evaluation command, or None when its summary holds the asked trials."""
@@ -202,9 +220,10 @@ class Sweep:
                 key = (self.trained_variant(ev.variant), self.steps(exp))
                 if key not in seen:
                     seen.add(key)
-                    cmd = self.train_command(ev.variant, self.steps(exp))
-                    if cmd:
-                        todo.append((name, cmd))
+                    for cmd in (self.train_command(ev.variant, self.steps(exp)),
+                                self.calibrate_command(ev.variant, self.steps(exp))):
+                        if cmd:
+                            todo.append((name, cmd))
                 cmd = self.eval_command(exp, ev)
                 if cmd:
                     todo.append((name, cmd))
@@ -224,6 +243,9 @@ class Sweep:
             name, cmd = todo[0]
             if "fvla_drake.train" in cmd and self.data is None:
                 raise ExperimentError("--data is needed to train")
+            if "fvla_drake.calibrate" in cmd and self.dev_data is None:
+                raise ExperimentError("--dev-data (held-out development demonstrations) is needed to calibrate "
+                                      f"{cmd[3]}'s supervisor threshold")
             log = self.results / name / "commands.sh"
             log.parent.mkdir(parents=True, exist_ok=True)
             print(f"[{name}] {shlex.join(cmd)}", flush=True)
@@ -447,6 +469,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("action", choices=("plan", "run", "report"))
     p.add_argument("--only", default=None, help="comma-separated experiments (default: all)")
     p.add_argument("--data", type=Path, default=None, help="the dataset (needed to train)")
+    p.add_argument("--dev-data", type=Path, default=None,
+                   help="held-out development demonstrations, for the threshold calibration")
     p.add_argument("--runs", type=Path, default=Path("runs"))
     p.add_argument("--results", type=Path, default=Path("results"))
     p.add_argument("--main-steps", type=int, default=30_000, help="the paper's budget (default 30000)")
@@ -463,9 +487,10 @@ def main(argv: list[str] | None = None) -> int:
         for k in ("main_steps", "ablation_steps", "trials", "workers"):
             if getattr(args, k) < 1:
                 raise ExperimentError(f"--{k.replace('_', '-')} must be >= 1")
-        if args.data is not None and not (args.data / "meta" / "info.json").is_file():
-            raise ExperimentError(f"--data {args.data}: not a dataset (no meta/info.json)")
-        sweep = Sweep(data=args.data, runs=args.runs, results=args.results, main_steps=args.main_steps,
+        for flag, path in (("--data", args.data), ("--dev-data", args.dev_data)):
+            if path is not None and not (path / "meta" / "info.json").is_file():
+                raise ExperimentError(f"{flag} {path}: not a dataset (no meta/info.json)")
+        sweep = Sweep(data=args.data, dev_data=args.dev_data, runs=args.runs, results=args.results, main_steps=args.main_steps,
                       ablation_steps=args.ablation_steps, trials=args.trials, workers=args.workers,
                       threads=args.threads)
         if args.action == "plan":

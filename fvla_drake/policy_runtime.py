@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,6 +48,36 @@ def resolve_checkpoint(path_or_name: str) -> Path:
                      f"shipped: {', '.join(known) or 'none'})")
 
 
+EXECUTION_FILE = "execution.json"
+"""Optional file of a checkpoint: {"execution": {PolicyExecutionConfig field: value}, ...}, the
+settings chosen for these weights (the supervisor threshold of `python -m fvla_drake.calibrate`)."""
+
+
+def read_execution(checkpoint: str | Path) -> dict:
+    """The execution settings stored with a checkpoint ({} without execution.json).
+
+    Raises:
+        ValueError: naming the file, for malformed JSON, unknown fields or invalid values.
+    """
+    path = Path(checkpoint) / EXECUTION_FILE
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+        settings = dict(doc["execution"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: malformed (expected {{\"execution\": {{...}}}}: {e})") from None
+    known = {f.name for f in dataclasses.fields(PolicyExecutionConfig)}
+    unknown = sorted(set(settings) - known)
+    if unknown:
+        raise ValueError(f"{path}: unknown execution settings {unknown}; known: {sorted(known)}")
+    try:
+        PolicyExecutionConfig(**settings).validate()
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: {e}") from None
+    return settings
+
+
 INFERENCE_THREADS = 1
 """torch intra-op threads inside a simulation. With 2, every small op took ~7 ms (its OpenMP pool
 fights the simulator's threads on 2 cores): closed-loop RTF 0.16 vs 1.59 with 1 (press_bottle,
@@ -54,12 +86,17 @@ default forcevla2, cameras on, measured)."""
 
 def load_policy_for_scenarios(path_or_name: str, execution: PolicyExecutionConfig | None = None,
                               threads: int | None = INFERENCE_THREADS) -> LoadedPolicy:
-    """Loads a checkpoint (CheckpointError, a ValueError, names what is wrong with it)."""
+    """Loads a checkpoint (CheckpointError, a ValueError, names what is wrong with it).
+
+    Without `execution`, the checkpoint's own settings (execution.json, `read_execution`) over
+    PolicyExecutionConfig's defaults."""
     import torch
     from fvla_drake.policy import load_pretrained
     if threads:
         torch.set_num_threads(threads)
     path = resolve_checkpoint(path_or_name)
+    if execution is None:
+        execution = PolicyExecutionConfig(**read_execution(path))
     policy = load_pretrained(path)
     policy.eval()
-    return LoadedPolicy(name=str(path_or_name), path=path, policy=policy, execution=execution or PolicyExecutionConfig())
+    return LoadedPolicy(name=str(path_or_name), path=path, policy=policy, execution=execution)

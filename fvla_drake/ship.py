@@ -97,11 +97,21 @@ def ship(run: Path, to: Path, dtype: str = "float32", eval_dir: Path | None = No
         raise ShipError(f"{final}: {e}") from None
     num_parameters = sum(p.numel() for p in policy.parameters())
     to.parent.mkdir(parents=True, exist_ok=True)
+    from fvla_drake.policy_runtime import EXECUTION_FILE, read_execution
+    try:
+        execution = read_execution(final)        # the calibrated threshold travels with the weights
+    except ValueError as e:
+        raise ShipError(str(e)) from None
     policy.save_pretrained(to, dtype=torch.float16 if dtype == "float16" else torch.float32)
+    if execution:
+        atomic_write_bytes(to / EXECUTION_FILE, (final / EXECUTION_FILE).read_bytes())
     size = _dir_mb(to)
     if size > MAX_SHIPPED_MB:
         raise ShipError(f"{to}: {size:.1f} MB is over the {MAX_SHIPPED_MB:g} MB limit (try --dtype float16)")
     card = model_card(run, to, dtype, num_parameters, eval_dir)
+    if execution:
+        card += (f"\nExecution settings (execution.json, chosen by `python -m fvla_drake.calibrate` on held-out "
+                 f"development demonstrations): {json.dumps(execution)}.\n")
     card += f"\nSize on disk: {size:.2f} MB.\n"
     atomic_write_bytes(to / "MODEL_CARD.md", card.encode())
     return to

@@ -24,12 +24,16 @@ def test_generate_train_evaluate(tmp_path):
          "--steps", "3", "--batch-size", "4", "--save-every", "3", "--log-every", "1", "--threads", "1",
          "--num-workers", "0", "--no-progress")
     assert (run / "final" / "config.json").is_file() and (run / "final" / "model.safetensors").is_file()
+    # (the test calibrates on its own demonstrations; real calibrations use held-out ones)
+    _run("fvla_drake.calibrate", str(run / "final"), "--data", str(data), "--write", "--threads", "1", "--no-progress")
+    threshold = json.loads((run / "final" / "execution.json").read_text())["execution"]["transition_threshold"]
     _run("fvla_drake.eval", "--policy", str(run / "final"), "--tasks", "all", "--trials", "1", "--workers", "1",
          "--time-limit", "1.5", "--out", str(ev))
     summary = json.loads((ev / "summary.json").read_text())
     assert set(summary["per_task"]) == {"press_bottle", "clean_vase", "clean_board", "retrieve_plate", "assemble_gears"}
     for row in summary["per_task"].values():
         assert row["trials"] == 1
+    assert summary["execution"]["transition_threshold"] == threshold     # the checkpoint's own
     episodes = [json.loads(line) for line in (ev / "episodes.jsonl").read_text().splitlines()]
     assert all(e["seed"] >= 1_000_000 for e in episodes)
     assert all("routing" in e["details"] for e in episodes)      # the MoE's gates were logged

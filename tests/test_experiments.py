@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from fvla_drake.experiments import EXPERIMENTS, Sweep, main
+from fvla_drake.experiments import EXPERIMENTS, ExperimentError, Sweep, main
 from fvla_drake.policy.configuration import make_config
 
 
@@ -60,9 +60,26 @@ def test_plan_trains_forcevla2_and_pi0_first_and_each_run_once(tmp_path):
             assert all(i < index[tuple(c)] for i in tr)
 
 
+def test_runs_with_a_transition_head_are_calibrated_between_training_and_evaluation(tmp_path):
+    s = sweep(tmp_path, main_steps=300)
+    plan = [c for _, c in s.plan(["main_table"])]
+    cal = [c for c in plan if "fvla_drake.calibrate" in c]
+    # of the main table only ForceVLA2 predicts s_t
+    assert [c[3] for c in cal] == [str(tmp_path / "runs/forcevla2-300/final")] and "--write" in cal[0]
+    i = plan.index(cal[0])
+    assert "fvla_drake.train" in plan[i - 1] and "fvla_drake.eval" in plan[i + 1]
+    assert "forcevla2-300" in plan[i + 1][plan[i + 1].index("--policy") + 1]
+    with pytest.raises(ExperimentError, match="--dev-data"):
+        (tmp_path / "runs/forcevla2-300/final").mkdir(parents=True)
+        s.run(["main_table"])
+    (tmp_path / "runs/forcevla2-300/final/execution.json").write_text('{"execution": {}}')
+    assert not any("fvla_drake.calibrate" in c for _, c in s.plan(["main_table"]))
+
+
 def test_finished_pieces_are_skipped_and_interrupted_runs_resume(tmp_path):
     s = sweep(tmp_path, main_steps=300)
     (tmp_path / "runs/forcevla2-300/final").mkdir(parents=True)
+    (tmp_path / "runs/forcevla2-300/final/execution.json").write_text('{"execution": {}}')   # calibrated
     (tmp_path / "runs/pi0-300/checkpoints").mkdir(parents=True)
     (tmp_path / "runs/pi0-300/checkpoints/last").symlink_to(".")
     fake_summary(tmp_path / "results/main_table/eval/forcevla2", ["press_bottle"], 1.0)

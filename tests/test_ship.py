@@ -76,3 +76,17 @@ def test_unfinished_or_malformed_runs_are_refused(tmp_path, run, capsys):
     assert main(["--run", str(path), "--to", str(tmp_path / "x")]) == 2
     assert "config.json" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_the_calibrated_threshold_travels_with_the_weights(tmp_path, run, capsys):
+    from fvla_drake.policy_runtime import EXECUTION_FILE, read_execution
+
+    path, _ = run
+    (path / "final" / EXECUTION_FILE).write_text(json.dumps({"execution": {"transition_threshold": 0.55},
+                                                             "calibration": {"data": "dev"}}))
+    assert main(["--run", str(path), "--to", str(tmp_path / "x")]) == 0
+    assert read_execution(tmp_path / "x") == {"transition_threshold": 0.55}
+    assert '"transition_threshold": 0.55' in (tmp_path / "x" / "MODEL_CARD.md").read_text()
+    (path / "final" / EXECUTION_FILE).write_text('{"execution": {"bogus": 1}}')
+    assert main(["--run", str(path), "--to", str(tmp_path / "y")]) == 2
+    assert "unknown execution settings" in capsys.readouterr().err and not (tmp_path / "y").exists()
