@@ -135,6 +135,9 @@ def calibrate(checkpoint: Path, data: Path, batch_size: int = 64, progress: bool
     table = sweep(s_all, segs, tasks)
     th, score = choose(table)
     label_peak = [float(ds.data["transition"][lo:hi].max()) for _, _, lo, hi in segs]
+    # the same rule on the labels s_hat: what a head that fit them exactly would do
+    label_table = sweep(np.asarray(ds.data["transition"], np.float32), segs, tasks)
+    label_on_time = {t: float(np.mean([r[t]["on_time"] for t in r])) for t, r in label_table.items()}
     return {
         "format_version": CALIBRATION_FORMAT_VERSION,
         "transition_threshold": th,
@@ -148,6 +151,7 @@ def calibrate(checkpoint: Path, data: Path, batch_size: int = 64, progress: bool
         "segments": len(segs),
         "label_peak_p10_p50": [round(float(np.percentile(label_peak, q)), 3) for q in (10, 50)],
         "sweep": table,
+        "label_mean_on_time": {t: round(v, 4) for t, v in label_on_time.items()},
         "seconds": round(time.perf_counter() - t0, 1),
     }
 
@@ -166,13 +170,19 @@ def write_execution(checkpoint: Path, result: dict) -> Path:
 def sweep_markdown(result: dict) -> str:
     """The sweep as a table: on-time / early / missed per task at each threshold."""
     tasks = sorted(next(iter(result["sweep"].values())))
-    lines = ["| threshold | " + " | ".join(tasks) + " | mean on time |", "|---|" + "---|" * (len(tasks) + 1)]
+    ref = result.get("label_mean_on_time", {})
+    lines = ["| threshold | " + " | ".join(tasks) + " | mean on time | labels s_hat: mean on time |",
+             "|---|" + "---|" * (len(tasks) + 2)]
     for th, rows in result["sweep"].items():
         cells = [f"{100 * rows[t]['on_time']:.0f} / {100 * rows[t]['early']:.0f} / {100 * rows[t]['missed']:.0f}"
                  for t in tasks]
         mark = " **chosen**" if float(th) == result["transition_threshold"] else ""
-        lines.append(f"| {th}{mark} | " + " | ".join(cells) + f" | {100 * np.mean([rows[t]['on_time'] for t in tasks]):.0f} % |")
-    return "\n".join(lines) + "\n\nCells: % of subtask ends on time / early / missed."
+        label = f"{100 * ref[th]:.0f} %" if th in ref else "-"
+        lines.append(f"| {th}{mark} | " + " | ".join(cells)
+                     + f" | {100 * np.mean([rows[t]['on_time'] for t in tasks]):.0f} % | {label} |")
+    return ("\n".join(lines) + "\n\nCells: % of subtask ends on time / early / missed (first s_t >= threshold "
+            f"within the last {result.get('on_time_frames', ON_TIME_FRAMES)} frames / before / never). The last "
+            "column applies the same rule to the demonstrations' own labels.")
 
 
 def main(argv: list[str] | None = None) -> int:

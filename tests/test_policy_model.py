@@ -195,6 +195,26 @@ def test_config_without_prompt_time_loads_as_trained():
         make_config("pi0", prompt_time_input=True)
 
 
+def test_checkpoint_from_before_prompt_time_loads_and_runs(tmp_path):
+    import json
+
+    from fvla_drake.policy import load_pretrained
+
+    policy, batch = make_policy("forcevla2", prompt_time_input=False)
+    policy.save_pretrained(tmp_path / "old")
+    doc = json.loads((tmp_path / "old/config.json").read_text())
+    del doc["config"]["prompt_time_input"], doc["config"]["prompt_time_scales_s"]
+    (tmp_path / "old/config.json").write_text(json.dumps(doc))
+    old = load_pretrained(tmp_path / "old")
+    assert not old.config.prompt_time_input
+    del batch["observation.prompt_time"]
+    assert torch.isfinite(old.predict_transition(batch)["transition"]).all()
+    # written now, the same config contradicts the variant table: refused
+    policy.save_pretrained(tmp_path / "new")
+    with pytest.raises(ValueError, match="prompt_time_input=False"):
+        load_pretrained(tmp_path / "new")
+
+
 @pytest.mark.parametrize("variant", ["forcevla2", "forcevla", "pi05"])
 def test_samples_are_independent_of_batch_mates(variant):
     policy, batch = make_policy(variant)

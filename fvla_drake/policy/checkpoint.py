@@ -34,6 +34,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from fvla_drake.policy.configuration import (
+    ADDED_FIELDS,
     CONFIG_FORMAT_VERSION,
     VARIANTS,
     PolicyConfig,
@@ -143,7 +144,9 @@ def read_config(directory: str | Path, variant: str | None = None) -> PolicyConf
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: invalid config: {e}") from None
     expected = variant_pathway(name)
-    differ = {k: (v, expected[k]) for k, v in cfg.pathway().items() if v != expected[k]}
+    # a pathway field added after the checkpoint was written holds what it was trained with
+    older = set(ADDED_FIELDS) - set(doc["config"])
+    differ = {k: (v, expected[k]) for k, v in cfg.pathway().items() if v != expected[k] and k not in older}
     if differ:
         detail = ", ".join(f"{k}={v[0]!r} (table: {v[1]!r})" for k, v in differ.items())
         raise CheckpointError(f"{path}: config contradicts the variant table for {name!r}: {detail}")
