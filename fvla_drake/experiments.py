@@ -10,10 +10,16 @@ Experiments (the paper's tables; `configuration.VARIANTS` holds each variant):
 | name        | paper        | rows                                                     | budget   |
 |-------------|--------------|----------------------------------------------------------|----------|
 | main_table  | Tab. 1       | pi0, pi05, acp, pi0_f, forcevla, forcevla2               | main     |
+| main_table_short | Tab. 1  | the same methods at the ablation budget                  | ablation |
 | fp_me_cm    | Tab. 2       | pi0, fp, fp_me, fp_me_cm (= forcevla2)                   | ablation |
 | moe_input   | Tab. 3       | moe_state, moe_vm, moe_vm_fm (= forcevla2)               | ablation |
 | injection   | App. C       | inject_vlm, inject_me, inject_state_fusion (= forcevla2) | ablation |
 | robustness  | Sec. 5.3     | forcevla2, pi0 on press_bottle/base_drop, clean_vase/vase_rotate | main |
+
+Where the paper's 30k steps per method do not fit the CPU time at hand, `--variants forcevla2,pi0`
+restricts the main table to the issue's minimum and `main_table_short` compares every method at
+the (smaller, common) ablation budget, which the ablations share: every comparison in one table
+is between runs of one budget.
 
 Every method of one budget trains on the same data with the same steps, batch, schedule and
 seed (`fvla_drake.train`'s defaults): only `--config` differs. Rows marked "= forcevla2" are the
@@ -101,6 +107,8 @@ def _rows(*variants: str) -> tuple[Evaluation, ...]:
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment("main_table", "Tab. 1", "main",
                _rows("pi0", "pi05", "acp", "pi0_f", "forcevla", "forcevla2")),
+    Experiment("main_table_short", "Tab. 1", "ablation",
+               _rows("pi0", "pi05", "acp", "pi0_f", "forcevla", "forcevla2")),
     Experiment("fp_me_cm", "Tab. 2", "ablation", _rows("pi0", "fp", "fp_me", "fp_me_cm")),
     Experiment("moe_input", "Tab. 3", "ablation", _rows("moe_state", "moe_vm", "moe_vm_fm")),
     Experiment("injection", "App. C", "ablation",
@@ -130,6 +138,8 @@ class Sweep:
     trials: int = 20
     workers: int = 2
     threads: int | None = None
+    variants: tuple[str, ...] | None = None
+    """Only these variants' rows (None: every row)."""
     python: str = sys.executable
 
     def steps(self, experiment: Experiment) -> int:
@@ -210,11 +220,13 @@ class Sweep:
 
     def plan(self, names: list[str]) -> list[tuple[str, list[str]]]:
         """(experiment, command) pairs still to run: each training once, each evaluation right
-        after the training it needs; ForceVLA2 and pi0 first (`PRIORITY`)."""
+        after the training it needs; ForceVLA2 and pi0 first (`PRIORITY`). With `variants`, only
+        the evaluations of those variants (and their trainings)."""
         todo, seen = [], set()
         for name in names:
             exp = EXPERIMENTS[name]
-            order = sorted(exp.evaluations, key=lambda ev: (
+            evaluations = [ev for ev in exp.evaluations if self.variants is None or ev.variant in self.variants]
+            order = sorted(evaluations, key=lambda ev: (
                 PRIORITY.index(ev.variant) if ev.variant in PRIORITY else len(PRIORITY)))
             for ev in order:
                 key = (self.trained_variant(ev.variant), self.steps(exp))
@@ -296,7 +308,7 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
                  trials: int) -> dict:
     """table.md, summary.json and success.png of one experiment from its evaluations."""
     tasks = [t for t in TASK_COLUMNS if any(t in s["per_task"] for _, s in rows)]
-    main = exp.name == "main_table"
+    main = exp.paper == "Tab. 1"          # the paper's real-robot numbers beside ours
     head = "| Method | " + " | ".join(TASK_COLUMNS[t] for t in tasks) + " | Avg. | overload |"
     if main:
         head += " paper (real robot) Avg. |"
@@ -469,6 +481,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("action", choices=("plan", "run", "report"))
     p.add_argument("--only", default=None, help="comma-separated experiments (default: all)")
     p.add_argument("--data", type=Path, default=None, help="the dataset (needed to train)")
+    p.add_argument("--variants", default=None,
+                   help="comma-separated variants: only their rows of the chosen experiments (default: all)")
     p.add_argument("--dev-data", type=Path, default=None,
                    help="held-out development demonstrations, for the threshold calibration")
     p.add_argument("--runs", type=Path, default=Path("runs"))
@@ -490,7 +504,15 @@ def main(argv: list[str] | None = None) -> int:
         for flag, path in (("--data", args.data), ("--dev-data", args.dev_data)):
             if path is not None and not (path / "meta" / "info.json").is_file():
                 raise ExperimentError(f"{flag} {path}: not a dataset (no meta/info.json)")
-        sweep = Sweep(data=args.data, dev_data=args.dev_data, runs=args.runs, results=args.results, main_steps=args.main_steps,
+        variants = None
+        if args.variants is not None:
+            from fvla_drake.policy.configuration import VARIANTS
+            variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+            bad = [v for v in variants if v not in VARIANTS]
+            if bad or not variants:
+                raise ExperimentError(f"--variants: unknown variant(s) {', '.join(bad) or '(none given)'}; "
+                                      f"known: {', '.join(sorted(VARIANTS))}")
+        sweep = Sweep(data=args.data, dev_data=args.dev_data, variants=variants, runs=args.runs, results=args.results, main_steps=args.main_steps,
                       ablation_steps=args.ablation_steps, trials=args.trials, workers=args.workers,
                       threads=args.threads)
         if args.action == "plan":

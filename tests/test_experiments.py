@@ -116,6 +116,22 @@ def test_cli_errors_exit_2(tmp_path, capsys):
     assert main(["run", "--data", str(tmp_path), "--results", str(tmp_path)]) == 2
     assert "not a dataset" in capsys.readouterr().err
     assert main(["plan", "--trials", "0"]) == 2
+    assert main(["plan", "--variants", "forcevla2,pi1"]) == 2
+    assert "unknown variant(s) pi1" in capsys.readouterr().err
+
+
+def test_variants_restrict_the_rows_and_the_short_main_table_shares_the_ablation_runs(tmp_path):
+    s = sweep(tmp_path, main_steps=300, ablation_steps=100, variants=("forcevla2", "pi0"))
+    plan = [c for _, c in s.plan(["main_table", "main_table_short", "fp_me_cm"])]
+    outs = [c[c.index("--out") + 1] for c in plan if "fvla_drake.train" in c]
+    assert sorted(Path(o).name for o in outs) == ["forcevla2-100", "forcevla2-300", "pi0-100", "pi0-300"]
+    evals = [c[c.index("--out") + 1] for c in plan if "fvla_drake.eval" in c]
+    assert str(tmp_path / "results/main_table_short/eval/pi0") in evals
+    assert not any("pi05" in e for e in evals)
+    # the short main table carries the paper's real-robot column too
+    fake_summary(tmp_path / "results/main_table_short/eval/forcevla2", ["press_bottle"], 0.5)
+    s.report(["main_table_short"])
+    assert "paper (real robot) Avg." in (tmp_path / "results/main_table_short/table.md").read_text()
 
 
 def test_traces_follow_pi0_and_are_skipped_once_complete(tmp_path):
