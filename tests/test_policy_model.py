@@ -200,13 +200,13 @@ def test_checkpoint_from_before_prompt_time_loads_and_runs(tmp_path):
 
     from fvla_drake.policy import load_pretrained
 
-    policy, batch = make_policy("forcevla2", prompt_time_input=False)
+    policy, batch = make_policy("forcevla2", prompt_time_input=False, transition_head_input="pooled")
     policy.save_pretrained(tmp_path / "old")
     doc = json.loads((tmp_path / "old/config.json").read_text())
-    del doc["config"]["prompt_time_input"], doc["config"]["prompt_time_scales_s"]
+    del doc["config"]["prompt_time_input"], doc["config"]["prompt_time_scales_s"], doc["config"]["transition_head_input"]
     (tmp_path / "old/config.json").write_text(json.dumps(doc))
     old = load_pretrained(tmp_path / "old")
-    assert not old.config.prompt_time_input
+    assert not old.config.prompt_time_input and old.config.transition_head_input == "pooled"
     del batch["observation.prompt_time"]
     assert torch.isfinite(old.predict_transition(batch)["transition"]).all()
     # written now, the same config contradicts the variant table: refused
@@ -405,3 +405,19 @@ def test_accepts_the_dataset_layers_statistics():
     spread = torch.where((hi - lo) / 2 < cfg.min_norm_spread, torch.ones_like(lo), (hi - lo) / 2)
     torch.testing.assert_close(target, (raw - (lo + hi) / 2) / spread)
     assert torch.isfinite(policy(batch)[0])
+
+
+@pytest.mark.parametrize("variant,tokens", [("forcevla2", 3), ("moe_vm", 2), ("inject_vlm", 1), ("fp", 0)])
+def test_transition_head_reads_the_proprioceptive_tokens(variant, tokens):
+    policy, batch = make_policy(variant)
+    cfg = policy.config
+    assert cfg.transition_head_tokens == tokens
+    extra = cfg.expert_width if cfg.state_encoding == "suffix_token" else 0    # fp: pi0's state token
+    assert policy.model.transition_head[1].in_features == cfg.expert_width + tokens * cfg.vlm_width + extra
+    pooled, _ = make_policy(variant, transition_head_input="pooled")
+    assert pooled.model.transition_head[1].in_features == cfg.expert_width
+    # the s_t of one sample does not depend on its batch mate
+    policy.eval()
+    both = policy.predict_transition(batch)["transition"]
+    alone = policy.predict_transition({k: v[:1] for k, v in batch.items()})["transition"]
+    torch.testing.assert_close(both[:1], alone, rtol=1e-5, atol=1e-6)

@@ -207,6 +207,16 @@ class PolicyConfig:
     """``"bce"`` is reported as KL(label || prediction) = BCE - H(label): same gradient, zero
     at a perfect fit."""
     transition_loss_weight: float = 1.0
+    transition_head_input: Literal["pooled", "pooled_and_tokens"] = "pooled_and_tokens"
+    """What the s_t head reads. ``"pooled"``: the mean of the conditioning tokens (after the MoE).
+    ``"pooled_and_tokens"``: that mean and, concatenated, the variant's proprioceptive tokens as the
+    multimodal encoder outputs them before the MoE (E'_state, and the E_F bypass where E_cond has
+    it; pi0's state token for suffix-token variants). In a mean over ~140 tokens, mostly image
+    patches, the few that carry the wrench and the prompt clock are diluted, and the MoE's
+    normed, residual-free experts blur a force's magnitude: with "pooled" the head learned each
+    subtask's mean label and not the rise at its end (16 % of development subtask ends on time at
+    step 6000, vs 39 % for a probe on the frozen tokens and 65 % for an MLP on the raw force,
+    pose and prompt clock; logs/probe in session 4's notes)."""
 
     # --- normalisation (see normalize.py) -----------------------------------------------
     state_norm: Literal["identity", "zscore", "quantile"] = "zscore"
@@ -299,6 +309,18 @@ class PolicyConfig:
         return len(self.prompt_time_scales_s) if self.prompt_time_input else 0
 
     @property
+    def transition_head_tokens(self) -> int:
+        """Encoder tokens that the s_t head reads besides the pooled conditioning."""
+        if self.transition_head_input != "pooled_and_tokens" or self.state_encoding != "multimodal_encoder":
+            return 0
+        n = 0
+        if "state" in self.cond_tokens:
+            n += 2 if self.force_in_encoder_state else 1
+        if "force" in self.cond_tokens:
+            n += 1
+        return n
+
+    @property
     def state_input_dim(self) -> int:
         """Width of the network's state vector: [state; (wrench); (prompt-time features)]."""
         return self.state_dim + (self.force_dim if self.force_in_state_vector else 0) + self.prompt_time_dim
@@ -360,6 +382,8 @@ class PolicyConfig:
             errors.append("need 0 < acp_k_min < acp_k_max")
         if self.action_space == "acp" and not (0 <= self.acp_f_low < self.acp_f_high):
             errors.append("need 0 <= acp_f_low < acp_f_high")
+        if self.transition_head_input not in ("pooled", "pooled_and_tokens"):
+            errors.append(f"transition_head_input must be 'pooled' or 'pooled_and_tokens', got {self.transition_head_input!r}")
         if self.norm_type not in ("layernorm", "rmsnorm"):
             errors.append(f"norm_type must be 'layernorm' or 'rmsnorm', got {self.norm_type!r}")
         if self.num_inference_steps < 1:
@@ -403,6 +427,7 @@ class PolicyConfig:
 ADDED_FIELDS: dict[str, Any] = {
     "prompt_time_input": False,
     "prompt_time_scales_s": (4.0, 20.0),
+    "transition_head_input": "pooled",
 }
 """Fields added after CONFIG_FORMAT_VERSION 1 was first written, with the value that an older
 config.json (which lacks them) was trained with."""

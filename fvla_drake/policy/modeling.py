@@ -27,7 +27,8 @@ Data flow (ForceVLA2, the default):
 4. Flow-matching action expert (eqs. 7-8): H action tokens (+ time) with self-attention,
    cross-attention onto the conditioning and MLPs predict the velocity; 10 Euler steps
    from t = 1 (noise) to t = 0 give the chunk a = [dp; f; gripper].
-5. Transition head: s_t = sigmoid(MLP(mean of the conditioning tokens)) (section 3.2.2).
+5. Transition head: s_t = sigmoid(MLP([mean of the conditioning tokens; E'_state; E_F]))
+   (section 3.2.2; `transition_head_input`).
 
 The baselines reuse the same modules; `configuration.VARIANTS` says which pathway each uses.
 Only the modules that a variant uses are built, so e.g. pi0 has no force parameters at all.
@@ -153,8 +154,12 @@ class FlowMatchingVLA(nn.Module):
             )
         # Transition head (section 3.2.2)
         if cfg.predict_transition:
+            head_in = w + d * cfg.transition_head_tokens
+            if cfg.transition_head_input == "pooled_and_tokens" and cfg.state_encoding == "suffix_token":
+                head_in += w
             self.transition_head = nn.Sequential(
-                make_norm(w, cfg.norm_eps, cfg.norm_type), nn.Linear(w, w), nn.GELU(approximate="tanh"), nn.Linear(w, 1)
+                make_norm(head_in, cfg.norm_eps, cfg.norm_type), nn.Linear(head_in, w), nn.GELU(approximate="tanh"),
+                nn.Linear(w, 1),
             )
 
         # Action expert (eqs. 7-8)
@@ -210,6 +215,7 @@ class FlowMatchingVLA(nn.Module):
         bsz = E.shape[0]
         groups_of = {name: i for i, name in enumerate(COND_GROUPS)}
         parts, part_valid, part_groups = [], [], []
+        head_tokens = []  # the proprioceptive tokens the s_t head reads beside the pooled E_cond
         if self.uses_encoder:
             e_f = self.phi_F(inputs.force)[:, None, :] if hasattr(self, "phi_F") else None
             for name in cfg.cond_tokens:
@@ -222,8 +228,10 @@ class FlowMatchingVLA(nn.Module):
                     for block in self.encoder:
                         e_state = block(e_state, E, mask)
                     tokens, tok_valid = e_state, torch.ones(e_state.shape[:2], dtype=torch.bool, device=E.device)
+                    head_tokens.append(e_state)
                 else:
                     tokens, tok_valid = e_f, torch.ones(bsz, 1, dtype=torch.bool, device=E.device)
+                    head_tokens.append(e_f)
                 parts.append(tokens)
                 part_valid.append(tok_valid)
                 part_groups.append(torch.full((tokens.shape[1],), groups_of[name], dtype=torch.long, device=E.device))
@@ -240,17 +248,21 @@ class FlowMatchingVLA(nn.Module):
             gates = (weights * vw).sum(1) / vw.sum(1).clamp_min(1.0)
         cond = self.cond_proj(cond)
 
+        state_token = self.state_in(inputs.state)[:, None, :] if cfg.state_encoding == "suffix_token" else None
         transition_logit = None
         if cfg.predict_transition:
             vw = cond_valid.to(cond.dtype)[..., None]
-            pooled = (cond * vw).sum(1) / vw.sum(1).clamp_min(1.0)
-            transition_logit = self.transition_head(pooled).squeeze(-1)
+            head_in = [(cond * vw).sum(1) / vw.sum(1).clamp_min(1.0)]
+            if cfg.transition_head_input == "pooled_and_tokens":
+                head_in += [t.flatten(1) for t in head_tokens]
+                if state_token is not None:
+                    head_in.append(state_token[:, 0])
+            transition_logit = self.transition_head(torch.cat(head_in, dim=-1)).squeeze(-1)
 
         fused_add = limoe_load = None
         if cfg.force_fusion == "limoe":
             fused_add, limoe_load, aux = self.limoe(E, valid, inputs.force, cfg.chunk_size, train)
 
-        state_token = self.state_in(inputs.state)[:, None, :] if cfg.state_encoding == "suffix_token" else None
         cond_mask = None if bool(cond_valid.all()) else cond_valid[:, None, None, :]
         kv = [block.cross_attn.project_kv(cond) for block in self.expert]
         return Conditioning(kv, cond_mask, state_token, fused_add, transition_logit, gates, aux, limoe_load)
