@@ -215,8 +215,8 @@ class PolicyConfig:
     patches, the few that carry the wrench and the prompt clock are diluted, and the MoE's
     normed, residual-free experts blur a force's magnitude: with "pooled" the head learned each
     subtask's mean label and not the rise at its end (16 % of development subtask ends on time at
-    step 6000, vs 39 % for a probe on the frozen tokens and 65 % for an MLP on the raw force,
-    pose and prompt clock; logs/probe in session 4's notes)."""
+    step 6000, vs 39 % for a head trained on that checkpoint's frozen pre-MoE tokens and 65 % for
+    an MLP on the raw force, pose and prompt clock; `python -m fvla_drake.calibrate`'s rule)."""
 
     # --- normalisation (see normalize.py) -----------------------------------------------
     state_norm: Literal["identity", "zscore", "quantile"] = "zscore"
