@@ -130,7 +130,7 @@ def calibrate(checkpoint: Path, data: Path, batch_size: int = 64, progress: bool
                                f"({EVAL_SEED_START}..{DEV_SEED_START - 1}, e.g. {held[0]}); never tune on them")
     t0 = time.perf_counter()
     s_all = predict_all(policy, ds, batch_size, progress)
-    segs = segments(ds.data["subtask_index"], ds._ep_from, ds._ep_len)
+    segs = segments(ds.data["subtask_index"], *ds.episode_bounds)
     tasks = [ep.task_name for ep in ds.episodes]
     table = sweep(s_all, segs, tasks)
     th, score = choose(table)

@@ -496,6 +496,16 @@ class LeRobotV3Dataset(Dataset):
         return {k: frames[k][t] for k in self.video_keys}
 
     # ------------------------------------------------------------------ samples
+    @property
+    def prompt_codes(self) -> np.ndarray:
+        """[N] int32: per frame, the index of its force prompt in `force_prompts`."""
+        return self._prompt_codes
+
+    @property
+    def episode_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(first frame, length) of every episode, [E] int64 each."""
+        return self._ep_from, self._ep_len
+
     def __len__(self) -> int:
         return self.num_frames
 

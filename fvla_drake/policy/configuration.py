@@ -215,7 +215,7 @@ class PolicyConfig:
     patches, the few that carry the wrench and the prompt clock are diluted, and the MoE's
     normed, residual-free experts blur a force's magnitude: with "pooled" the head learned each
     subtask's mean label and not the rise at its end (16 % of development subtask ends on time at
-    step 6000, vs 39 % for a head trained on that checkpoint's frozen pre-MoE tokens and 65 % for
+    step 6000, vs 39 % for a head trained on that checkpoint's frozen pre-MoE tokens and 63 % for
     an MLP on the raw force, pose and prompt clock; `python -m fvla_drake.calibrate`'s rule)."""
 
     # --- normalisation (see normalize.py) -----------------------------------------------
