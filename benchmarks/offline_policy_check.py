@@ -7,11 +7,11 @@ advance where the demonstrator did, and how close are the predicted actions?
 For a seeded sample of episodes per task it runs the policy on
 
 - every frame within `END_WINDOW` frames of the end of each subtask but the last: the supervisor
-  advances when the predicted s_t reaches its 0.9 threshold, so "advances" counts the subtask
-  ends where some frame of that window predicts s_t >= 0.9 (the demonstrator's own label is
-  >= 0.9 there in every episode of our dataset but assemble_gears' last subtask);
+  advances when the predicted s_t reaches its threshold (the checkpoint's execution.json from
+  `python -m fvla_drake.calibrate`, else 0.9), so "advances" counts the subtask ends where some
+  frame of that window predicts s_t >= threshold;
 - `EARLY_FRAMES` frames per episode sampled where the label is below 0.5: "early" counts those
-  predicting s_t >= 0.9, an advance far too soon;
+  predicting s_t >= threshold, an advance far too soon;
 
 and compares the first `replan_every` actions of each predicted chunk with the recorded ones:
 position (mm) and, for hybrid variants, commanded force (N). The frames are training frames: this
@@ -31,7 +31,7 @@ import numpy as np
 
 END_WINDOW = 5
 EARLY_FRAMES = 20
-THRESHOLD = 0.9
+DEFAULT_THRESHOLD = 0.9
 SWEEP = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 """Supervisor thresholds tabulated (advances at subtask ends vs early advances)."""
 EXECUTED = 5
@@ -59,8 +59,11 @@ def main(argv=None) -> int:
     from fvla_drake.data.reader import LeRobotV3Dataset
     from fvla_drake.policy import load_pretrained
 
+    from fvla_drake.policy_runtime import read_execution
+
     torch.set_num_threads(args.threads)
     policy = load_pretrained(args.checkpoint).eval()
+    threshold = float(read_execution(args.checkpoint).get("transition_threshold", DEFAULT_THRESHOLD))
     ds = LeRobotV3Dataset(args.data, chunk_size=policy.config.chunk_size, verify=False)
     rng = np.random.default_rng(args.seed)
     d = ds.data
@@ -103,8 +106,8 @@ def main(argv=None) -> int:
             force_err.append(np.linalg.norm(a_hat[..., 7:10] - a[..., 7:10], axis=-1)[valid])
         peak_at_end = np.array([max(pred_s[i] for i in g) for g in end_groups])
         early_s = np.array([pred_s[int(i)] for i in early_idx])
-        advances = list(peak_at_end >= THRESHOLD)
-        early = list(early_s >= THRESHOLD)
+        advances = list(peak_at_end >= threshold)
+        early = list(early_s >= threshold)
         pe, fe = np.concatenate(pos_err), np.concatenate(force_err)
         results[task] = {
             "episodes": int(len(pick)), "subtask_ends": len(end_groups),
@@ -113,7 +116,7 @@ def main(argv=None) -> int:
             "position_error_mm": {"median": round(float(np.median(pe)), 2), "p90": round(float(np.percentile(pe, 90)), 2)},
             "force_error_N": {"median": round(float(np.median(fe)), 2), "p90": round(float(np.percentile(fe, 90)), 2)},
             "peak_s_at_subtask_end": _quantiles(peak_at_end),
-            "advances_by_subtask": {str(k): round(float(np.mean(peak_at_end[np.array(end_subtask) == k] >= THRESHOLD)), 3)
+            "advances_by_subtask": {str(k): round(float(np.mean(peak_at_end[np.array(end_subtask) == k] >= threshold)), 3)
                                     for k in sorted(set(end_subtask))},
             "median_peak_s_by_subtask": {str(k): round(float(np.median(peak_at_end[np.array(end_subtask) == k])), 3)
                                          for k in sorted(set(end_subtask))},
@@ -134,7 +137,8 @@ def main(argv=None) -> int:
     for th, v in sweep.items():
         print(f"threshold {th}: advances at {100 * v['advances']:.0f} % of subtask ends, "
               f"early on {100 * v['early']:.1f} % of frames with label < 0.5")
-    print(json.dumps({"checkpoint": str(args.checkpoint), "variant": policy.config.variant, "per_task": results,
+    print(json.dumps({"checkpoint": str(args.checkpoint), "variant": policy.config.variant, "threshold": threshold,
+                      "per_task": results,
                       "threshold_sweep": sweep}))
     return 0
 
