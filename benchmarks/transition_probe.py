@@ -29,10 +29,12 @@ import numpy as np
 INPUT_SETS = {"wrench+pose+clock": "fpt", "wrench+pose": "fp", "pose+clock": "pt"}
 
 
-def features(ds, prompts: dict, use: str, scales=(4.0, 20.0)):
+def features(ds, prompts: dict, use: str):
     import torch
 
     from fvla_drake.config import FORCE_SCALE
+    from fvla_drake.policy.configuration import PolicyConfig
+    from fvla_drake.policy.processor import prompt_time_features
 
     d = ds.data
     cols = []
@@ -41,7 +43,7 @@ def features(ds, prompts: dict, use: str, scales=(4.0, 20.0)):
     if "p" in use:
         cols.append(d["observation.state"])
     if "t" in use:
-        cols += [2.0 * np.minimum(ds.prompt_time[:, None] / T, 1.0) - 1.0 for T in scales]
+        cols.append(prompt_time_features(torch.from_numpy(ds.prompt_time), PolicyConfig().prompt_time_scales_s).numpy())
     pid = np.array([prompts.setdefault(ds.force_prompts[c], len(prompts)) for c in ds.prompt_codes])
     return (torch.tensor(np.concatenate(cols, 1), dtype=torch.float32), torch.tensor(pid),
             torch.tensor(d["transition"], dtype=torch.float32))

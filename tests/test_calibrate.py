@@ -48,7 +48,10 @@ def test_sweep_and_choice_prefer_on_time_and_break_ties_high():
     th, score = C.choose(table)
     assert th == 0.55 and score == 1.0                     # 0.30, 0.45, 0.55 all on time: highest wins
     s[2] = 0.5                                             # a spike early in task a's segment
-    th, score = C.choose(C.sweep(s, segs, ["a", "b"], grid=(0.3, 0.45, 0.55, 0.7), on_time_frames=3))
+    table = C.sweep(s, segs, ["a", "b"], grid=(0.3, 0.45, 0.55, 0.7), on_time_frames=3)
+    assert table["0.30"]["a"]["early"] == 1.0 and table["0.45"]["a"]["early"] == 1.0
+    assert table["0.30"]["b"]["on_time"] == 1.0
+    th, score = C.choose(table)
     assert th == 0.55 and score == 1.0
     with pytest.raises(C.CalibrationError):
         C.choose({})

@@ -58,6 +58,16 @@ ACTION_PAD_KEY = "action_is_pad"
 TRANSITION_KEY = "transition"
 
 
+def prompt_time_features(t_p: Tensor, scales_s: tuple[float, ...]) -> Tensor:
+    """[B] seconds since the force prompt started -> [B, len(scales_s)] in [-1, 1]:
+    2 min(t_p / T, 1) - 1 for each scale T."""
+    t_p = torch.as_tensor(t_p)
+    if torch.any(~torch.isfinite(t_p)) or torch.any(t_p < 0):
+        raise ValueError(f"{PROMPT_TIME_KEY!r} must be finite seconds >= 0")
+    scales = torch.tensor(scales_s, dtype=torch.float32, device=t_p.device)
+    return 2.0 * torch.clamp(t_p.to(torch.float32)[:, None] / scales, max=1.0) - 1.0
+
+
 @dataclass
 class PolicyInputs:
     """Normalised network inputs of one batch."""
@@ -198,12 +208,8 @@ class PolicyProcessor(nn.Module):
         return (state - self.state_center) / self.state_scale
 
     def prompt_time_features(self, t_p: Tensor) -> Tensor:
-        """[B] seconds since the force prompt started -> [B, len(scales)] in [-1, 1]:
-        2 min(t_p / T, 1) - 1 for each scale T of `prompt_time_scales_s`."""
-        if torch.any(~torch.isfinite(t_p)) or torch.any(t_p < 0):
-            raise ValueError(f"{PROMPT_TIME_KEY!r} must be finite seconds >= 0")
-        scales = torch.tensor(self.config.prompt_time_scales_s, dtype=torch.float32, device=t_p.device)
-        return 2.0 * torch.clamp(t_p.to(torch.float32)[:, None] / scales, max=1.0) - 1.0
+        """`prompt_time_features` with this config's `prompt_time_scales_s`."""
+        return prompt_time_features(t_p, self.config.prompt_time_scales_s)
 
     def normalize_force(self, force: Tensor) -> Tensor:
         return (force - self.force_center) / self.force_scale
