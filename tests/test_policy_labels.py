@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from fvla_drake.config import FORCE_SCALE
+from fvla_drake.data.quaternion import quat_mul
 from fvla_drake.policy.configuration import VARIANTS, make_config, variant_table_markdown
 from fvla_drake.policy.labels import (
     acp_command,
@@ -19,7 +20,6 @@ from fvla_drake.policy.labels import (
     acp_targets_from_actions,
     chunk_to_absolute,
     orientation_alignment,
-    quat_multiply,
     transition_label,
     transition_label_from_poses,
 )
@@ -132,7 +132,7 @@ def test_chunk_to_absolute():
     np.testing.assert_allclose(out["p_WE"][0], [0.6, -0.1, 0.35])
     # (c, 0, 0, c) * (0, 1, 0, 0) = (0, c, c, 0): the downward tool turned 90 deg about z of W.
     np.testing.assert_allclose(out["q_WE"][0], [0.0, c, c, 0.0], atol=1e-12)
-    np.testing.assert_allclose(quat_multiply(dq, TOOL_DOWN), [0.0, c, c, 0.0], atol=1e-12)
+    np.testing.assert_allclose(quat_mul(dq, TOOL_DOWN), [0.0, c, c, 0.0], atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(out["q_WE"], axis=-1), 1.0)
     assert out["gripper"][0] == pytest.approx(0.03)
     np.testing.assert_allclose(out["wrench_S"][0], [1, 2, 3, 4, 5, 6])

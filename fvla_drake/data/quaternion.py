@@ -54,10 +54,24 @@ def orientation_canonical(q: np.ndarray) -> np.ndarray:
     return q * sign
 
 
-def quat_normalize(q: np.ndarray) -> np.ndarray:
-    """Unit-norm copies of `[..., 4]` quaternions."""
+def quat_normalize(q: np.ndarray, eps: float = 0.0) -> np.ndarray:
+    """Unit-norm copies of `[..., 4]` quaternions; norms below `eps` divide by `eps` instead (a
+    policy's predicted quaternion may be near zero; data quaternions never are)."""
     q = np.asarray(q)
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), eps)
+
+
+def quat_to_rotation_matrix(q: np.ndarray) -> np.ndarray:
+    """R `[..., 3, 3]` of `[..., 4]` wxyz quaternions (normalised first)."""
+    w, x, y, z = np.moveaxis(quat_normalize(np.asarray(q, dtype=np.float64), 1e-12), -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=-2,
+    )
 
 
 def quat_from_axis_angle(axis: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:

@@ -7,7 +7,8 @@
 - `chunk_to_absolute`, `acp_command`: a predicted chunk (relative to the chunk's first state,
   docs/conventions.md) back to absolute targets in W, for the controller.
 
-Quaternions are [w, x, y, z] (Drake's order). Nothing here imports torch or pydrake.
+Quaternions are [w, x, y, z] (Drake's order; helpers in `fvla_drake.data.quaternion`). Nothing
+here imports torch or pydrake.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from fvla_drake.config import ORIENTATION_HEMISPHERE_REF
+from fvla_drake.data.quaternion import orientation_canonical, quat_mul, quat_normalize, quat_to_rotation_matrix
 from fvla_drake.policy.configuration import ACP_ACTION_DIM
 
 ArrayLike = Any
@@ -25,47 +26,6 @@ PAPER_ALPHA = 2.0
 """Exponent of Theta in s_hat_t (section 3.2.2: alpha = 2)."""
 PAPER_LAMBDA = 2.0
 """Rate of the distance term in s_hat_t (section 3.2.2: lambda = 2), in 1/(unit of l)."""
-
-
-# --- quaternion helpers ([w, x, y, z]) --------------------------------------------------
-def quat_multiply(q1: ArrayLike, q2: ArrayLike) -> np.ndarray:
-    """Hamilton product q1 * q2 of [..., 4] arrays (w, x, y, z)."""
-    q1 = np.asarray(q1, dtype=np.float64)
-    q2 = np.asarray(q2, dtype=np.float64)
-    w1, x1, y1, z1 = np.moveaxis(q1, -1, 0)
-    w2, x2, y2, z2 = np.moveaxis(q2, -1, 0)
-    return np.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ],
-        axis=-1,
-    )
-
-
-def quat_conjugate(q: ArrayLike) -> np.ndarray:
-    q = np.asarray(q, dtype=np.float64)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def quat_normalize(q: ArrayLike, eps: float = 1e-12) -> np.ndarray:
-    q = np.asarray(q, dtype=np.float64)
-    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), eps)
-
-
-def quat_to_rotation_matrix(q: ArrayLike) -> np.ndarray:
-    """R [..., 3, 3] of unit quaternions [..., 4] (w, x, y, z); normalises first."""
-    w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        axis=-2,
-    )
 
 
 # --- the transition label (section 3.2.2) -----------------------------------------------
@@ -231,9 +191,8 @@ def chunk_to_absolute(action: ArrayLike, state: ArrayLike) -> dict[str, np.ndarr
     a = np.asarray(action, dtype=np.float64)
     s = np.asarray(state, dtype=np.float64)[..., None, :]
     p = s[..., 0:3] + a[..., 0:3]
-    q = quat_normalize(quat_multiply(quat_normalize(a[..., 3:7]), quat_normalize(s[..., 3:7])))
-    ref = np.asarray(ORIENTATION_HEMISPHERE_REF)
-    q = np.where((q * ref).sum(-1, keepdims=True) < 0, -q, q)
+    q = orientation_canonical(quat_normalize(quat_mul(quat_normalize(a[..., 3:7], 1e-12),
+                                                      quat_normalize(s[..., 3:7], 1e-12)), 1e-12))
     return {"p_WE": p, "q_WE": q, "wrench_S": a[..., 7:13], "gripper": a[..., 13]}
 
 
