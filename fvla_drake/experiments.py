@@ -333,6 +333,9 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
             f"{steps} training steps per method, {trials} trials per task on held-out seeds from "
             f"{EVAL_SEED_START}. Success rates in %; overload = trials ended by the arm-overload "
             "guard.", ""] + lines
+    failures = failure_table(rows)
+    if failures:
+        text += failures
     if main:
         text += ["", "The last column is the paper's real-robot average (Tab. 1), for comparison only."]
         margin = margin_over_pi0(summary["rows"])
@@ -354,6 +357,31 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
     (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot_success(folder / "success.png", exp, rows, tasks)
     return summary
+
+
+def failure_table(rows: list[tuple[Evaluation, dict]]) -> list[str]:
+    """Markdown lines: per method, the failed trials by failure class, summed over tasks
+    (each task's classes are in fvla_drake/tasks/<task>.py; "overload" is the arm-overload guard)."""
+    per_row: list[tuple[str, dict[str, int]]] = []
+    classes: list[str] = []
+    for ev, s in rows:
+        counts: dict[str, int] = {}
+        for t in s["per_task"].values():
+            for cls, n in (t.get("failures") or {}).items():
+                counts[cls] = counts.get(cls, 0) + int(n)
+                if cls not in classes:
+                    classes.append(cls)
+        name = ROW_NAMES.get(ev.variant, ev.variant) + (f" ({ev.perturb})" if ev.perturb else "")
+        per_row.append((name, counts))
+    if not classes:
+        return []
+    classes.sort(key=lambda c: -sum(c_n.get(c, 0) for _, c_n in per_row))
+    lines = ["", "## Failures by class (trials, all tasks)", "",
+             "| Method | " + " | ".join(classes) + " | total |", "|---|" + "---|" * (len(classes) + 1)]
+    for name, counts in per_row:
+        lines.append(f"| {name} | " + " | ".join(str(counts.get(c, 0)) for c in classes)
+                     + f" | {sum(counts.values())} |")
+    return lines
 
 
 def readme_block(summary: dict, folder: str) -> str:

@@ -106,6 +106,7 @@ def test_report_tabulates_rows_and_routing(tmp_path):
     assert "| ForceVLA2 | 90.0 | 90.0 | 90.0 | 4 | 66.0 |" in table
     assert "| π0 | 25.0 | 25.0 | 25.0 | 30 | 18.0 |" in table
     assert out["routing"]["all"]["force_contact"] == 0.5 and out["routing"]["all"]["frames_in_contact"] == 60
+    assert "| Method | overload | total |" in table and "| ForceVLA2 | 4 | 4 |" in table and "| π0 | 30 | 30 |" in table
     assert (tmp_path / "results/main_table/success.png").read_bytes()[:4] == b"\x89PNG"
     assert s.report(["injection"]) == {}  # nothing evaluated: no table
 
@@ -174,3 +175,14 @@ def test_report_writes_the_readme_block_and_the_margin_over_pi0(tmp_path, capsys
     assert main(["report", "--only", "main_table", "--results", str(tmp_path / "results"),
                  "--readme", str(plain)]) == 0
     assert plain.read_text() == "# nothing to fill\n"
+
+
+def test_failure_table_sums_classes_over_tasks_most_common_first():
+    from fvla_drake.experiments import Evaluation, failure_table
+    a = {"per_task": {"press_bottle": {"failures": {"overload": 1, "timeout": 2}},
+                      "clean_board": {"failures": {"markers_left": 5}}}}
+    b = {"per_task": {"press_bottle": {"failures": {}}, "clean_board": {"failures": {"timeout": 1}}}}
+    lines = failure_table([(Evaluation("forcevla2", "forcevla2"), a), (Evaluation("pi0", "pi0"), b)])
+    assert "| Method | markers_left | timeout | overload | total |" in lines
+    assert "| ForceVLA2 | 5 | 2 | 1 | 8 |" in lines and "| π0 | 0 | 1 | 0 | 1 |" in lines
+    assert failure_table([(Evaluation("pi0", "pi0"), b | {"per_task": {}})]) == []
