@@ -1,0 +1,6 @@
+# 2026-12-12T21:39:18  exit 0  8655 s
+python -m fvla_drake.train --config forcevla2 --data data/forcevla2_sim --out runs/forcevla2-30000 --steps 30000 --no-progress --threads 2 --resume
+# 2026-12-12T21:39:57  exit 0  39 s
+python -m fvla_drake.calibrate runs/forcevla2-30000/final --data data/forcevla2_dev --write --out runs/forcevla2-30000/calibration.json --no-progress
+# 2026-12-12T22:02:50  exit 0  1373 s
+python -m fvla_drake.eval --policy runs/forcevla2-30000/final --trials 20 --seed-start 1000000 --workers 2 --name ForceVLA2 --out results/main_table/eval/forcevla2 --resume
