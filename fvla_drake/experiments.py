@@ -321,7 +321,7 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
             r = s["per_task"].get(t, {}).get("success_rate")
             cells.append("-" if r is None else f"{100 * r:.1f}")
         avg = s.get("average_success_rate")
-        name = ROW_NAMES.get(ev.variant, ev.variant) + (f" ({ev.perturb})" if ev.perturb else "")
+        name = row_name(ev)
         line = f"| {name} | " + " | ".join(cells) + f" | {'-' if avg is None else f'{100 * avg:.1f}'} | {s.get('overload_failures', 0)} |"
         if main:
             line += f" {PAPER_MAIN_TABLE.get(ev.variant, '-')} |"
@@ -359,6 +359,11 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
     return summary
 
 
+def row_name(ev: Evaluation) -> str:
+    """A table row's label: the method's name, with its perturbation if any."""
+    return ROW_NAMES.get(ev.variant, ev.variant) + (f" ({ev.perturb})" if ev.perturb else "")
+
+
 def failure_table(rows: list[tuple[Evaluation, dict]]) -> list[str]:
     """Markdown lines: per method, the failed trials by failure class, summed over tasks
     (each task's classes are in fvla_drake/tasks/<task>.py; "overload" is the arm-overload guard)."""
@@ -371,7 +376,7 @@ def failure_table(rows: list[tuple[Evaluation, dict]]) -> list[str]:
                 counts[cls] = counts.get(cls, 0) + int(n)
                 if cls not in classes:
                     classes.append(cls)
-        name = ROW_NAMES.get(ev.variant, ev.variant) + (f" ({ev.perturb})" if ev.perturb else "")
+        name = row_name(ev)
         per_row.append((name, counts))
     if not classes:
         return []
@@ -482,7 +487,7 @@ def plot_success(path: Path, exp: Experiment, rows: list[tuple[Evaluation, dict]
     for i, (ev, s) in enumerate(rows):
         vals = [100 * (s["per_task"].get(t, {}).get("success_rate") or 0.0) for t in tasks]
         vals.append(100 * (s.get("average_success_rate") or 0.0))
-        label = ROW_NAMES.get(ev.variant, ev.variant) + (f" ({ev.perturb})" if ev.perturb else "")
+        label = row_name(ev)
         ax.bar(np.arange(len(cols)) + i * width - 0.4 + width / 2, vals, width, label=label)
     ax.set_xticks(np.arange(len(cols)), [TASK_COLUMNS.get(t, t) for t in tasks] + ["Avg."])
     ax.set_ylabel("success (%)")

@@ -32,7 +32,7 @@ class ShipError(ValueError):
     """The run cannot be shipped (exit code 2): the message names the problem."""
 
 
-def _dir_mb(path: Path) -> float:
+def dir_mb(path: Path) -> float:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 1e6
 
 
@@ -105,7 +105,7 @@ def ship(run: Path, to: Path, dtype: str = "float32", eval_dir: Path | None = No
     policy.save_pretrained(to, dtype=torch.float16 if dtype == "float16" else torch.float32)
     if execution:
         atomic_write_bytes(to / EXECUTION_FILE, (final / EXECUTION_FILE).read_bytes())
-    size = _dir_mb(to)
+    size = dir_mb(to)
     if size > MAX_SHIPPED_MB:
         raise ShipError(f"{to}: {size:.1f} MB is over the {MAX_SHIPPED_MB:g} MB limit (try --dtype float16)")
     card = model_card(run, to, dtype, num_parameters, eval_dir)
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     except ShipError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"shipped {args.run / 'final'} -> {out} ({_dir_mb(out):.2f} MB, {args.dtype})")
+    print(f"shipped {args.run / 'final'} -> {out} ({dir_mb(out):.2f} MB, {args.dtype})")
     return 0
 
 

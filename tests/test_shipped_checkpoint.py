@@ -10,7 +10,7 @@ import pytest
 
 from fvla_drake.policy_runtime import CHECKPOINTS_DIR, read_execution
 from fvla_drake.scenarios.common import SHIPPED_DEFAULT, build_parser
-from fvla_drake.ship import MAX_SHIPPED_MB
+from fvla_drake.ship import MAX_SHIPPED_MB, dir_mb
 
 SHIPPED = CHECKPOINTS_DIR / SHIPPED_DEFAULT
 
@@ -20,8 +20,7 @@ pytestmark = pytest.mark.skipif(not SHIPPED.is_dir(), reason="no checkpoint ship
 def test_shipped_checkpoint_loads_as_forcevla2_within_the_size_limit():
     from fvla_drake.policy import load_pretrained
 
-    size_mb = sum(f.stat().st_size for f in SHIPPED.rglob("*") if f.is_file()) / 1e6
-    assert size_mb <= MAX_SHIPPED_MB
+    assert dir_mb(SHIPPED) <= MAX_SHIPPED_MB
     policy = load_pretrained(SHIPPED, variant="forcevla2")
     assert policy.config.variant == "forcevla2"
     card = (SHIPPED / "MODEL_CARD.md").read_text()
