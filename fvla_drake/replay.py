@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 from pydrake.geometry import Meshcat
@@ -36,13 +35,11 @@ class Recorder:
             self._recording = False
 
     def write_html(self, path: str | os.PathLike) -> Path:
-        """Stops the recording and writes the replay atomically; returns the path."""
+        """Stops the recording and writes the replay atomically (readable as any new file under the
+        user's umask: it is meant to be shared); returns the path."""
+        from fvla_drake.data.lerobot_v3 import atomic_write_bytes
         self.stop()
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        html = self.meshcat.StaticHtml()
-        fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".part", dir=path.parent)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(html)
-        os.replace(tmp, path)
+        atomic_write_bytes(path, self.meshcat.StaticHtml().encode("utf-8"))
         return path

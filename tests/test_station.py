@@ -2,6 +2,7 @@
 
 import base64
 import json
+import os
 import re
 
 import numpy as np
@@ -74,6 +75,9 @@ def test_replay_is_a_self_contained_html_with_the_robot_and_contact_arrows(tmp_p
     assert b"set_animation" in payload
     assert b"rizon4s_ag95" in payload
     assert b"/drake/contact_forces" in payload
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask        # shareable like any new file
 
 
 def test_station_demo_presses_and_prints_its_figures(capsys):

@@ -67,7 +67,8 @@ def test_seated_and_released_is_success(built):
 
 
 @pytest.mark.parametrize("case,failure", [("on_the_key", "not_seated"), ("off_axis", "not_seated"),
-                                          ("still_held", "not_seated"), ("fault", "overload")])
+                                          ("still_held", "not_seated"), ("fault", "overload"),
+                                          ("never_picked_up", "gear_not_lifted")])
 def test_failures(built, case, failure):
     _, inst, _ = built
     sx, sy = inst.params["shaft_xy"]
@@ -79,6 +80,8 @@ def test_failures(built, case, failure):
         xyz[0] += 0.004
     elif case == "still_held":
         opening = 0.057
+    elif case == "never_picked_up":            # where it was drawn, lying on the table
+        xyz = [*inst.params["gear_xy"], get_task("assemble_gears").cfg.gear_thickness / 2]
     else:
         fault = 1.0
     out = _judge(built, xyz, opening, fault)

@@ -97,6 +97,15 @@ def test_scenario_command_prints_the_summary_as_its_last_line(capsys):
     assert summary["task"] == "press_bottle" and summary["seed"] == 2 and summary["success"]
 
 
+def test_scenario_progress_in_a_log_is_one_line_per_subtask(capsys):
+    assert scenario_main("press_bottle", ["--seed", "2", "--policy", "expert", "--no-html"]) == 0
+    lines = capsys.readouterr().err.splitlines()          # captured: not a terminal
+    shown = [ln for ln in lines if " subtask " in ln]
+    assert "\r" not in "".join(lines)
+    names = [ln.split(" subtask ")[1].split()[1] for ln in shown]
+    assert names == ["approach", "touch", "press", "release", "done"][:len(names)] and len(names) >= 4, names
+
+
 def test_scenario_runs_the_position_only_demonstrator(capsys):
     assert scenario_main("press_bottle", ["--seed", "2", "--policy", "expert_position_only",
                                           "--no-html", "--quiet"]) == 0

@@ -73,16 +73,21 @@ def main(task_name: str, argv: list[str] | None = None) -> int:
             parser.error(f"--policy {args.policy!r}: {e}")
     html = None if args.no_html else (args.html or Path("out") / f"{task_name}_seed{args.seed}.html")
 
+    interactive = sys.stderr.isatty()
+    shown = {"subtask": None}
+
     def progress(t: float, subtask: int, _msg: str) -> None:
-        if args.quiet:
+        """A terminal sees one line rewritten at the action rate; a log one line per subtask."""
+        if args.quiet or (not interactive and subtask == shown["subtask"]):
             return
+        shown["subtask"] = subtask
         name = task.subtasks[subtask].name if subtask < len(task.subtasks) else "done"
-        print(f"\r[{task_name}] t={t:5.1f} s  subtask {min(subtask + 1, len(task.subtasks))}/{len(task.subtasks)} "
-              f"{name:<12}", end="", file=sys.stderr, flush=True)
+        text = f"[{task_name}] t={t:5.1f} s  subtask {min(subtask + 1, len(task.subtasks))}/{len(task.subtasks)} {name:<12}"
+        print(f"\r{text}" if interactive else text, end="" if interactive else "\n", file=sys.stderr, flush=True)
 
     result = run_episode(task_name, args.seed, policy=policy, perturb=args.perturb, cameras=args.cameras,
                          html=html, progress=progress)
-    if not args.quiet:
+    if not args.quiet and interactive:
         print(file=sys.stderr)
     summary = dict(result.summary)
     summary.pop("details", None)

@@ -69,6 +69,9 @@ class AssembleGearsConfig:
     """Centre within 2.5 mm of the shaft axis (Isaac Lab Factory)."""
     released_opening_m: float = 0.066
     settle_s: float = 0.5
+    lifted_height_m: float = 0.02
+    """A failed trial is `gear_not_lifted` (the grasp missed) when the gear's centre never rose this
+    far above its resting height and the gear ended away from the shaft (farther than its radius)."""
     search_force_N: float = 6.0
     seat_force_N: float = 8.0
     search_speed_deg_s: float = 12.0
@@ -95,7 +98,7 @@ class AssembleGears(Task):
         Subtask("seat", "push the gear down to the base with about 8 N, then release it", contact=True,
                 force_range_N=(0.0, 8.0)),
     )
-    failure_classes = ("overload", "timeout", "invalid_command", "not_seated", "gear_dropped")
+    failure_classes = ("overload", "timeout", "invalid_command", "not_seated", "gear_not_lifted", "gear_dropped")
     time_limit_s = 40.0
     gripper_opening = 0.078
 
@@ -324,6 +327,7 @@ class AssembleGearsMonitor(TaskMonitor):
         self._gear = int(plant.GetBodyByName("gear").index())
         self._seated_z = instance.extras["seated_z"]
         self._axis = np.array(instance.params["shaft_xy"])
+        self._rest_z = cfg.gear_thickness / 2           # the gear's centre lying flat on the table
         self.DeclareAbstractInputPort("body_poses", _poses_value())
         self.DeclareVectorInputPort("gripper_opening", 1)
         self._mem = self.DeclareDiscreteState(np.array([-1.0, 0.0, 1.0]))   # [ok since, max height, min depth error]
@@ -358,13 +362,21 @@ class AssembleGearsMonitor(TaskMonitor):
     def outcome(self, context, timed_out=False):
         out = super().outcome(context, timed_out)
         if not out.success and out.failure in ("timeout", "undecided") and timed_out:
-            out.failure = "not_seated"          # the gear is not seated on the shaft and released
+            out.failure = "gear_not_lifted" if self.never_lifted(context) else "not_seated"
         return out
+
+    def never_lifted(self, context) -> bool:
+        """The grasp missed: the gear never rose `lifted_height_m` and lies away from the shaft."""
+        max_z = context.get_discrete_state(self._mem).get_value()[1]
+        _, radial, _ = self.gear_errors(self.GetInputPort("body_poses").Eval(context)[self._gear])
+        return bool(max_z - self._rest_z < self._cfg.lifted_height_m and radial > self._cfg.gear_outer_radius)
 
     def details(self, context):
         X_WG = self.GetInputPort("body_poses").Eval(context)[self._gear]
         depth, radial, tilt = self.gear_errors(X_WG)
-        return {"depth_error_mm": round(depth * 1e3, 2), "axis_error_mm": round(radial * 1e3, 2), "tilt_deg": round(tilt, 2)}
+        max_z = context.get_discrete_state(self._mem).get_value()[1]
+        return {"depth_error_mm": round(depth * 1e3, 2), "axis_error_mm": round(radial * 1e3, 2), "tilt_deg": round(tilt, 2),
+                "max_lift_mm": round(max(0.0, max_z - self._rest_z) * 1e3, 1)}
 
 
 def _poses_value():
