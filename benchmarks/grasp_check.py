@@ -1,0 +1,125 @@
+"""Closed-loop grasp check of a checkpoint on assemble_gears: does the learned policy pick the gear up?
+
+    python benchmarks/grasp_check.py [CHECKPOINT] [--trials 10] [--seed-start 2000000]
+        [--replan-every K] [--temporal-ensemble] [--time-limit 9]
+
+The gear task's first subtask is a position-controlled grasp of a 57 mm-wide gear between fingers
+that open to 78 mm: about 10 mm of clearance on either side of the rim. For each trial (seeds from
+`fvla_drake.eval.DEV_SEED_START`: development seeds, never the evaluation's) the closed loop runs
+for `--time-limit` s (the demonstrator has lifted the gear by 5 s) and the check records, from the
+simulator's privileged state (a measurement, never an input of the policy):
+
+- `xy_error_mm`: the horizontal distance between the TCP and the gear's centre on the first
+  action step whose gripper command closes (below half the open width), i.e. where the policy
+  chose to grasp;
+- `z_tcp_mm`: the TCP's height at that step (the demonstrator grasps at about 10-12 mm);
+- `p_WE_xy`, `p_WG_xy`: the TCP's and the gear's horizontal positions then (m);
+- `lifted`: whether the gear's centre rose `AssembleGearsConfig.lifted_height_m` above its
+  resting height;
+- `overload`: whether the controller faulted.
+
+Run with `CHECKPOINT` = `expert` for the demonstrator's figures. The defaults are the
+checkpoint's own execution settings (its execution.json); `--replan-every` and
+`--temporal-ensemble` override them. Prints one line per trial, then one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+
+import numpy as np
+
+
+def check_trial(seed: int, policy, time_limit_s: float) -> dict:
+    from fvla_drake.tasks import get_task
+    from fvla_drake.tasks.runner import run_episode
+
+    cfg = get_task("assemble_gears").cfg
+    rest_z = cfg.gear_thickness / 2
+    state = {"close": None, "max_z": -1.0}
+
+    def on_step(t: float, parts: dict) -> None:
+        st, ctx, station = parts["station_system"], parts["context"], parts["station"]
+        sc = st.GetMyContextFromRoot(ctx)
+        X_WG = st.GetOutputPort("body_poses").Eval(sc)[int(station.plant.GetBodyByName("gear").index())]
+        p_WG = X_WG.translation()
+        state["max_z"] = max(state["max_z"], float(p_WG[2]))
+        if state["close"] is None and float(st.GetInputPort("gripper_command").Eval(sc)[0]) < cfg.grip_open_m / 2:
+            p_WE = np.asarray(st.GetOutputPort("ee_pose").Eval(sc))[:3]
+            state["close"] = (float(t), float(np.linalg.norm(p_WE[:2] - p_WG[:2])), float(p_WE[2]),
+                              p_WE[:2].round(4).tolist(), p_WG[:2].round(4).tolist())
+
+    r = run_episode("assemble_gears", seed, policy=policy, time_limit_s=time_limit_s, on_step=on_step)
+    close = state["close"]
+    return {
+        "seed": int(seed),
+        "close_t_s": None if close is None else round(close[0], 2),
+        "xy_error_mm": None if close is None else round(close[1] * 1e3, 1),
+        "z_tcp_mm": None if close is None else round(close[2] * 1e3, 1),
+        "p_WE_xy": None if close is None else close[3],          # where the TCP was (m)
+        "p_WG_xy": None if close is None else close[4],          # where the gear was (m)
+        "lifted": bool(state["max_z"] - rest_z >= cfg.lifted_height_m),
+        "overload": r.summary["failure"] == "overload",
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    from fvla_drake.eval import DEV_SEED_START
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoint", nargs="?", default="forcevla2", help="checkpoint dir or name, or 'expert'")
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--seed-start", type=int, default=DEV_SEED_START)
+    p.add_argument("--time-limit", type=float, default=9.0, help="s of closed loop per trial")
+    p.add_argument("--replan-every", type=int, default=None)
+    p.add_argument("--temporal-ensemble", action="store_true")
+    args = p.parse_args(argv)
+    if args.trials < 1 or args.time_limit <= 0:
+        p.error("--trials must be >= 1 and --time-limit > 0")
+
+    settings: dict = {}
+    if args.checkpoint == "expert":
+        policy = "expert"
+    else:
+        from fvla_drake.policy_runtime import load_policy_for_scenarios
+        try:
+            policy = load_policy_for_scenarios(args.checkpoint)
+        except ValueError as e:
+            p.error(f"checkpoint {args.checkpoint!r}: {e}")
+        changes = {k: v for k, v in (("replan_every", args.replan_every),
+                                      ("temporal_ensemble", args.temporal_ensemble or None)) if v is not None}
+        policy.execution = dataclasses.replace(policy.execution, **changes)
+        policy.execution.validate()
+        settings = {"replan_every": policy.execution.replan_every,
+                    "temporal_ensemble": policy.execution.temporal_ensemble}
+
+    rows = []
+    t0 = time.perf_counter()
+    for k in range(args.trials):
+        row = check_trial(args.seed_start + k, policy, args.time_limit)
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    errors = [r["xy_error_mm"] for r in rows if r["xy_error_mm"] is not None]
+    heights = [r["z_tcp_mm"] for r in rows if r["z_tcp_mm"] is not None]
+    out = {
+        "checkpoint": args.checkpoint, "execution": settings, "trials": len(rows), "seed_start": args.seed_start,
+        "lifted": sum(r["lifted"] for r in rows) / len(rows),
+        "overload": sum(r["overload"] for r in rows) / len(rows),
+        "closed": len(errors) / len(rows),
+        "xy_error_mm": {"median": round(statistics.median(errors), 1), "max": max(errors)} if errors else None,
+        "z_tcp_mm": {"median": round(statistics.median(heights), 1)} if heights else None,
+        "wall_time_s": round(time.perf_counter() - t0, 1),
+    }
+    print(f"lifted {out['lifted']:.0%} of {len(rows)}, overload {out['overload']:.0%}, "
+          f"grasp xy error median {out['xy_error_mm'] and out['xy_error_mm']['median']} mm")
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""benchmarks/visual_grounding.py runs end to end on a small dataset and reports each lead."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from fvla_drake.data.lerobot_v3 import DatasetSpec, LeRobotV3Writer
+from fvla_drake.data.synthetic import make_synthetic_episode
+from fvla_drake.policy.configuration import tiny_config
+from fvla_drake.policy.modeling import build_policy
+from fvla_drake.policy.normalize import compute_stats
+from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
+
+_spec = importlib.util.spec_from_file_location(
+    "visual_grounding", Path(__file__).resolve().parents[1] / "benchmarks" / "visual_grounding.py")
+vg = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(vg)
+IMAGE = (32, 32)
+
+
+@pytest.fixture(scope="module")
+def checkpoint_and_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("grounding")
+    writer = LeRobotV3Writer(root / "ds", DatasetSpec(image_shape=IMAGE))
+    for i in range(3):         # synthetic episodes close the gripper once, at 62 % of the episode
+        writer.write_episode(make_synthetic_episode("assemble_gears", seed=500_000 + i, length=40, image_shape=IMAGE), i)
+    writer.finalize(expected_episodes=3)
+    torch.manual_seed(0)
+    cfg = tiny_config("forcevla2")
+    data = synthetic_batch(cfg, 16, torch.Generator().manual_seed(0))
+    stats = compute_stats({k: v.numpy() for k, v in data.items() if isinstance(v, torch.Tensor)})
+    build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats).eval().save_pretrained(root / "ckpt")
+    return root / "ckpt", root / "ds"
+
+
+def test_probe_reports_each_lead(checkpoint_and_data, capsys):
+    ckpt, data = checkpoint_and_data
+    assert vg.main([str(ckpt), "--data", str(data), "--leads", "4,2"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(out["per_lead"]) == {"4", "2"}
+    for row in out["per_lead"].values():
+        assert row["episodes"] == 3 and row["error_mm"] >= 0 and row["swap_error_mm"] >= 0
+        assert row["travel_mm"] >= 0 and isinstance(row["swap_slope"], float)
+
+
+def test_probe_names_bad_arguments(checkpoint_and_data, capsys):
+    ckpt, data = checkpoint_and_data
+    with pytest.raises(SystemExit) as e:
+        vg.main([str(ckpt), "--data", str(data), "--leads", "99"])
+    assert e.value.code == 2 and "chunk size" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        vg.main([str(ckpt), "--data", str(data), "--leads", "a,b"])
+    assert "comma-separated" in capsys.readouterr().err
