@@ -19,7 +19,14 @@ predicts an action chunk from it; the chunk's step L is the policy's grasp targe
 
 A policy that uses the images for where, and the state for how, has slopes near 1 at every
 lead. The frames are the dataset's: use development demonstrations (`--data`), not training
-ones. Flow-sampler noise is seeded (`--seed`). Prints one line per lead, then one JSON object.
+ones. Flow-sampler noise is seeded (`--seed`).
+
+With `--probe-data DIR` (e.g. the training set, 200 gear episodes) it also asks whether the
+gear's position is in the visual features at all: a ridge regression, 5-fold cross-validated
+over episodes, from the first frame's features (the arm at its start pose) to where the
+demonstrator grasped, for the CNN's tokens of all views, of the static views, of the wrist view,
+and for the VLM's visual outputs; `predict_the_mean_mm` is the error of guessing the average
+position. Prints one line per lead (and per feature set), then one JSON object.
 """
 
 from __future__ import annotations
@@ -45,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--leads", default="25,20,10", help="action steps before the gripper closes")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--probe-data", type=Path, default=None, help="dataset for the linear feature probe")
     args = p.parse_args(argv)
     try:
         leads = [int(x) for x in args.leads.split(",")]
@@ -69,17 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--leads must be below the chunk size {horizon}")
     ds = LeRobotV3Dataset(args.data, chunk_size=horizon, verify=False)
     d = ds.data
-    episodes = []          # (first index, close frame, p_WE xy at close)
-    for ep in ds.episodes:
-        if ep.task_name != "assemble_gears":
-            continue
-        lo = ep.from_index
-        grip = np.asarray(d["action"][lo:lo + ep.length])[:, 13]
-        closes = np.flatnonzero(grip < 0.5 * grip[0])
-        if grip[0] <= 0 or not closes.size:
-            continue
-        close = int(closes[0])
-        episodes.append((lo, close, np.asarray(d["observation.state"][lo + close])[:2]))
+    episodes = gear_grasps(ds)
     if len(episodes) < 2:
         p.error(f"{args.data}: needs at least two assemble_gears episodes with a grasp, found {len(episodes)}")
     image_keys = [k for k in ds[episodes[0][0]] if k.startswith("observation.images.")]
@@ -118,8 +116,78 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lead {lead:2d} steps ({lead / 10:.1f} s, TCP {row['travel_mm']} mm from the grasp): target error "
               f"{row['error_mm']} mm, image-swap slope {row['swap_slope']}, error vs the swapped gear "
               f"{row['swap_error_mm']} mm", flush=True)
-    print(json.dumps({"checkpoint": args.checkpoint, "data": str(args.data), "per_lead": per_lead}))
+    result = {"checkpoint": args.checkpoint, "data": str(args.data), "per_lead": per_lead}
+    if args.probe_data is not None:
+        probe_ds = LeRobotV3Dataset(args.probe_data, chunk_size=horizon, verify=False)
+        grasps = gear_grasps(probe_ds)
+        if len(grasps) < 10:
+            p.error(f"{args.probe_data}: the feature probe needs at least 10 gear episodes, found {len(grasps)}")
+        result["feature_probe"] = feature_probe(policy, probe_ds, grasps)
+        for name, mm in result["feature_probe"].items():
+            print(f"feature probe {name}: {mm} mm", flush=True)
+    print(json.dumps(result))
     return 0
+
+
+def gear_grasps(ds) -> list[tuple[int, int, np.ndarray]]:
+    """(first index, close frame, TCP xy at the close) of each assemble_gears episode that grasps."""
+    d = ds.data
+    out = []
+    for ep in ds.episodes:
+        if ep.task_name != "assemble_gears":
+            continue
+        lo = ep.from_index
+        grip = np.asarray(d["action"][lo:lo + ep.length])[:, 13]
+        closes = np.flatnonzero(grip < 0.5 * grip[0])
+        if grip[0] <= 0 or not closes.size:
+            continue
+        close = int(closes[0])
+        out.append((lo, close, np.asarray(d["observation.state"][lo + close])[:2]))
+    return out
+
+
+RIDGE_LAMBDAS = (1e1, 1e2, 1e3, 1e4, 1e5)
+"""Ridge penalties tried (on standardised features); the best cross-validated one is reported."""
+
+
+def feature_probe(policy, ds, grasps, folds: int = 5, batch: int = 25) -> dict:
+    """Median cross-validated error (mm) of a ridge regression from first-frame features to the grasp xy."""
+    import torch
+    y = np.array([g for *_, g in grasps])
+    feats: dict[str, list] = {"cnn_all_views": [], "cnn_static_views": [], "cnn_wrist_view": [], "vlm_visual": []}
+    names = list(policy.config.camera_names)
+    wrist = [i for i, n in enumerate(names) if n == "wrist"]
+    static = [i for i, n in enumerate(names) if n != "wrist"]
+    for k in range(0, len(grasps), batch):
+        samples = [ds[lo] for lo, _, _ in grasps[k:k + batch]]
+        with torch.no_grad():
+            inputs = policy.processor.prepare_inputs(_batch(samples))
+            b, v = inputs.images.shape[:2]
+            z = policy.model.vision(inputs.images.flatten(0, 1)).view(b, v, -1, policy.config.vlm_width)
+            e, _ = policy.model.run_vlm(inputs)
+        feats["cnn_all_views"].append(z.flatten(1).numpy())
+        feats["cnn_static_views"].append(z[:, static].flatten(1).numpy())
+        feats["cnn_wrist_view"].append(z[:, wrist].flatten(1).numpy())
+        feats["vlm_visual"].append(e[:, : v * z.shape[2]].flatten(1).numpy())
+    perm = np.random.default_rng(0).permutation(len(y))
+    splits = np.array_split(perm, folds)
+    out = {"predict_the_mean_mm": round(float(np.median(np.linalg.norm(y - y.mean(0), axis=1))) * 1e3, 1)}
+    for name, parts in feats.items():
+        x = np.concatenate(parts)
+        if x.shape[1] == 0:
+            continue
+        x = (x - x.mean(0)) / (x.std(0) + 1e-6)
+        best = np.inf
+        for lam in RIDGE_LAMBDAS:
+            err = []
+            for test in splits:
+                train = np.setdiff1d(perm, test)
+                mu = y[train].mean(0)
+                alpha = np.linalg.solve(x[train] @ x[train].T + lam * np.eye(len(train)), y[train] - mu)  # dual ridge
+                err += list(np.linalg.norm(x[test] @ (x[train].T @ alpha) + mu - y[test], axis=1))
+            best = min(best, float(np.median(err)))
+        out[name + "_mm"] = round(best * 1e3, 1)
+    return out
 
 
 if __name__ == "__main__":

@@ -27,9 +27,9 @@ IMAGE = (32, 32)
 def checkpoint_and_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("grounding")
     writer = LeRobotV3Writer(root / "ds", DatasetSpec(image_shape=IMAGE))
-    for i in range(3):         # synthetic episodes close the gripper once, at 62 % of the episode
+    for i in range(10):        # synthetic episodes close the gripper once, at 62 % of the episode
         writer.write_episode(make_synthetic_episode("assemble_gears", seed=500_000 + i, length=40, image_shape=IMAGE), i)
-    writer.finalize(expected_episodes=3)
+    writer.finalize(expected_episodes=10)
     torch.manual_seed(0)
     cfg = tiny_config("forcevla2")
     data = synthetic_batch(cfg, 16, torch.Generator().manual_seed(0))
@@ -40,11 +40,15 @@ def checkpoint_and_data(tmp_path_factory):
 
 def test_probe_reports_each_lead(checkpoint_and_data, capsys):
     ckpt, data = checkpoint_and_data
-    assert vg.main([str(ckpt), "--data", str(data), "--leads", "4,2"]) == 0
+    assert vg.main([str(ckpt), "--data", str(data), "--leads", "4,2", "--probe-data", str(data)]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(out["per_lead"]) == {"4", "2"}
+    probe = out["feature_probe"]
+    assert set(probe) == {"predict_the_mean_mm", "cnn_all_views_mm", "cnn_static_views_mm", "cnn_wrist_view_mm",
+                          "vlm_visual_mm"}
+    assert all(v >= 0 for v in probe.values())
     for row in out["per_lead"].values():
-        assert row["episodes"] == 3 and row["error_mm"] >= 0 and row["swap_error_mm"] >= 0
+        assert row["episodes"] == 10 and row["error_mm"] >= 0 and row["swap_error_mm"] >= 0
         assert row["travel_mm"] >= 0 and isinstance(row["swap_slope"], float)
 
 
