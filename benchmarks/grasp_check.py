@@ -18,7 +18,8 @@ simulator's privileged state (a measurement, never an input of the policy):
   resting height;
 - `overload`: whether the controller faulted.
 
-Run with `CHECKPOINT` = `expert` for the demonstrator's figures. The defaults are the
+Run with `CHECKPOINT` = `expert` for the demonstrator's figures (with `--action-noise SIGMA`:
+under the DART-style noise of `fvla_drake.systems.action_noise`). The defaults are the
 checkpoint's own execution settings (its execution.json); `--replan-every` and
 `--temporal-ensemble` override them. Prints one line per trial, then one JSON object.
 """
@@ -35,7 +36,7 @@ import time
 import numpy as np
 
 
-def check_trial(seed: int, policy, time_limit_s: float) -> dict:
+def check_trial(seed: int, policy, time_limit_s: float, noise_sigma_m: float = 0.0) -> dict:
     from fvla_drake.tasks import get_task
     from fvla_drake.tasks.runner import run_episode
 
@@ -54,7 +55,10 @@ def check_trial(seed: int, policy, time_limit_s: float) -> dict:
             state["close"] = (float(t), float(np.linalg.norm(p_WE[:2] - p_WG[:2])), float(p_WE[2]),
                               p_WE[:2].round(4).tolist(), p_WG[:2].round(4).tolist())
 
-    r = run_episode("assemble_gears", seed, policy=policy, time_limit_s=time_limit_s, on_step=on_step)
+    from fvla_drake.config import ActionNoiseConfig
+    noise = ActionNoiseConfig(sigma_m=noise_sigma_m, seed=seed) if noise_sigma_m > 0 else None
+    r = run_episode("assemble_gears", seed, policy=policy, time_limit_s=time_limit_s, on_step=on_step,
+                    action_noise=noise)
     close = state["close"]
     return {
         "seed": int(seed),
@@ -78,9 +82,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--time-limit", type=float, default=9.0, help="s of closed loop per trial")
     p.add_argument("--replan-every", type=int, default=None)
     p.add_argument("--temporal-ensemble", action="store_true")
+    p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA_M",
+                   help="DART-style noise on the executed motion (ActionNoiseConfig.sigma_m, m)")
     args = p.parse_args(argv)
-    if args.trials < 1 or args.time_limit <= 0:
-        p.error("--trials must be >= 1 and --time-limit > 0")
+    if args.trials < 1 or args.time_limit <= 0 or args.action_noise < 0:
+        p.error("--trials must be >= 1, --time-limit > 0 and --action-noise >= 0")
 
     settings: dict = {}
     if args.checkpoint == "expert":
@@ -101,13 +107,13 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     t0 = time.perf_counter()
     for k in range(args.trials):
-        row = check_trial(args.seed_start + k, policy, args.time_limit)
+        row = check_trial(args.seed_start + k, policy, args.time_limit, args.action_noise)
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     errors = [r["xy_error_mm"] for r in rows if r["xy_error_mm"] is not None]
     heights = [r["z_tcp_mm"] for r in rows if r["z_tcp_mm"] is not None]
     out = {
-        "checkpoint": args.checkpoint, "execution": settings, "trials": len(rows), "seed_start": args.seed_start,
+        "checkpoint": args.checkpoint, "execution": settings, "action_noise_m": args.action_noise, "trials": len(rows), "seed_start": args.seed_start,
         "lifted": sum(r["lifted"] for r in rows) / len(rows),
         "overload": sum(r["overload"] for r in rows) / len(rows),
         "closed": len(errors) / len(rows),

@@ -193,6 +193,31 @@ class ControllerConfig:
     nominal_posture: tuple[float, ...] = HOME_Q
 
 
+@dataclass(frozen=True)
+class ActionNoiseConfig:
+    """DART-style noise on the demonstrator's executed free-space motion (Laskey et al. 2017,
+    "DART: Noise Injection for Robust Imitation Learning"): the dataset records the clean
+    command and the perturbed state, so the demonstrations show the correction back from a
+    slightly wrong place, the states a learned policy reaches by its own errors. Off (sigma 0)
+    in the reference dataset; `ActionNoise` (fvla_drake/systems/action_noise.py) applies it."""
+
+    sigma_m: float = 0.0
+    """Stationary standard deviation of the horizontal offset, m, per axis (0: off)."""
+    tau_s: float = 0.6
+    """Correlation time of the offset while it is active, s (an Ornstein-Uhlenbeck process)."""
+    decay_tau_s: float = 0.15
+    """Time constant with which the offset decays while inactive, s: the demonstrator's holds,
+    grasps and contacts run on the clean command within a few tenths of a second."""
+    min_speed_m_s: float = 0.05
+    """The offset is active only while the commanded position moves horizontally at least this
+    fast: transfers between places. Vertical descents onto an object, the guarded approaches
+    (0.02 m/s) and holds run on the decaying offset, so grasps and contacts stay clean."""
+    max_offset_m: float = 0.03
+    """Bound on the offset's norm, m."""
+    seed: int = 0
+    """Seeds the noise: step k draws from Generator([seed, k])."""
+
+
 @dataclass
 class GripperConfig:
     """AG-95-like parallel gripper: a position target with a grip-force limit."""

@@ -14,8 +14,10 @@ gc = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(gc)
 
 
-def test_demonstrator_grasps_over_the_gear_and_lifts_it(capsys):
-    assert gc.main(["expert", "--trials", "1", "--time-limit", "5.0"]) == 0
+@pytest.mark.parametrize("noise", ["0", "0.01"])
+def test_demonstrator_grasps_over_the_gear_and_lifts_it(noise, capsys):
+    """Also under DART-style noise: the offset has decayed by the time the gripper closes."""
+    assert gc.main(["expert", "--trials", "1", "--time-limit", "5.0", "--action-noise", noise]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["lifted"] == 1.0 and out["closed"] == 1.0 and out["overload"] == 0.0
     assert out["xy_error_mm"]["max"] < 2.0 and 5.0 < out["z_tcp_mm"]["median"] < 20.0

@@ -271,6 +271,8 @@ def test_unknown_task_exits_2():
     (["--workers", "two"], "expected an integer >= 1"),
     (["--seed", "-1"], "--seed must be >= 0"),
     (["--seed", str(EVALUATION_SEED_START - 5 * 2 + 1)], "evaluation seeds"),
+    (["--action-noise", "-0.01"], "--action-noise must be"),
+    (["--action-noise", "nan"], "--action-noise must be"),
 ])
 def test_bad_arguments_exit_2(argv, message, tmp_path, capsys):
     base = {"--tasks": TASK, "--episodes-per-task": "2", "--out": str(tmp_path / "o")}
@@ -299,6 +301,30 @@ def test_non_empty_dir_and_other_arguments_exit_2(reference, tmp_path, capsys):
               "--seed", "7", "--resume"])
     err = capsys.readouterr().err
     assert exc.value.code == 2 and "seed 0 (given 7)" in err
+    with pytest.raises(SystemExit) as exc:                     # the clean dataset is not resumed noisy
+        main(["--tasks", TASK, "--episodes-per-task", str(EPISODES), "--out", str(ref_root),
+              "--action-noise", "0.01", "--resume"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "action_noise_m None (given 0.01)" in err
+
+
+def test_corrective_demonstrations_record_the_clean_command(tmp_path):
+    """--action-noise: the setting is recorded, the episode succeeds, its states leave the clean
+    command's path (the offset) while its actions are the demonstrator's own."""
+    out = tmp_path / "dart"
+    proc = subprocess.run([sys.executable, "-m", "fvla_drake.data.generate", "--tasks", TASK, "--episodes-per-task", "1",
+                           "--out", str(out), "--no-progress", "--action-noise", "0.01"],
+                          env=env(), cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads((out / ".fvla" / "generate.json").read_text())["action_noise_m"] == 0.01
+    ds = LeRobotV3Dataset(out, chunk_size=1)
+    ep = ds.episodes[0]
+    assert ep.metadata["action_noise_m"] == 0.01
+    from fvla_drake.tasks.runner import run_episode
+    clean = run_episode(TASK, int(ep.seed), record=True)
+    state = np.asarray(ds.data["observation.state"])[:, :2]
+    clean_state = np.array([f["ee_pose"][:2] for f in clean.frames])[: len(state)]
+    assert np.max(np.linalg.norm(state[: len(clean_state)] - clean_state[: len(state)], axis=1)) > 0.003
 
 
 def test_parse_tasks():

@@ -1,7 +1,7 @@
 """Record the dataset from the scripted demonstrators, in parallel, resumably (issue 5).
 
     python -m fvla_drake.data.generate --tasks all|name[,name] --episodes-per-task N --out DIR
-        [--seed S] [--workers K] [--resume] [--max-tries T] [--no-progress]
+        [--seed S] [--workers K] [--resume] [--max-tries T] [--action-noise SIGMA_M] [--no-progress]
 
 Each episode is one trial of a task's scripted hybrid force-position demonstrator
 (`fvla_drake.tasks.runner.run_episode(task, seed, policy="expert", record=True)`), converted to
@@ -17,6 +17,15 @@ different scenes from the same seed (`Task.sample` mixes the task name into the 
 largest seed a run may try, S + T*N - 1, must stay below `EVALUATION_SEED_START` (1,000,000):
 evaluation seeds are never seen in training. The seed used and the seeds tried are in each
 episode's metadata and in the generation log.
+
+Corrective demonstrations. `--action-noise SIGMA_M` (> 0) runs every trial with
+`fvla_drake.systems.action_noise.ActionNoise` between the demonstrator and the set-point
+interpolator (DART, Laskey et al. 2017): the arm executes the demonstrator's command plus a
+smooth random horizontal offset during free-space transfers, the episode records the clean
+command and the perturbed state, so its delta actions show the way back. The noise of a trial
+is seeded by the trial's seed; the setting is part of `.fvla/generate.json` and of each
+episode's metadata. Demonstrations that fail under the noise are retried on the next seed, as
+any failure is.
 
 Parallelism. A pool of K worker processes ("spawn" start method: pydrake and fork do not mix)
 each simulate, convert and commit whole episodes under pre-assigned episode indices
@@ -56,7 +65,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from fvla_drake.config import RATES, default_cameras
+from fvla_drake.config import RATES, ActionNoiseConfig, default_cameras
 from fvla_drake.systems.force_prompt_supervisor import DEFAULT_TRANSITION_THRESHOLD
 from fvla_drake.data.episode import Episode
 from fvla_drake.data.lerobot_v3 import (
@@ -497,6 +506,8 @@ class EpisodeJob:
     episodes_per_task: int
     base_seed: int
     max_tries: int
+    action_noise_m: float = 0.0
+    """DART-style noise on the executed motion (ActionNoiseConfig.sigma_m, m; 0: off)."""
 
     @property
     def episode_index(self) -> int:
@@ -540,7 +551,8 @@ def generate_episode(job: EpisodeJob) -> dict[str, Any]:
     sim_wall = 0.0
     result = None
     for seed in job.seeds:
-        r = run_episode(job.task_name, seed, policy=POLICY, record=True)
+        noise = ActionNoiseConfig(sigma_m=job.action_noise_m, seed=seed) if job.action_noise_m > 0 else None
+        r = run_episode(job.task_name, seed, policy=POLICY, record=True, action_noise=noise)
         sim_wall += float(r.summary.get("wall_time_s", 0.0))
         attempts.append(_trial_summary(r.summary))
         if r.summary.get("success"):
@@ -558,6 +570,7 @@ def generate_episode(job: EpisodeJob) -> dict[str, Any]:
         "episode_in_task": int(job.episode_in_task),
         "tried_seeds": ",".join(map(str, tried_seeds)),
         "tries": len(tried_seeds),
+        **({"action_noise_m": float(job.action_noise_m)} if job.action_noise_m > 0 else {}),
         **_scalar_metadata(attempts[-1]),
     }
     try:
@@ -594,10 +607,15 @@ class GenerationConfig:
     tasks: tuple[str, ...]
     episodes_per_task: int
     seed: int
+    action_noise_m: float = 0.0
+    """DART-style noise on the demonstrator's executed free-space motion, m (0: the reference
+    dataset's clean demonstrations; fvla_drake.config.ActionNoiseConfig)."""
 
     def to_json(self) -> dict[str, Any]:
+        # the noise key only when on: the reference dataset's generate.json stays as it was
+        noise = {"action_noise_m": self.action_noise_m} if self.action_noise_m > 0 else {}
         return {"format": CONFIG_FORMAT, "tasks": list(self.tasks),
-                "episodes_per_task": self.episodes_per_task, "seed": self.seed, "policy": POLICY}
+                "episodes_per_task": self.episodes_per_task, "seed": self.seed, "policy": POLICY, **noise}
 
     @property
     def total_episodes(self) -> int:
@@ -631,7 +649,8 @@ def _prepare_output(root: Path, config: GenerationConfig, resume: bool) -> LeRob
         except (OSError, json.JSONDecodeError) as exc:
             raise GenerationUsageError(f"cannot resume {root}: unreadable {config_path} ({exc})") from exc
         wanted = config.to_json()
-        diffs = [f"{k} {recorded.get(k)!r} (given {wanted[k]!r})" for k in wanted if recorded.get(k) != wanted[k]]
+        diffs = [f"{k} {recorded.get(k)!r} (given {wanted.get(k)!r})" for k in sorted(set(wanted) | set(recorded))
+                 if recorded.get(k) != wanted.get(k)]
         if diffs:
             raise GenerationUsageError(f"cannot resume {root} with other arguments: it was made with "
                                        + ", ".join(diffs))
@@ -684,7 +703,7 @@ def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: in
     wall0 = time.perf_counter()
     writer = _prepare_output(root, config, resume)
     done = set(writer.completed())
-    jobs = [EpisodeJob(str(root), name, pos, k, config.episodes_per_task, config.seed, max_tries)
+    jobs = [EpisodeJob(str(root), name, pos, k, config.episodes_per_task, config.seed, max_tries, config.action_noise_m)
             for pos, name in enumerate(config.tasks) for k in range(config.episodes_per_task)]
     pending = [j for j in jobs if j.episode_index not in done]
     results: list[dict[str, Any]] = []
@@ -831,6 +850,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue an interrupted run in DIR (same --tasks, -N, --seed)")
     p.add_argument("--max-tries", type=_positive_int, default=DEFAULT_MAX_TRIES, metavar="T",
                    help=f"seeds tried per episode before failing (default {DEFAULT_MAX_TRIES})")
+    p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA_M",
+                   help="DART-style noise on the executed free-space motion, m (ActionNoiseConfig.sigma_m; "
+                        "default 0: clean demonstrations)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -841,7 +863,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         tasks = parse_tasks(args.tasks)
-        config = GenerationConfig(tasks=tasks, episodes_per_task=args.episodes_per_task, seed=args.seed)
+        if not (args.action_noise >= 0 and math.isfinite(args.action_noise)):
+            raise GenerationUsageError(f"--action-noise must be a finite number >= 0 (m), got {args.action_noise}")
+        config = GenerationConfig(tasks=tasks, episodes_per_task=args.episodes_per_task, seed=args.seed,
+                                  action_noise_m=args.action_noise)
         check_seed_range(config.seed, config.episodes_per_task, args.max_tries)
         _check_tasks_available(tasks)
         summary = run_generation(config, args.out, workers=args.workers, resume=args.resume,

@@ -23,9 +23,10 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
-from fvla_drake.config import HOME_Q, RATES, ControllerConfig, StationConfig
+from fvla_drake.config import HOME_Q, RATES, ActionNoiseConfig, ControllerConfig, StationConfig
 from fvla_drake.robot_model import RizonModel, inverse_kinematics
 from fvla_drake.station import build_station
+from fvla_drake.systems.action_noise import ActionNoise
 from fvla_drake.systems.cameras import image_to_rgb
 from fvla_drake.systems.force_prompt_supervisor import ForcePromptSupervisor
 from fvla_drake.systems.setpoint_interpolator import SetpointInterpolator
@@ -96,9 +97,14 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
                 cameras: bool = False, html: str | Path | None = None, record: bool = False,
                 station_config: StationConfig | None = None, progress: Callable[[float, int, str], None] | None = None,
                 time_limit_s: float | None = None,
-                on_step: Callable[[float, dict], None] | None = None) -> EpisodeResult:
+                on_step: Callable[[float, dict], None] | None = None,
+                action_noise: ActionNoiseConfig | None = None) -> EpisodeResult:
     """Runs one trial and returns its summary (the scenario command's JSON) and, with `record`,
-    its frames (for the dataset)."""
+    its frames (for the dataset).
+
+    `action_noise` (sigma > 0) puts an `ActionNoise` between the agent and the set-point
+    interpolator (DART-style demonstrations): the arm executes the perturbed command, the
+    recorder keeps the agent's own."""
     task = get_task(task_name)
     instance = task.sample(seed, perturb)
     q0 = initial_configuration(task, instance)
@@ -132,7 +138,13 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
         builder.Connect(st.GetOutputPort(name), agent.GetInputPort(name))
     interp = builder.AddNamedSystem("setpoints", SetpointInterpolator(start_pose, offset=COMMAND_OFFSET_S,
                                                                       initial_gripper=task.gripper_opening))
-    builder.Connect(agent.GetOutputPort("action"), interp.get_input_port())
+    noise = None
+    if action_noise is not None and action_noise.sigma_m > 0:
+        noise = builder.AddNamedSystem("action_noise", ActionNoise(action_noise))
+        builder.Connect(agent.GetOutputPort("action"), noise.get_input_port())
+        builder.Connect(noise.GetOutputPort("action"), interp.get_input_port())
+    else:
+        builder.Connect(agent.GetOutputPort("action"), interp.get_input_port())
     for name in ("target_pose", "target_wrench", "gripper_command"):
         builder.Connect(interp.GetOutputPort(name), st.GetInputPort(name))
     execution = getattr(policy, "execution", None)     # a learned policy's: its supervisor threshold
@@ -191,7 +203,7 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
             gates_trace.append((t, f, *map(float, g)))
         if on_step is not None:
             on_step(t, {"context": context, "station": station, "station_system": st, "agent": agent,
-                        "monitor": monitor, "supervisor": supervisor})
+                        "monitor": monitor, "supervisor": supervisor, "action_noise": noise})
         if monitor.decided(monitor_ctx):
             out = monitor.outcome(monitor_ctx)
             if not out.success:

@@ -1,0 +1,97 @@
+"""ActionNoise alone: a tiny diagram of a held action source and the noise system."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+
+from fvla_drake.config import ActionNoiseConfig
+from fvla_drake.systems.action_noise import ActionNoise
+
+POSE0 = np.array([0.5, 0.0, 0.2, 0.0, 1.0, 0.0, 0.0])
+
+
+class ScriptedAction(LeafSystem):
+    """An absolute hybrid action as a function of time (the demonstrator's place)."""
+
+    def __init__(self, fn):
+        super().__init__()
+        self._fn = fn
+        self.DeclareVectorOutputPort("action", 14, lambda c, o: o.SetFromVector(fn(c.get_time())))
+
+
+def action(p, force_z=0.0, gripper=0.078):
+    return np.concatenate([p, POSE0[3:], [0, 0, force_z, 0, 0, 0], [gripper]])
+
+
+def run(fn, config, duration=20.0, sample_dt=0.1):
+    b = DiagramBuilder()
+    src = b.AddSystem(ScriptedAction(fn))
+    noise = b.AddSystem(ActionNoise(config))
+    b.Connect(src.get_output_port(), noise.get_input_port())
+    diagram = b.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    nctx, sctx = noise.GetMyContextFromRoot(ctx), src.GetMyContextFromRoot(ctx)
+    rows = []
+    for k in range(1, int(round(duration / sample_dt)) + 1):
+        sim.AdvanceTo(k * sample_dt + 0.005)
+        rows.append((np.array(noise.GetOutputPort("action").Eval(nctx)), np.array(src.get_output_port().Eval(sctx))))
+    out = np.array([r[0] for r in rows])
+    inp = np.array([r[1] for r in rows])
+    return out, inp
+
+
+def moving(t, speed=0.1, **kw):
+    """A horizontal transfer back and forth along x at `speed` m/s."""
+    x = 0.5 + 0.1 * np.sin(speed / 0.1 * t)
+    return action([x, 0.0, 0.2], **kw)
+
+
+CFG = ActionNoiseConfig(sigma_m=0.01, seed=3)
+
+
+def test_a_free_space_transfer_is_offset_horizontally_only():
+    out, inp = run(moving, CFG)
+    offset = out[:, :2] - inp[:, :2]
+    assert np.all(out[:, 2:] == inp[:, 2:])                      # z, orientation, wrench, gripper untouched
+    assert np.max(np.linalg.norm(offset, axis=1)) <= CFG.max_offset_m + 1e-12
+    assert 0.5 * CFG.sigma_m < offset.std() < 1.5 * CFG.sigma_m  # stationary std of the OU process
+
+
+def test_the_noise_is_a_function_of_its_seed():
+    a, _ = run(moving, CFG, duration=5.0)
+    b, _ = run(moving, CFG, duration=5.0)
+    c, _ = run(moving, ActionNoiseConfig(sigma_m=0.01, seed=4), duration=5.0)
+    assert np.array_equal(a, b) and not np.allclose(a, c)
+
+
+@pytest.mark.parametrize("case", ["holding_still", "force_controlled", "descending"])
+def test_holds_contacts_and_descents_run_on_the_clean_command(case):
+    fn = {"holding_still": lambda t: action([0.5, 0.0, 0.2]),
+          "force_controlled": lambda t: moving(t, force_z=-10.0),
+          "descending": lambda t: action([0.5, 0.0, 0.3 - 0.05 * t])}[case]
+    out, inp = run(fn, CFG, duration=4.0)
+    assert np.allclose(out, inp)
+
+
+def test_the_offset_decays_once_the_transfer_stops():
+    stop = 10.0
+    out, inp = run(lambda t: moving(min(t, stop)), CFG, duration=stop + 1.0)
+    offset = np.linalg.norm(out[:, :2] - inp[:, :2], axis=1)
+    assert offset[: int(stop / 0.1)].max() > 0.005               # it was perturbed while moving
+    assert offset[-1] < 2e-4                                     # and back on the clean command 1 s after
+
+
+def test_a_gripper_change_stops_the_noise():
+    out, inp = run(lambda t: moving(t, gripper=0.078 if int(t * 10) % 2 else 0.0), CFG, duration=4.0)
+    assert np.allclose(out, inp)
+
+
+def test_bad_settings_are_named():
+    with pytest.raises(ValueError, match="ActionNoise"):
+        ActionNoise(ActionNoiseConfig(sigma_m=-0.01))
+    with pytest.raises(ValueError, match="time constants"):
+        ActionNoise(ActionNoiseConfig(sigma_m=0.01, tau_s=0.0))
