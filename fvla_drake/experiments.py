@@ -333,11 +333,12 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
             f"{steps} training steps per method, {trials} trials per task on held-out seeds from "
             f"{EVAL_SEED_START}. Success rates in %; overload = trials ended by the arm-overload "
             "guard.", ""] + lines
+    if main:
+        text += ["", "The last column is the paper's real-robot average (Tab. 1), for comparison only."]
     failures = failure_table(rows)
     if failures:
         text += failures
     if main:
-        text += ["", "The last column is the paper's real-robot average (Tab. 1), for comparison only."]
         margin = margin_over_pi0(summary["rows"])
         if margin:
             summary["margin_over_pi0"] = margin
