@@ -4,3 +4,5 @@ python -m fvla_drake.train --config forcevla2 --data data/forcevla2_sim --out ru
 python -m fvla_drake.calibrate runs/forcevla2-30000/final --data data/forcevla2_dev --write --out runs/forcevla2-30000/calibration.json --no-progress
 # 2026-12-12T22:02:50  exit 0  1373 s
 python -m fvla_drake.eval --policy runs/forcevla2-30000/final --trials 20 --seed-start 1000000 --workers 2 --name ForceVLA2 --out results/main_table/eval/forcevla2 --resume
+# 2026-12-12T22:59:00  exit 0  490 s  (by hand, after assemble_gears gained the gear_not_lifted class: its 20 lines removed from episodes.jsonl, rerun; the other tasks kept)
+python -m fvla_drake.eval --policy runs/forcevla2-30000/final --trials 20 --seed-start 1000000 --workers 2 --name ForceVLA2 --out results/main_table/eval/forcevla2 --resume
