@@ -7,14 +7,10 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 
 from fvla_drake.data.lerobot_v3 import DatasetSpec, LeRobotV3Writer
 from fvla_drake.data.synthetic import make_synthetic_episode
-from fvla_drake.policy.configuration import tiny_config
-from fvla_drake.policy.modeling import build_policy
-from fvla_drake.policy.normalize import compute_stats
-from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
+from fvla_drake.policy.testing import save_tiny_checkpoint
 
 _spec = importlib.util.spec_from_file_location(
     "visual_grounding", Path(__file__).resolve().parents[1] / "benchmarks" / "visual_grounding.py")
@@ -30,11 +26,7 @@ def checkpoint_and_data(tmp_path_factory):
     for i in range(10):        # synthetic episodes close the gripper once, at 62 % of the episode
         writer.write_episode(make_synthetic_episode("assemble_gears", seed=500_000 + i, length=40, image_shape=IMAGE), i)
     writer.finalize(expected_episodes=10)
-    torch.manual_seed(0)
-    cfg = tiny_config("forcevla2")
-    data = synthetic_batch(cfg, 16, torch.Generator().manual_seed(0))
-    stats = compute_stats({k: v.numpy() for k, v in data.items() if isinstance(v, torch.Tensor)})
-    build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats).eval().save_pretrained(root / "ckpt")
+    save_tiny_checkpoint(root / "ckpt")
     return root / "ckpt", root / "ds"
 
 

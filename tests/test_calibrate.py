@@ -6,15 +6,11 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from fvla_drake import calibrate as C
 from fvla_drake.data.lerobot_v3 import DatasetSpec, LeRobotV3Writer
 from fvla_drake.data.synthetic import make_synthetic_episode
-from fvla_drake.policy.configuration import tiny_config
-from fvla_drake.policy.modeling import build_policy
-from fvla_drake.policy.normalize import compute_stats
-from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
+from fvla_drake.policy.testing import save_tiny_checkpoint
 from fvla_drake.policy_runtime import EXECUTION_FILE, load_policy_for_scenarios, read_execution
 
 IMAGE = (32, 32)
@@ -64,11 +60,7 @@ def checkpoint_and_data(tmp_path_factory):
     for i in range(2):
         writer.write_episode(make_synthetic_episode("press_bottle", seed=500_000 + i, length=30, image_shape=IMAGE), i)
     writer.finalize(expected_episodes=2)
-    torch.manual_seed(0)
-    cfg = tiny_config("forcevla2")
-    data = synthetic_batch(cfg, 16, torch.Generator().manual_seed(0))
-    stats = compute_stats({k: v.numpy() for k, v in data.items() if isinstance(v, torch.Tensor)})
-    build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats).eval().save_pretrained(root / "ckpt")
+    save_tiny_checkpoint(root / "ckpt")
     return root / "ckpt", root / "ds"
 
 

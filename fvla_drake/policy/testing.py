@@ -69,3 +69,17 @@ def synthetic_batch(config: PolicyConfig, batch_size: int, generator: torch.Gene
     batch["transition"] = torch.rand(b, generator=generator)
     batch["observation.prompt_time"] = 8.0 * torch.rand(b, generator=generator)
     return batch
+
+
+def save_tiny_checkpoint(directory, variant: str = "forcevla2", seed: int = 0):
+    """An untrained `tiny_config` policy with statistics of a synthetic batch, saved to `directory`
+    (for tests of tools that load checkpoints); returns the path."""
+    from fvla_drake.policy.configuration import tiny_config
+    from fvla_drake.policy.modeling import build_policy
+    from fvla_drake.policy.normalize import compute_stats
+
+    torch.manual_seed(seed)
+    cfg = tiny_config(variant)
+    data = synthetic_batch(cfg, 16, torch.Generator().manual_seed(seed))
+    stats = compute_stats({k: v.numpy() for k, v in data.items() if isinstance(v, torch.Tensor)})
+    return build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats).eval().save_pretrained(directory)
