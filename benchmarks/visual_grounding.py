@@ -1,30 +1,31 @@
-"""Does a checkpoint find the gear in the images? An image-swap probe on recorded demonstrations.
+"""Does a checkpoint find its target in the images? An image-swap probe on recorded demonstrations.
 
-    python benchmarks/visual_grounding.py [CHECKPOINT] [--data data/forcevla2_dev]
-        [--leads 25,20,10] [--threads 1]
+    python benchmarks/visual_grounding.py [CHECKPOINT] [--task assemble_gears] [--data data/forcevla2_dev]
+        [--leads 25,20,10] [--threads 1] [--probe-data DIR]
 
-assemble_gears is the task whose first target is visible and small: the demonstrator closes the
-gripper with the TCP over the gear's centre, the gear's position drawn per seed (8 x 6 cm) and
-seen by the three cameras. For each gear episode of the dataset and each lead L (action steps
-before the gripper closes, 10 Hz), the probe takes the frame L steps before the close and
-predicts an action chunk from it; the chunk's step L is the policy's grasp target
-(state + delta, m). Figures per lead:
+Each task's first target is a place drawn per seed and seen by the three cameras: assemble_gears
+grasps the gear (the event: the gripper closes, the TCP over the gear's centre; the gear drawn in
+8 x 6 cm); press_bottle, clean_board and clean_vase first touch the cap, the board or the dirt
+band on the vase (the event: the first frame whose measured contact force exceeds
+`runner.CONTACT_FORCE_N`). (retrieve_plate's plate is buried in sand, found by touch: no visual
+target.) For each episode of the task and each lead L (action steps before the event, 10 Hz),
+the probe takes the frame L steps before the event and predicts an action chunk from it; the
+chunk's step L is the policy's target (state + delta, m, in 3-D). Figures per lead:
 
-- `error_mm`: median distance of that target from where the demonstrator grasped (the TCP at
-  the close), with the frame's own images: how well the checkpoint fits;
-- `swap_slope`: the frame's images are replaced by those of the next gear episode (another
-  gear position; state, force, prompt kept) and the target's shift is regressed on the gear's
-  shift: 1 = the target follows the gear in the images, 0 = the images are ignored;
-- `swap_error_mm`: median distance of the swapped target from the other episode's gear.
+- `error_mm`: median distance of that target from where the demonstrator was at the event (the
+  TCP), with the frame's own images: how well the checkpoint fits;
+- `swap_slope`: the frame's images are replaced by those of the next episode of the task
+  (another scene; state, force, prompt kept) and the target's shift is regressed on the shift
+  of the demonstrator's event position: 1 = the target follows the images, 0 = they are ignored;
+- `swap_error_mm`: median distance of the swapped target from the other episode's event position.
 
 A policy that uses the images for where, and the state for how, has slopes near 1 at every
 lead. The frames are the dataset's: use development demonstrations (`--data`), not training
 ones. Flow-sampler noise is seeded (`--seed`).
 
-With `--probe-data DIR` (e.g. the training set, 200 gear episodes) it also asks whether the
-gear's position is in the visual features at all: a ridge regression, 5-fold cross-validated
-over episodes, from the first frame's features (the arm at its start pose) to where the
-demonstrator grasped, for the CNN's tokens of all views, of the static views, of the wrist view,
+With `--probe-data DIR` (e.g. the training set, 200 episodes per task) it also asks whether the
+target's position is in the visual features at all: a ridge regression, 5-fold cross-validated
+over episodes, from the first frame's features (the arm at its start pose) to the event position, for the CNN's tokens of all views, of the static views, of the wrist view,
 and for the VLM's visual outputs; `predict_the_mean_mm` is the error of guessing the average
 position. Prints one line per lead (and per feature set), then one JSON object.
 """
@@ -48,6 +49,7 @@ def _batch(samples: list[dict]):
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", nargs="?", default="forcevla2", help="checkpoint dir or shipped name")
+    p.add_argument("--task", default="assemble_gears", choices=sorted(EVENTS))
     p.add_argument("--data", type=Path, default=Path("data/forcevla2_dev"))
     p.add_argument("--leads", default="25,20,10", help="action steps before the gripper closes")
     p.add_argument("--threads", type=int, default=1)
@@ -77,9 +79,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--leads must be below the chunk size {horizon}")
     ds = LeRobotV3Dataset(args.data, chunk_size=horizon, verify=False)
     d = ds.data
-    episodes = gear_grasps(ds)
+    episodes = target_events(ds, args.task)
     if len(episodes) < 2:
-        p.error(f"{args.data}: needs at least two assemble_gears episodes with a grasp, found {len(episodes)}")
+        p.error(f"{args.data}: needs at least two {args.task} episodes with a {EVENTS[args.task]}, found {len(episodes)}")
     image_keys = [k for k in ds[episodes[0][0]] if k.startswith("observation.images.")]
     goal = np.array([g for *_, g in episodes])
     nxt = [(j + 1) % len(episodes) for j in range(len(episodes))]
@@ -88,13 +90,13 @@ def main(argv: list[str] | None = None) -> int:
         with torch.no_grad():
             out = policy.predict_action_chunk(_batch(samples), generator=torch.Generator().manual_seed(args.seed))
         a = out["action"].numpy()
-        return starts + np.array([a[j, steps[j], :2] for j in range(len(samples))])
+        return starts + np.array([a[j, steps[j], :3] for j in range(len(samples))])
 
     per_lead = {}
     for lead in leads:
         frames = [lo + max(0, close - lead) for lo, close, _ in episodes]
         steps = [close - max(0, close - lead) for _, close, _ in episodes]
-        starts = np.array([np.asarray(d["observation.state"][i])[:2] for i in frames])
+        starts = np.array([np.asarray(d["observation.state"][i])[:3] for i in frames])
         samples = [ds[i] for i in frames]
         own = targets(samples, starts, steps)
         swapped = []
@@ -113,15 +115,16 @@ def main(argv: list[str] | None = None) -> int:
             "swap_error_mm": round(float(np.median(np.linalg.norm(sw - goal[nxt], axis=1))) * 1e3, 1),
         }
         per_lead[str(lead)] = row
-        print(f"lead {lead:2d} steps ({lead / 10:.1f} s, TCP {row['travel_mm']} mm from the grasp): target error "
-              f"{row['error_mm']} mm, image-swap slope {row['swap_slope']}, error vs the swapped gear "
+        print(f"lead {lead:2d} steps ({lead / 10:.1f} s, TCP {row['travel_mm']} mm from the {EVENTS[args.task]}): target error "
+              f"{row['error_mm']} mm, image-swap slope {row['swap_slope']}, error vs the swapped scene's target "
               f"{row['swap_error_mm']} mm", flush=True)
-    result = {"checkpoint": args.checkpoint, "data": str(args.data), "per_lead": per_lead}
+    result = {"checkpoint": args.checkpoint, "task": args.task, "event": EVENTS[args.task], "data": str(args.data),
+              "per_lead": per_lead}
     if args.probe_data is not None:
         probe_ds = LeRobotV3Dataset(args.probe_data, chunk_size=horizon, verify=False)
-        grasps = gear_grasps(probe_ds)
+        grasps = target_events(probe_ds, args.task)
         if len(grasps) < 10:
-            p.error(f"{args.probe_data}: the feature probe needs at least 10 gear episodes, found {len(grasps)}")
+            p.error(f"{args.probe_data}: the feature probe needs at least 10 {args.task} episodes, found {len(grasps)}")
         result["feature_probe"] = feature_probe(policy, probe_ds, grasps)
         for name, mm in result["feature_probe"].items():
             print(f"feature probe {name}: {mm} mm", flush=True)
@@ -129,20 +132,29 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def gear_grasps(ds) -> list[tuple[int, int, np.ndarray]]:
-    """(first index, close frame, TCP xy at the close) of each assemble_gears episode that grasps."""
+EVENTS = {"assemble_gears": "grasp", "press_bottle": "contact", "clean_board": "contact", "clean_vase": "contact"}
+"""The event whose TCP position is each task's first visual target."""
+
+
+def target_events(ds, task: str) -> list[tuple[int, int, np.ndarray]]:
+    """(first index, event frame, TCP position p_WE at the event, m) of each episode of `task` with its event."""
+    from fvla_drake.tasks.runner import CONTACT_FORCE_N
     d = ds.data
     out = []
     for ep in ds.episodes:
-        if ep.task_name != "assemble_gears":
+        if ep.task_name != task:
             continue
         lo = ep.from_index
-        grip = np.asarray(d["action"][lo:lo + ep.length])[:, 13]
-        closes = np.flatnonzero(grip < 0.5 * grip[0])
-        if grip[0] <= 0 or not closes.size:
+        if EVENTS[task] == "grasp":
+            grip = np.asarray(d["action"][lo:lo + ep.length])[:, 13]
+            hits = np.flatnonzero(grip < 0.5 * grip[0]) if grip[0] > 0 else np.array([], int)
+        else:
+            force = np.asarray(d["observation.force"][lo:lo + ep.length])[:, :3]
+            hits = np.flatnonzero(np.linalg.norm(force, axis=1) > CONTACT_FORCE_N)
+        if not hits.size:
             continue
-        close = int(closes[0])
-        out.append((lo, close, np.asarray(d["observation.state"][lo + close])[:2]))
+        event = int(hits[0])
+        out.append((lo, event, np.asarray(d["observation.state"][lo + event])[:3]))
     return out
 
 
@@ -151,7 +163,7 @@ RIDGE_LAMBDAS = (1e1, 1e2, 1e3, 1e4, 1e5)
 
 
 def feature_probe(policy, ds, grasps, folds: int = 5, batch: int = 25) -> dict:
-    """Median cross-validated error (mm) of a ridge regression from first-frame features to the grasp xy."""
+    """Median cross-validated error (mm) of a ridge regression from first-frame features to the event position."""
     import torch
     y = np.array([g for *_, g in grasps])
     feats: dict[str, list] = {"cnn_all_views": [], "cnn_static_views": [], "cnn_wrist_view": [], "vlm_visual": []}

@@ -44,6 +44,17 @@ def test_probe_reports_each_lead(checkpoint_and_data, capsys):
         assert row["travel_mm"] >= 0 and isinstance(row["swap_slope"], float)
 
 
+def test_contact_tasks_probe_the_first_touch(tmp_path, capsys):
+    writer = LeRobotV3Writer(tmp_path / "ds", DatasetSpec(image_shape=IMAGE))
+    for i in range(2):         # synthetic episodes press with 12-20 N in their middle phase
+        writer.write_episode(make_synthetic_episode("press_bottle", seed=500_000 + i, length=40, image_shape=IMAGE), i)
+    writer.finalize(expected_episodes=2)
+    save_tiny_checkpoint(tmp_path / "ckpt")
+    assert vg.main([str(tmp_path / "ckpt"), "--task", "press_bottle", "--data", str(tmp_path / "ds"), "--leads", "3"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["event"] == "contact" and out["per_lead"]["3"]["episodes"] == 2
+
+
 def test_probe_names_bad_arguments(checkpoint_and_data, capsys):
     ckpt, data = checkpoint_and_data
     with pytest.raises(SystemExit) as e:
