@@ -186,3 +186,24 @@ def test_failure_table_sums_classes_over_tasks_most_common_first():
     assert "| Method | markers_left | timeout | overload | total |" in lines
     assert "| ForceVLA2 | 5 | 2 | 1 | 8 |" in lines and "| π0 | 0 | 1 | 0 | 1 |" in lines
     assert failure_table([(Evaluation("pi0", "pi0"), b | {"per_task": {}})]) == []
+
+
+def test_corrective_data_is_generated_first_then_trained_on_in_its_own_runs(tmp_path):
+    s = sweep(tmp_path, main_steps=300, corrective_data=tmp_path / "dart")
+    plan = [c for _, c in s.plan(["corrective_data"])]
+    gen = plan[0]
+    assert "fvla_drake.data.generate" in gen and gen[gen.index("--out") + 1] == str(tmp_path / "dart")
+    assert float(gen[gen.index("--action-noise") + 1]) > 0 and "--resume" not in gen
+    assert gen[gen.index("--episodes-per-task") + 1] == "200" and gen[gen.index("--seed") + 1] == "0"
+    trains = [c for c in plan if "fvla_drake.train" in c]
+    assert [Path(c[c.index("--out") + 1]).name for c in trains] == ["forcevla2-dart-300", "pi0-dart-300"]
+    assert all(c[c.index("--data") + 1] == str(tmp_path / "dart") for c in trains)
+    evals = [c for c in plan if "fvla_drake.eval" in c]
+    assert evals[0][evals[0].index("--policy") + 1] == str(tmp_path / "runs/forcevla2-dart-300/final")
+    # an interrupted generation resumes; a complete one (its generation log) is skipped
+    (tmp_path / "dart" / "meta").mkdir(parents=True)
+    assert "--resume" in s.plan(["corrective_data"])[0][1]
+    (tmp_path / "dart" / "meta" / "generation_log.jsonl").write_text("{}\n")
+    assert not any("fvla_drake.data.generate" in c for _, c in s.plan(["corrective_data"]))
+    # the reference tables never train on it
+    assert all("dart" not in " ".join(c) for _, c in s.plan(["main_table", "robustness"]))
