@@ -512,7 +512,9 @@ def routing_table(episodes_jsonl: Path) -> dict:
             a["frames_free"] += r["frames_free"]
             a["frames_in_contact"] += r["frames_in_contact"]
     out = {}
-    for task, a in acc.items():
+    order = [t for t in TASK_COLUMNS if t in acc] + sorted(t for t in acc if t not in TASK_COLUMNS and t != "all")
+    for task in order + (["all"] if "all" in acc else []):      # the paper's task order, "all" last
+        a = acc[task]
         row = {"frames_free": a["frames_free"], "frames_in_contact": a["frames_in_contact"]}
         for k in ("visual", "state", "force"):
             for where, n in (("free", a["frames_free"]), ("contact", a["frames_in_contact"])):
