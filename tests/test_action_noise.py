@@ -95,3 +95,5 @@ def test_bad_settings_are_named():
         ActionNoise(ActionNoiseConfig(sigma_m=-0.01))
     with pytest.raises(ValueError, match="time constants"):
         ActionNoise(ActionNoiseConfig(sigma_m=0.01, tau_s=0.0))
+    with pytest.raises(ValueError, match="seed"):
+        ActionNoise(ActionNoiseConfig(sigma_m=0.01, seed=-1))

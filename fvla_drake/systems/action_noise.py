@@ -39,8 +39,10 @@ class ActionNoise(LeafSystem):
     def __init__(self, config: ActionNoiseConfig, rate_hz: float = RATES.frame_hz, offset_s: float = 1.5e-3,
                  force_threshold_N: float = ControllerConfig().force_axis_threshold_N):
         super().__init__()
-        if not (config.sigma_m >= 0 and config.tau_s > 0 and config.decay_tau_s > 0 and config.max_offset_m >= 0):
-            raise ValueError(f"ActionNoise: sigma_m, max_offset_m must be >= 0 and the time constants > 0, got {config}")
+        if not (config.sigma_m >= 0 and config.tau_s > 0 and config.decay_tau_s > 0 and config.max_offset_m >= 0
+                and config.seed >= 0):
+            raise ValueError(f"ActionNoise: sigma_m, max_offset_m and seed must be >= 0 and the time constants > 0, "
+                             f"got {config}")
         self._cfg = config
         self._dt = 1.0 / rate_hz
         self._force_threshold = float(force_threshold_N)
