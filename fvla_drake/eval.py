@@ -213,7 +213,9 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarize(episodes, tasks)
     summary.update({"policy": args.policy, "perturb": args.perturb, "trials_per_task": args.trials,
                     "seed_start": args.seed_start, "execution": execution,
-                    "wall_time_s": round(time.perf_counter() - t0, 1)})
+                    "wall_time_s": round(time.perf_counter() - t0, 1),    # of this invocation's trials
+                    "trials_run_now": len(jobs),                            # the rest came from --resume
+                    "trial_wall_time_s_sum": round(sum(float(e.get("wall_time_s", 0.0)) for e in episodes), 1)})
     name = args.name or Path(args.policy).name
     table = markdown_table(name, summary, tasks)
     cmd = "python -m fvla_drake.eval " + " ".join(argv if argv is not None else sys.argv[1:])

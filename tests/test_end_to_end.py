@@ -34,6 +34,7 @@ def test_generate_train_evaluate(tmp_path):
     for row in summary["per_task"].values():
         assert row["trials"] == 1
     assert summary["execution"]["transition_threshold"] == threshold     # the checkpoint's own
+    assert summary["trials_run_now"] == 5 and summary["trial_wall_time_s_sum"] > 0
     episodes = [json.loads(line) for line in (ev / "episodes.jsonl").read_text().splitlines()]
     assert all(e["seed"] >= 1_000_000 for e in episodes)
     assert all("routing" in e["details"] for e in episodes)      # the MoE's gates were logged
