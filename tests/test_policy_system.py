@@ -180,3 +180,13 @@ def test_transition_threshold_is_validated_and_reaches_the_supervisor(tmp_path):
     run_episode("press_bottle", 1_000_000, policy=loaded, time_limit_s=0.2,
                 on_step=lambda t, parts: seen.append(parts["supervisor"]._threshold))
     assert seen and set(seen) == {0.55}
+
+
+@pytest.mark.parametrize("variant, counted", [("forcevla2", True), ("pi0", False)])
+def test_subtasks_are_counted_only_for_policies_that_drive_the_supervisor(tmp_path, variant, counted):
+    from fvla_drake.policy_runtime import LoadedPolicy
+    from fvla_drake.tasks.runner import run_episode
+    torch.manual_seed(0)
+    policy = build_policy(tiny_config(variant), prompts=[PROMPT]).eval()
+    r = run_episode("press_bottle", 1_000_000, policy=LoadedPolicy("tiny", tmp_path, policy), time_limit_s=0.2)
+    assert (r.summary["subtasks_completed"] == 0) if counted else (r.summary["subtasks_completed"] is None)

@@ -228,7 +228,9 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
         "perturb": perturb, "success": bool(outcome.success), "failure": outcome.failure,
         "sim_time_s": round(float(context.get_time()), 3), "wall_time_s": round(wall, 3),
         "max_force_N": round(max_force, 3),
-        "subtasks_completed": int(min(supervisor.GetOutputPort("subtask_index").Eval(sup_ctx)[0], len(task.subtasks))),
+        # a policy without a transition head never advances the supervisor: nothing to count
+        "subtasks_completed": (int(min(supervisor.GetOutputPort("subtask_index").Eval(sup_ctx)[0], len(task.subtasks)))
+                               if _advances_subtasks(policy) else None),
         "subtasks_total": len(task.subtasks),
         "details": outcome.details,
     }
@@ -238,6 +240,15 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
     return EpisodeResult(summary=summary, frames=recorder.frames if recorder else None,
                          force_log=(times, wrench), html=html_path, instance=instance,
                          gates_trace=np.array(gates_trace) if gates_trace else None)
+
+
+def _advances_subtasks(policy) -> bool:
+    """Whether the agent drives the force-prompt supervisor: the demonstrators and the learned
+    variants that predict s_t (pi0 and the other baselines without the head do not)."""
+    if isinstance(policy, str):
+        return True
+    config = getattr(getattr(policy, "policy", None), "config", None)
+    return bool(getattr(config, "predict_transition", True))
 
 
 CONTACT_FORCE_N = 2.0
