@@ -41,16 +41,13 @@ def check_trial(seed: int, policy, time_limit_s: float, noise_sigma_m: float = 0
     from fvla_drake.tasks.runner import run_episode
 
     cfg = get_task("assemble_gears").cfg
-    rest_z = cfg.gear_thickness / 2
-    state = {"close": None, "max_z": -1.0}
+    state = {"close": None}
 
     def on_step(t: float, parts: dict) -> None:
         st, ctx, station = parts["station_system"], parts["context"], parts["station"]
         sc = st.GetMyContextFromRoot(ctx)
-        X_WG = st.GetOutputPort("body_poses").Eval(sc)[int(station.plant.GetBodyByName("gear").index())]
-        p_WG = X_WG.translation()
-        state["max_z"] = max(state["max_z"], float(p_WG[2]))
         if state["close"] is None and float(st.GetInputPort("gripper_command").Eval(sc)[0]) < cfg.grip_open_m / 2:
+            p_WG = st.GetOutputPort("body_poses").Eval(sc)[int(station.plant.GetBodyByName("gear").index())].translation()
             p_WE = np.asarray(st.GetOutputPort("ee_pose").Eval(sc))[:3]
             state["close"] = (float(t), float(np.linalg.norm(p_WE[:2] - p_WG[:2])), float(p_WE[2]),
                               p_WE[:2].round(4).tolist(), p_WG[:2].round(4).tolist())
@@ -67,7 +64,8 @@ def check_trial(seed: int, policy, time_limit_s: float, noise_sigma_m: float = 0
         "z_tcp_mm": None if close is None else round(close[2] * 1e3, 1),
         "p_WE_xy": None if close is None else close[3],          # where the TCP was (m)
         "p_WG_xy": None if close is None else close[4],          # where the gear was (m)
-        "lifted": bool(state["max_z"] - rest_z >= cfg.lifted_height_m),
+        # the task monitor tracks the gear's highest lift (its `gear_not_lifted` rule)
+        "lifted": bool(r.summary["details"]["max_lift_mm"] >= cfg.lifted_height_m * 1e3),
         "overload": r.summary["failure"] == "overload",
     }
 
