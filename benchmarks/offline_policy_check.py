@@ -56,7 +56,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from fvla_drake.data.reader import LeRobotV3Dataset
+    from fvla_drake.data.reader import LeRobotV3Dataset, collate_samples
     from fvla_drake.policy import load_pretrained
 
     from fvla_drake.policy_runtime import read_execution
@@ -94,8 +94,7 @@ def main(argv=None) -> int:
         for k in range(0, len(frames), args.batch):
             idx = frames[k:k + args.batch]
             samples = [ds[i] for i in idx]
-            batch = {key: (torch.stack([s[key] for s in samples]) if isinstance(samples[0][key], torch.Tensor)
-                           else [s[key] for s in samples]) for key in samples[0]}
+            batch = collate_samples(samples)
             with torch.no_grad():
                 out = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(args.seed + k))
             for j, i in enumerate(idx):

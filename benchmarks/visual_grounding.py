@@ -40,12 +40,6 @@ from pathlib import Path
 import numpy as np
 
 
-def _batch(samples: list[dict]):
-    import torch
-    return {k: (torch.stack([s[k] for s in samples]) if isinstance(samples[0][k], torch.Tensor) else [s[k] for s in samples])
-            for k in samples[0]}
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", nargs="?", default="forcevla2", help="checkpoint dir or shipped name")
@@ -65,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from fvla_drake.data.reader import LeRobotV3Dataset
+    from fvla_drake.data.reader import LeRobotV3Dataset, collate_samples
     from fvla_drake.policy import load_pretrained
     from fvla_drake.policy_runtime import resolve_checkpoint
 
@@ -88,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def targets(samples, starts, steps) -> np.ndarray:
         with torch.no_grad():
-            out = policy.predict_action_chunk(_batch(samples), generator=torch.Generator().manual_seed(args.seed))
+            out = policy.predict_action_chunk(collate_samples(samples), generator=torch.Generator().manual_seed(args.seed))
         a = out["action"].numpy()
         return starts + np.array([a[j, steps[j], :3] for j in range(len(samples))])
 
@@ -165,6 +159,8 @@ RIDGE_LAMBDAS = (1e1, 1e2, 1e3, 1e4, 1e5)
 def feature_probe(policy, ds, grasps, folds: int = 5, batch: int = 25) -> dict:
     """Median cross-validated error (mm) of a ridge regression from first-frame features to the event position."""
     import torch
+
+    from fvla_drake.data.reader import collate_samples
     y = np.array([g for *_, g in grasps])
     feats: dict[str, list] = {"cnn_all_views": [], "cnn_static_views": [], "cnn_wrist_view": [], "vlm_visual": []}
     names = list(policy.config.camera_names)
@@ -173,7 +169,7 @@ def feature_probe(policy, ds, grasps, folds: int = 5, batch: int = 25) -> dict:
     for k in range(0, len(grasps), batch):
         samples = [ds[lo] for lo, _, _ in grasps[k:k + batch]]
         with torch.no_grad():
-            inputs = policy.processor.prepare_inputs(_batch(samples))
+            inputs = policy.processor.prepare_inputs(collate_samples(samples))
             b, v = inputs.images.shape[:2]
             z = policy.model.vision(inputs.images.flatten(0, 1)).view(b, v, -1, policy.config.vlm_width)
             e, _ = policy.model.run_vlm(inputs)

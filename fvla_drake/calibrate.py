@@ -101,13 +101,14 @@ def predict_all(policy, ds, batch_size: int = 64, progress: bool = True) -> np.n
     import torch
     from tqdm import tqdm
 
+    from fvla_drake.data.reader import collate_samples
+
     out = np.zeros(len(ds), dtype=np.float32)
     keys = None
     for k in tqdm(range(0, len(ds), batch_size), desc="s_t", disable=not progress, file=sys.stderr):
         samples = [ds[i] for i in range(k, min(k + batch_size, len(ds)))]
         keys = keys or [key for key in samples[0] if key not in ("action", "action_is_pad")]
-        batch = {key: (torch.stack([s[key] for s in samples]) if isinstance(samples[0][key], torch.Tensor)
-                       else [s[key] for s in samples]) for key in keys}
+        batch = collate_samples(samples, keys)
         with torch.no_grad():
             out[k:k + len(samples)] = policy.predict_transition(batch)["transition"].numpy()
     return out

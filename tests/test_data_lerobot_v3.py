@@ -30,7 +30,7 @@ from fvla_drake.data.lerobot_v3 import (
     numeric_stats,
 )
 from fvla_drake.data.quaternion import quat_canonical, quat_mul
-from fvla_drake.data.reader import LeRobotV3Dataset
+from fvla_drake.data.reader import LeRobotV3Dataset, collate_samples
 from fvla_drake.data.synthetic import make_synthetic_episode
 from fvla_drake.data.video import VideoConfig, decode_video, encode_video
 
@@ -251,6 +251,21 @@ def test_memmap_cache_matches_lru_and_collates(reference, dataset, tmp_path):
     batch = next(iter(torch.utils.data.DataLoader(mm2, batch_size=4, shuffle=True)))
     assert tuple(batch["observation.images.left"].shape) == (4, 3, *IMAGE)
     assert tuple(batch["action"].shape) == (4, CHUNK_SIZE, 14) and len(batch["task"]) == 4
+
+
+def test_collate_samples_matches_the_dataloader(dataset):
+    samples = [dataset[i] for i in (0, 3, 5)]
+    loader = next(iter(torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, [0, 3, 5]), batch_size=3)))
+    batch = collate_samples(samples)
+    assert set(batch) == set(loader)
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            assert torch.equal(v, loader[k]), k
+        else:
+            assert list(v) == list(loader[k]), k
+    assert set(collate_samples(samples, ["action", "task"])) == {"action", "task"}
+    with pytest.raises(ValueError, match="no samples"):
+        collate_samples([])
 
 
 def test_transform_is_seeded_per_index(reference):

@@ -20,6 +20,7 @@ _EXPORTS = {
     "VideoConfig": "fvla_drake.data.video",
     "LeRobotV3Dataset": "fvla_drake.data.reader",
     "reexpress_action_chunk": "fvla_drake.data.reader",
+    "collate_samples": "fvla_drake.data.reader",
     "ImageAugmentation": "fvla_drake.data.augment",
     "augment_images": "fvla_drake.data.augment",
     "segment_skills": "fvla_drake.data.stats",

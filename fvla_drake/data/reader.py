@@ -111,6 +111,15 @@ def reexpress_action_chunk(
     return out.astype(np.float32)
 
 
+def collate_samples(samples: list[dict], keys: list[str] | None = None) -> dict:
+    """A batch from dataset samples: tensors stacked on a new leading dim, anything else (the
+    task prompt, the episode's task name) kept as a list. `keys` picks a subset (default: all)."""
+    if not samples:
+        raise ValueError("collate_samples: no samples")
+    return {k: (torch.stack([s[k] for s in samples]) if isinstance(samples[0][k], torch.Tensor)
+                else [s[k] for s in samples]) for k in (keys if keys is not None else samples[0])}
+
+
 class LeRobotV3Dataset(Dataset):
     """Random-access training samples of a finalized dataset (see the module docstring).
 
