@@ -51,7 +51,9 @@ and pi0 on the same evaluation seed per task, ForceVLA2's routing weights over e
 `report` writes `RESULTS/<experiment>/table.md` (the paper's layout, our numbers beside the
 paper's real-robot ones where it has them), `summary.json`, `success.png` (success per task and
 method) and, for the main table, the MoE routing weights (free space vs contact) from the logged
-gates of ForceVLA2's evaluation episodes.
+gates of ForceVLA2's evaluation episodes. It also copies each evaluated run's training config,
+model config, calibrated execution settings and loss curve into
+`RESULTS/<experiment>/configs/<run>/` (runs/ is not committed).
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -328,7 +331,28 @@ class Sweep:
             if not rows:
                 continue
             out[name] = write_report(self.results / name, exp, rows, self.steps(exp), self.trials)
+            self.copy_configs(exp, [ev for ev, _ in rows])
         return out
+
+    def copy_configs(self, exp: Experiment, evaluations: list[Evaluation]) -> list[Path]:
+        """RESULTS/<experiment>/configs/<run>/: each evaluated run's training config (`train.json`:
+        command, data, steps, batch, schedule, seed), model config (`policy.json`), execution
+        settings with the calibrated threshold (`execution.json`, runs with a transition head) and
+        loss curve (`loss.png`), copied from RUNS so that results/ says what made each row (runs/
+        is not committed). Runs not on this machine are left out; returns the folders written."""
+        copies = {"config.json": "train.json", "final/config.json": "policy.json",
+                  "final/execution.json": "execution.json", "loss.png": "loss.png"}
+        written = []
+        for run in dict.fromkeys(self.run_dir(ev.variant, self.steps(exp), exp.data) for ev in evaluations):
+            if not (run / "final").is_dir():
+                continue
+            dest = self.results / exp.name / "configs" / run.name
+            dest.mkdir(parents=True, exist_ok=True)
+            for src, name in copies.items():
+                if (run / src).is_file():
+                    shutil.copyfile(run / src, dest / name)
+            written.append(dest)
+        return written
 
     def update_readme(self, readme: Path, summary: dict) -> bool:
         """Rewrites the README's main-table block (between README_BEGIN and README_END) from the

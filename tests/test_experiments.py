@@ -111,6 +111,26 @@ def test_report_tabulates_rows_and_routing(tmp_path):
     assert s.report(["injection"]) == {}  # nothing evaluated: no table
 
 
+def test_report_copies_each_evaluated_runs_configs_into_results(tmp_path):
+    s = sweep(tmp_path)
+    run = tmp_path / "runs/forcevla2-30000"
+    (run / "final").mkdir(parents=True)
+    (run / "config.json").write_text('{"train": {"steps": 30000}}')
+    (run / "final/config.json").write_text('{"variant": "forcevla2"}')
+    (run / "final/execution.json").write_text('{"execution": {"transition_threshold": 0.9}}')
+    fake_summary(tmp_path / "results/main_table/eval/forcevla2", ["press_bottle"], 0.9)
+    fake_summary(tmp_path / "results/main_table/eval/pi0", ["press_bottle"], 0.2)  # its run is not here
+    s.report(["main_table"])
+    dest = tmp_path / "results/main_table/configs"
+    assert sorted(p.name for p in dest.iterdir()) == ["forcevla2-30000"]
+    assert sorted(p.name for p in (dest / "forcevla2-30000").iterdir()) == ["execution.json", "policy.json", "train.json"]
+    assert json.loads((dest / "forcevla2-30000/train.json").read_text())["train"]["steps"] == 30000
+    # FP + ME + CM is forcevla2's run (the sweep's ablation budget defaults to 30k): its folder; the
+    # other rows' runs are not here
+    assert [p.name for p in s.copy_configs(EXPERIMENTS["fp_me_cm"], list(EXPERIMENTS["fp_me_cm"].evaluations))] \
+        == ["forcevla2-30000"]
+
+
 def test_cli_errors_exit_2(tmp_path, capsys):
     assert main(["plan", "--only", "main_table,nope"]) == 2
     assert "unknown experiment(s) nope" in capsys.readouterr().err
