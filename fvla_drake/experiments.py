@@ -317,6 +317,10 @@ class Sweep:
                         f"{time.perf_counter() - t0:.0f} s\n{shlex.join(_portable(cmd))}\n")
             if rc != 0:
                 raise ExperimentError(f"[{name}] exit {rc}: {shlex.join(cmd)} (rerun the sweep to resume)")
+            if "fvla_drake.eval" in cmd:
+                # each finished evaluation updates its experiment's table, so results/ grows with the
+                # sweep instead of appearing only when the whole sweep (hours) is done
+                self.report([name])
 
     # ------------------------------------------------------------------ report
     def report(self, names: list[str]) -> dict:

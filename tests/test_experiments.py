@@ -227,3 +227,30 @@ def test_corrective_data_is_generated_first_then_trained_on_in_its_own_runs(tmp_
     assert not any("fvla_drake.data.generate" in c for _, c in s.plan(["corrective_data"]))
     # the reference tables never train on it
     assert all("dart" not in " ".join(c) for _, c in s.plan(["main_table", "robustness"]))
+
+
+def test_run_reports_each_experiment_as_soon_as_an_evaluation_finishes(tmp_path, monkeypatch):
+    import fvla_drake.experiments as ex
+    s = sweep(tmp_path, ablation_steps=100, variants=("forcevla2", "pi0"), dev_data=tmp_path / "dev")
+    table = tmp_path / "results/main_table_short/table.md"
+    seen = []
+
+    def fake_call(cmd):
+        seen.append((cmd[2], table.is_file() and table.read_text()))
+        out = Path(cmd[cmd.index("--out") + 1]) if "--out" in cmd else None
+        if cmd[2] == "fvla_drake.train":
+            (out / "final").mkdir(parents=True)
+        elif cmd[2] == "fvla_drake.calibrate":
+            (Path(cmd[3]) / "execution.json").write_text('{"execution": {}}')
+        elif cmd[2] == "fvla_drake.eval":
+            fake_summary(out, ["press_bottle"], 0.5 if "forcevla2" in str(out) else 0.1)
+        return 0
+
+    monkeypatch.setattr(ex.subprocess, "call", fake_call)
+    s.run(["main_table_short"])
+    assert [c for c, _ in seen] == ["fvla_drake.train", "fvla_drake.calibrate", "fvla_drake.eval",
+                                    "fvla_drake.train", "fvla_drake.eval"]
+    # pi0's training started with ForceVLA2's row already in the table; pi0's row was added after its eval
+    assert seen[3][1] and "| ForceVLA2 | 50.0 |" in seen[3][1] and "π0" not in seen[3][1]
+    assert "| π0 | 10.0 |" in table.read_text()
+    assert (tmp_path / "results/main_table_short/configs/forcevla2-100").is_dir()
