@@ -383,10 +383,12 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
     """table.md, summary.json and success.png of one experiment from its evaluations."""
     tasks = [t for t in TASK_COLUMNS if any(t in s["per_task"] for _, s in rows)]
     main = exp.paper == "Tab. 1"          # the paper's real-robot numbers beside ours
-    head = "| Method | " + " | ".join(TASK_COLUMNS[t] for t in tasks) + " | Avg. | overload |"
+    # an average only where a row spans several tasks (the robustness rows are one task each)
+    with_avg = any(len(s["per_task"]) > 1 for _, s in rows)
+    head = "| Method | " + " | ".join(TASK_COLUMNS[t] for t in tasks) + (" | Avg." if with_avg else "") + " | overload |"
     if main:
         head += " paper (real robot) Avg. |"
-    lines = [head, "|---|" + "---|" * (len(tasks) + 2 + int(main))]
+    lines = [head, "|---|" + "---|" * (len(tasks) + 1 + int(with_avg) + int(main))]
     summary = {"experiment": exp.name, "paper": exp.paper, "steps": steps, "trials_per_task": trials,
                "rows": {}}
     for ev, s in rows:
@@ -396,7 +398,9 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
             cells.append("-" if r is None else f"{100 * r:.1f}")
         avg = s.get("average_success_rate")
         name = row_name(ev)
-        line = f"| {name} | " + " | ".join(cells) + f" | {'-' if avg is None else f'{100 * avg:.1f}'} | {s.get('overload_failures', 0)} |"
+        if with_avg:
+            cells.append("-" if avg is None else f"{100 * avg:.1f}")
+        line = f"| {name} | " + " | ".join(cells) + f" | {s.get('overload_failures', 0)} |"
         if main:
             line += f" {PAPER_MAIN_TABLE.get(ev.variant, '-')} |"
         lines.append(line)
@@ -430,7 +434,7 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "table.md").write_text("\n".join(text) + "\n")
     (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    plot_success(folder / "success.png", exp, rows, tasks)
+    plot_success(folder / "success.png", exp, rows, tasks, with_avg)
     return summary
 
 
@@ -552,21 +556,28 @@ def routing_table(episodes_jsonl: Path) -> dict:
     return out
 
 
-def plot_success(path: Path, exp: Experiment, rows: list[tuple[Evaluation, dict]], tasks: list[str]) -> None:
+def plot_success(path: Path, exp: Experiment, rows: list[tuple[Evaluation, dict]], tasks: list[str],
+                 with_avg: bool = True) -> None:
+    """Success bars per task (and the average when `with_avg`); a task a row did not evaluate
+    gets no bar (not a zero)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
     fig, ax = plt.subplots(figsize=(max(6, 1.4 * (len(tasks) + 1)), 3.2))
-    cols = tasks + ["avg"]
+    cols = tasks + (["avg"] if with_avg else [])
     width = 0.8 / max(len(rows), 1)
     for i, (ev, s) in enumerate(rows):
-        vals = [100 * (s["per_task"].get(t, {}).get("success_rate") or 0.0) for t in tasks]
-        vals.append(100 * (s.get("average_success_rate") or 0.0))
+        rates = [s["per_task"].get(t, {}).get("success_rate") for t in tasks]
+        if with_avg:
+            rates.append(s.get("average_success_rate"))
+        vals = [np.nan if r is None else 100 * r for r in rates]
         label = row_name(ev)
-        ax.bar(np.arange(len(cols)) + i * width - 0.4 + width / 2, vals, width, label=label)
-    ax.set_xticks(np.arange(len(cols)), [TASK_COLUMNS.get(t, t) for t in tasks] + ["Avg."])
+        bars = ax.bar(np.arange(len(cols)) + i * width - 0.4 + width / 2, vals, width, label=label)
+        # the value on each bar, so that a 0 % bar is seen as a measured zero, not a missing one
+        ax.bar_label(bars, labels=["" if np.isnan(v) else f"{v:.0f}" for v in vals], fontsize=6)
+    ax.set_xticks(np.arange(len(cols)), [TASK_COLUMNS.get(t, t) for t in tasks] + (["Avg."] if with_avg else []))
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 100)
     ax.set_title(f"{exp.name} ({exp.paper}) in simulation")

@@ -254,3 +254,14 @@ def test_run_reports_each_experiment_as_soon_as_an_evaluation_finishes(tmp_path,
     assert seen[3][1] and "| ForceVLA2 | 50.0 |" in seen[3][1] and "π0" not in seen[3][1]
     assert "| π0 | 10.0 |" in table.read_text()
     assert (tmp_path / "results/main_table_short/configs/forcevla2-100").is_dir()
+
+
+def test_rows_of_one_task_each_get_no_average_column(tmp_path):
+    s = sweep(tmp_path)
+    fake_summary(tmp_path / "results/robustness/eval/forcevla2-base_drop", ["press_bottle"], 0.9)
+    fake_summary(tmp_path / "results/robustness/eval/forcevla2-vase_rotate", ["clean_vase"], 0.05)
+    s.report(["robustness"])
+    table = (tmp_path / "results/robustness/table.md").read_text()
+    assert "| Method | Press bottle | Clean vase | overload |" in table
+    assert "| ForceVLA2 (base_drop) | 90.0 | - | 2 |" in table
+    assert "Avg." not in table
