@@ -81,9 +81,16 @@ PAPER_MAIN_TABLE_PER_TASK = {
 PAPER_MAIN_TABLE = {v: round(sum(r) / len(r), 1) for v, r in PAPER_MAIN_TABLE_PER_TASK.items()}
 """The paper's real-robot averages (its Avg. column: 66.0, 18.0, 31.0, 16.0, 17.0, 35.0), shown
 beside ours and never mixed with them."""
-README_BEGIN = "<!-- experiments:main_table -->"
-README_END = "<!-- /experiments:main_table -->"
-"""`report` rewrites the README between these two lines (and nothing else) with the main table."""
+README_TABLES = ("main_table", "main_table_short")
+"""The experiments whose table `report` writes into the README (the paper's Tab. 1 layout)."""
+
+
+def readme_markers(name: str) -> tuple[str, str]:
+    """`report` rewrites the README between these two lines (and nothing else) with the table."""
+    return f"<!-- experiments:{name} -->", f"<!-- /experiments:{name} -->"
+
+
+README_BEGIN, README_END = readme_markers("main_table")
 ROW_NAMES = {
     "pi0": "π0", "pi05": "π0.5", "acp": "ACP", "pi0_f": "π0 w/ F", "forcevla": "ForceVLA",
     "forcevla2": "ForceVLA2", "fp": "FP", "fp_me": "FP + ME", "fp_me_cm": "FP + ME + CM",
@@ -358,18 +365,19 @@ class Sweep:
             written.append(dest)
         return written
 
-    def update_readme(self, readme: Path, summary: dict) -> bool:
-        """Rewrites the README's main-table block (between README_BEGIN and README_END) from the
-        main table's summary; False (README untouched) when the README has no such block."""
+    def update_readme(self, readme: Path, summary: dict, name: str = "main_table") -> bool:
+        """Rewrites the README's block of experiment `name` (between its `readme_markers`) from
+        its summary; False (README untouched) when the README has no such block."""
         if not readme.is_file():
             return False
         text = readme.read_text()
-        if README_BEGIN not in text or README_END not in text:
+        begin, end = readme_markers(name)
+        if begin not in text or end not in text:
             return False
-        head, rest = text.split(README_BEGIN, 1)
-        _, tail = rest.split(README_END, 1)
-        block = readme_block(summary, (self.results / "main_table").as_posix())
-        readme.write_text(head + README_BEGIN + "\n" + block + README_END + tail)
+        head, rest = text.split(begin, 1)
+        _, tail = rest.split(end, 1)
+        block = readme_block(summary, (self.results / name).as_posix(), name)
+        readme.write_text(head + begin + "\n" + block + end + tail)
         return True
 
 
@@ -468,9 +476,10 @@ def failure_table(rows: list[tuple[Evaluation, dict]]) -> list[str]:
     return lines
 
 
-def readme_block(summary: dict, folder: str) -> str:
-    """The README's main table: our simulation success per task with the paper's real-robot
-    number in parentheses, the averages side by side, and the overload failures."""
+def readme_block(summary: dict, folder: str, name: str = "main_table") -> str:
+    """The README's main table (of experiment `name`: the paper's budget or the common short
+    one): our simulation success per task with the paper's real-robot number in parentheses, the
+    averages side by side, and the overload failures."""
     tasks = list(TASK_COLUMNS)
     lines = [f"Simulation: {summary['trials_per_task']} trials per task on held-out seeds, "
              f"{summary['steps']} training steps per method, written by "
@@ -480,7 +489,7 @@ def readme_block(summary: dict, folder: str) -> str:
              "| Method | " + " | ".join(TASK_COLUMNS[t] for t in tasks)
              + " | Avg. (sim) | Avg. (paper, real) | overload failures (sim) |",
              "|---|" + "---|" * (len(tasks) + 3)]
-    order = [ev.variant for ev in EXPERIMENTS["main_table"].evaluations if ev.variant in summary["rows"]]
+    order = [ev.variant for ev in EXPERIMENTS[name].evaluations if ev.variant in summary["rows"]]
     for v in order:
         r = summary["rows"][v]
         paper = PAPER_MAIN_TABLE_PER_TASK.get(v)
@@ -648,8 +657,9 @@ def main(argv: list[str] | None = None) -> int:
             reports = sweep.report(names)
             for name, s in reports.items():
                 print(f"{name}: {len(s['rows'])} rows -> {args.results / name / 'table.md'}")
-            if "main_table" in reports and args.readme is not None and sweep.update_readme(args.readme, reports["main_table"]):
-                print(f"main_table -> {args.readme} (between {README_BEGIN} and {README_END})")
+            for name in README_TABLES:
+                if name in reports and args.readme is not None and sweep.update_readme(args.readme, reports[name], name):
+                    print(f"{name} -> {args.readme} (between {' and '.join(readme_markers(name))})")
     except ExperimentError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -265,3 +265,21 @@ def test_rows_of_one_task_each_get_no_average_column(tmp_path):
     assert "| Method | Press bottle | Clean vase | overload |" in table
     assert "| ForceVLA2 (base_drop) | 90.0 | - | 2 |" in table
     assert "Avg." not in table
+
+
+def test_report_fills_the_readme_block_of_each_main_table_with_its_own_rows(tmp_path):
+    from fvla_drake.experiments import readme_markers
+    fake_summary(tmp_path / "results/main_table/eval/forcevla2", ["press_bottle"], 0.9)
+    fake_summary(tmp_path / "results/main_table_short/eval/forcevla2", ["press_bottle"], 0.6)
+    fake_summary(tmp_path / "results/main_table_short/eval/acp", ["press_bottle"], 0.3)
+    (b1, e1), (b2, e2) = readme_markers("main_table"), readme_markers("main_table_short")
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{b1}\nold\n{e1}\nbetween\n{b2}\nold\n{e2}\n")
+    assert main(["report", "--only", "main_table,main_table_short", "--results", str(tmp_path / "results"),
+                 "--ablation-steps", "10000", "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    full = text.split(b1)[1].split(e1)[0]
+    short = text.split(b2)[1].split(e2)[0]
+    assert "| ForceVLA2 | 90.0 (80.0) |" in full and "ACP" not in full and "30000 training steps" in full
+    assert "| ForceVLA2 | 60.0 (80.0) |" in short and "| ACP | 30.0 (25.0) |" in short
+    assert "10000 training steps" in short and "\nbetween\n" in text and "old" not in text
