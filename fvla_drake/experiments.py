@@ -391,8 +391,9 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
     """table.md, summary.json and success.png of one experiment from its evaluations."""
     tasks = [t for t in TASK_COLUMNS if any(t in s["per_task"] for _, s in rows)]
     main = exp.paper == "Tab. 1"          # the paper's real-robot numbers beside ours
-    # an average only where a row spans several tasks (the robustness rows are one task each)
-    with_avg = any(len(s["per_task"]) > 1 for _, s in rows)
+    # an average only where the experiment defines rows over several tasks (the robustness rows
+    # are one task each); from the definition, so a partial summary cannot drop the column
+    with_avg = any(ev.tasks is None or len(ev.tasks) > 1 for ev in exp.evaluations)
     head = "| Method | " + " | ".join(TASK_COLUMNS[t] for t in tasks) + (" | Avg." if with_avg else "") + " | overload |"
     if main:
         head += " paper (real robot) Avg. |"
