@@ -231,12 +231,16 @@ def test_corrective_data_is_generated_first_then_trained_on_in_its_own_runs(tmp_
 
 def test_run_reports_each_experiment_as_soon_as_an_evaluation_finishes(tmp_path, monkeypatch):
     import fvla_drake.experiments as ex
-    s = sweep(tmp_path, ablation_steps=100, variants=("forcevla2", "pi0"), dev_data=tmp_path / "dev")
+    begin, end = ex.readme_markers("main_table_short")
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{begin}\nold\n{end}\n")
+    s = sweep(tmp_path, ablation_steps=100, variants=("forcevla2", "pi0"), dev_data=tmp_path / "dev",
+              readme=readme)
     table = tmp_path / "results/main_table_short/table.md"
     seen = []
 
     def fake_call(cmd):
-        seen.append((cmd[2], table.is_file() and table.read_text()))
+        seen.append((cmd[2], table.is_file() and table.read_text(), readme.read_text()))
         out = Path(cmd[cmd.index("--out") + 1]) if "--out" in cmd else None
         if cmd[2] == "fvla_drake.train":
             (out / "final").mkdir(parents=True)
@@ -248,11 +252,14 @@ def test_run_reports_each_experiment_as_soon_as_an_evaluation_finishes(tmp_path,
 
     monkeypatch.setattr(ex.subprocess, "call", fake_call)
     s.run(["main_table_short"])
-    assert [c for c, _ in seen] == ["fvla_drake.train", "fvla_drake.calibrate", "fvla_drake.eval",
+    assert [c for c, _, _ in seen] == ["fvla_drake.train", "fvla_drake.calibrate", "fvla_drake.eval",
                                     "fvla_drake.train", "fvla_drake.eval"]
     # pi0's training started with ForceVLA2's row already in the table; pi0's row was added after its eval
     assert seen[3][1] and "| ForceVLA2 | 50.0 |" in seen[3][1] and "π0" not in seen[3][1]
     assert "| π0 | 10.0 |" in table.read_text()
+    # and so did the README's block of the table, between its markers only
+    assert "| ForceVLA2 | 50.0 (80.0) |" in seen[3][2] and "old" not in seen[3][2]
+    assert "| π0 | 10.0 (35.0) |" in readme.read_text() and readme.read_text().startswith("intro\n")
     assert (tmp_path / "results/main_table_short/configs/forcevla2-100").is_dir()
 
 
