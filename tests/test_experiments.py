@@ -290,3 +290,39 @@ def test_report_fills_the_readme_block_of_each_main_table_with_its_own_rows(tmp_
     assert "| ForceVLA2 | 90.0 (80.0) |" in full and "ACP" not in full and "30000 training steps" in full
     assert "| ForceVLA2 | 60.0 (80.0) |" in short and "| ACP | 30.0 (25.0) |" in short
     assert "10000 training steps" in short and "\nbetween\n" in text and "old" not in text
+
+
+def test_generate_data_makes_missing_datasets_first_and_only_when_asked(tmp_path, capsys):
+    dev = tmp_path / "dev"
+    s = sweep(tmp_path, main_steps=300, dev_data=dev, generate_data=True)
+    plan = [c for _, c in s.plan(["main_table"])]
+    gens = plan[:2]
+    assert all("fvla_drake.data.generate" in c for c in gens)
+    assert [c[c.index("--out") + 1] for c in gens] == [str(tmp_path / "ds"), str(dev)]
+    assert [c[c.index("--episodes-per-task") + 1] for c in gens] == ["200", "10"]
+    assert [c[c.index("--seed") + 1] for c in gens] == ["0", "500000"]
+    assert not any("--action-noise" in c or "--resume" in c for c in gens)
+    assert "fvla_drake.train" in plan[2]
+    # an interrupted generation resumes; a complete one is skipped
+    (tmp_path / "ds" / "meta").mkdir(parents=True)
+    assert "--resume" in s.plan(["main_table"])[0][1]
+    (tmp_path / "ds" / "meta" / "generation_log.jsonl").write_text("{}\n")
+    (dev / "meta").mkdir(parents=True)
+    (dev / "meta" / "generation_log.jsonl").write_text("{}\n")
+    assert not any("fvla_drake.data.generate" in c for _, c in s.plan(["main_table"]))
+    # without the flag nothing is generated, and a missing dataset is an error that says what to do
+    s.generate_data = False
+    (tmp_path / "ds" / "meta" / "generation_log.jsonl").unlink()
+    assert not any("fvla_drake.data.generate" in c for _, c in s.plan(["main_table"]))
+    assert main(["plan", "--data", str(tmp_path / "missing")]) == 2
+    assert "--generate-data" in capsys.readouterr().err
+    # with it, a folder that is neither a dataset nor an interrupted generation is refused
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    assert main(["plan", "--data", str(other), "--generate-data"]) == 2
+    assert "will not write into it" in capsys.readouterr().err
+    assert main(["plan", "--data", str(tmp_path / "missing"), "--generate-data", "--runs", str(tmp_path / "runs"),
+                 "--results", str(tmp_path / "results"), "--only", "main_table"]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].startswith("[main_table] python -m fvla_drake.data.generate")
