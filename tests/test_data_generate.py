@@ -235,6 +235,34 @@ def test_recycled_workers_write_the_same_dataset(reference, tmp_path, monkeypatc
     assert tree(out) == ref_tree
 
 
+def _worker_pid(job):
+    """A job for `_run_pool`'s own test: which worker process ran it."""
+    return {"job": job, "pid": os.getpid(), "skipped": True}
+
+
+def test_pool_replaces_its_workers_by_waves_and_does_not_hang(monkeypatch):
+    """Five jobs on one worker, at most two per worker: three fresh workers, every job run once.
+    `ProcessPoolExecutor(max_tasks_per_child=2)` hangs here on Python 3.11 (CPython gh-115634),
+    which is how the full generation stopped after 50 episodes; a hang fails the test, not CI."""
+    import threading
+
+    import fvla_drake.data.generate as gen
+
+    monkeypatch.setattr(gen, "WORKER_MAX_EPISODES", 2)
+    out: dict = {}
+    t = threading.Thread(target=lambda: out.setdefault("r", gen._run_pool(
+        list(range(5)), workers=1, total=5, progress=False, fn=_worker_pid)), daemon=True)
+    t.start()
+    t.join(timeout=240)
+    assert not t.is_alive(), "the worker pool hung"
+    r = out["r"]
+    assert sorted(x["job"] for x in r) == [0, 1, 2, 3, 4]
+    per_pid: dict = {}
+    for x in r:
+        per_pid.setdefault(x["pid"], []).append(x["job"])
+    assert len(per_pid) == 3 and all(len(v) <= 2 for v in per_pid.values()) and os.getpid() not in per_pid
+
+
 def test_demonstrator_failing_every_seed_names_task_and_seeds(tmp_path, monkeypatch):
     import fvla_drake.tasks.runner as runner
     from fvla_drake.data.generate import EpisodeJob, GenerationError, default_spec, generate_episode

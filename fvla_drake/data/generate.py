@@ -61,7 +61,7 @@ from concurrent.futures import CancelledError, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -741,57 +741,70 @@ WORKER_MAX_EPISODES = 25
 (plant, VTK renderer, cameras) and some of it outlives the episode: the first full run grew each
 worker to 12 GB RSS over ~420 episodes (~28 MB per episode, measured with ps; the machine has
 24 GB), so a long run would have been killed for memory. Episodes are pure functions of their
-seeds (tests/test_determinism.py, tests/test_data_generate.py), so recycling changes no byte."""
+seeds (tests/test_determinism.py, tests/test_data_generate.py), so recycling changes no byte.
+
+Recycling is by waves (`_run_pool`): a fresh pool for every `workers * WORKER_MAX_EPISODES`
+episodes, not `ProcessPoolExecutor(max_tasks_per_child=...)`, which on Python 3.11-3.13 stops
+scheduling once a worker reaches its limit while tasks are queued (CPython gh-115634): the whole
+generation hung after the first 50 episodes, with no worker left and no error."""
 
 
-def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool) -> list[dict[str, Any]]:
-    """Run the jobs in a spawn process pool under a progress bar; first failure stops the rest
-    (episodes already running still finish and commit)."""
+def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool,
+              fn: Callable[[EpisodeJob], dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """Run the jobs (`fn`, default `generate_episode`) in spawn process pools under a progress bar;
+    first failure stops the rest (episodes already running still finish and commit). Each pool
+    runs at most `workers * WORKER_MAX_EPISODES` jobs, then a fresh one takes the next (the
+    memory bound of long runs, WORKER_MAX_EPISODES)."""
     from tqdm import tqdm
 
+    fn = generate_episode if fn is None else fn
     ctx = multiprocessing.get_context("spawn")
-    n_workers = min(workers, len(jobs))
+    n_workers = max(1, min(workers, len(jobs)))
+    wave = n_workers * max(1, WORKER_MAX_EPISODES)
     results: list[dict[str, Any]] = []
     error: BaseException | None = None
     bar = tqdm(total=total, initial=total - len(jobs), desc="episodes", unit="ep",
                disable=not progress, file=sys.stderr, dynamic_ncols=True)
-    executor = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx,
-                                   max_tasks_per_child=WORKER_MAX_EPISODES)
     try:
-        futures = {executor.submit(generate_episode, job): job for job in jobs}
-        for fut in as_completed(futures):
-            job = futures[fut]
+        for first in range(0, len(jobs), wave):
+            if error is not None:
+                break
+            executor = ProcessPoolExecutor(max_workers=min(n_workers, len(jobs) - first), mp_context=ctx)
             try:
-                r = fut.result()
-            except CancelledError:
-                continue
-            except BrokenProcessPool as exc:
-                if error is None:
-                    error = GenerationError(
-                        f"a worker process died while episodes were running (killed, or out of "
-                        f"memory?): {str(exc).rstrip('.')}; the committed episodes are kept, rerun with --resume")
-                continue
-            except Exception as exc:  # noqa: BLE001 - reported once, the rest cancelled
-                if error is None:
-                    if isinstance(exc, GenerationError):
-                        error = exc
-                    else:
-                        error = GenerationError(f"task {job.task_name}, episode {job.episode_in_task}: "
-                                                f"{type(exc).__name__}: {exc}")
-                        error.__cause__ = exc
-                    for other in futures:
-                        other.cancel()
-                continue
-            results.append(r)
-            bar.update(1)
-            if not r.get("skipped"):
-                bar.set_postfix_str(f"{r['task']} seed {r['seed']}", refresh=False)
-    except KeyboardInterrupt:
-        executor.shutdown(wait=False, cancel_futures=True)
-        raise
+                futures = {executor.submit(fn, job): job for job in jobs[first:first + wave]}
+                for fut in as_completed(futures):
+                    job = futures[fut]
+                    try:
+                        r = fut.result()
+                    except CancelledError:
+                        continue
+                    except BrokenProcessPool as exc:
+                        if error is None:
+                            error = GenerationError(
+                                f"a worker process died while episodes were running (killed, or out of "
+                                f"memory?): {str(exc).rstrip('.')}; the committed episodes are kept, rerun with --resume")
+                        continue
+                    except Exception as exc:  # noqa: BLE001 - reported once, the rest cancelled
+                        if error is None:
+                            if isinstance(exc, GenerationError):
+                                error = exc
+                            else:
+                                error = GenerationError(f"task {job.task_name}, episode {job.episode_in_task}: "
+                                                        f"{type(exc).__name__}: {exc}")
+                                error.__cause__ = exc
+                            for other in futures:
+                                other.cancel()
+                        continue
+                    results.append(r)
+                    bar.update(1)
+                    if not r.get("skipped"):
+                        bar.set_postfix_str(f"{r['task']} seed {r['seed']}", refresh=False)
+            except KeyboardInterrupt:
+                executor.shutdown(wait=False, cancel_futures=True)
+                raise
+            executor.shutdown(wait=True, cancel_futures=True)
     finally:
         bar.close()
-    executor.shutdown(wait=True, cancel_futures=True)
     if error is not None:
         raise error
     return results
