@@ -30,8 +30,9 @@ any failure is.
 Parallelism. A pool of K worker processes ("spawn" start method: pydrake and fork do not mix)
 each simulate, convert and commit whole episodes under pre-assigned episode indices
 (`episode_index_for(task position, e, N)`; tasks in the registry order of
-`fvla_drake.tasks.TASK_NAMES`, whatever order `--tasks` lists them in). The parent shows a tqdm
-bar, then calls `finalize()` and writes the generation log.
+`fvla_drake.tasks.TASK_NAMES`, whatever order `--tasks` lists them in); a fresh pool takes over
+every K x `WORKER_MAX_EPISODES` episodes (memory). The parent shows a tqdm bar, then calls
+`finalize()` and writes the generation log.
 
 Resume. `--resume` skips the committed episodes (the writer's records) and redoes any that were
 interrupted; the arguments must match the run being resumed (`.fvla/generate.json`). Without
