@@ -294,8 +294,9 @@ class Sweep:
 
     def plan(self, names: list[str]) -> list[tuple[str, list[str]]]:
         """(experiment, command) pairs still to run: each training once, each evaluation right
-        after the training it needs; ForceVLA2 and pi0 first (`PRIORITY`). With `variants`, only
-        the evaluations of those variants (and their trainings)."""
+        after the training it needs, and a training only where an evaluation still needs it;
+        ForceVLA2 and pi0 first (`PRIORITY`). With `variants`, only the evaluations of those
+        variants (and their trainings)."""
         todo, seen = [], set()
         if self.generate_data:
             for which in ("reference", "dev"):
@@ -313,21 +314,29 @@ class Sweep:
                 if cmd:
                     todo.append((name, cmd))
             for ev in order:
-                key = (self.trained_variant(ev.variant), self.steps(exp), exp.data)
-                if key not in seen:
-                    seen.add(key)
-                    for cmd in (self.train_command(ev.variant, self.steps(exp), exp.data),
-                                self.calibrate_command(ev.variant, self.steps(exp), exp.data)):
-                        if cmd:
-                            todo.append((name, cmd))
                 cmd = self.eval_command(exp, ev)
                 if cmd:
+                    # a run is trained (and calibrated) only for an evaluation still to do: a
+                    # finished row does not retrain on a machine that lost runs/
+                    self._need_run(todo, seen, name, ev.variant, self.steps(exp), exp.data)
                     todo.append((name, cmd))
                 if name == "main_table" and ev.variant == PRIORITY[-1]:
                     cmd = self.traces_command(exp)
                     if cmd:
+                        for v in PRIORITY:
+                            self._need_run(todo, seen, name, v, self.steps(exp), exp.data)
                         todo.append((name, cmd))
         return todo
+
+    def _need_run(self, todo: list, seen: set, name: str, variant: str, steps: int, data: str) -> None:
+        """Append the training and calibration of a run (once per sweep) that are not done."""
+        key = (self.trained_variant(variant), steps, data)
+        if key in seen:
+            return
+        seen.add(key)
+        for cmd in (self.train_command(variant, steps, data), self.calibrate_command(variant, steps, data)):
+            if cmd:
+                todo.append((name, cmd))
 
     # ------------------------------------------------------------------ running
     def run(self, names: list[str]) -> None:

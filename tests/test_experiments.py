@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from fvla_drake.experiments import EXPERIMENTS, ExperimentError, Sweep, main
+from fvla_drake.eval import TASK_COLUMNS
 from fvla_drake.policy.configuration import make_config
 
 
@@ -326,3 +327,27 @@ def test_generate_data_makes_missing_datasets_first_and_only_when_asked(tmp_path
                  "--results", str(tmp_path / "results"), "--only", "main_table"]) == 0
     out = capsys.readouterr().out
     assert out.splitlines()[0].startswith("[main_table] python -m fvla_drake.data.generate")
+
+
+def test_finished_rows_are_not_retrained_where_runs_are_gone(tmp_path):
+    """A machine that lost runs/ but has the committed results must not retrain finished rows:
+    only the rows still to evaluate are trained."""
+    s = sweep(tmp_path, ablation_steps=100)
+    for v in ("forcevla2", "pi0"):
+        fake_summary(tmp_path / "results/main_table_short/eval" / v, list(TASK_COLUMNS), 0.5)
+    plan = [c for _, c in s.plan(["main_table_short"])]
+    trained = [Path(c[c.index("--out") + 1]).name for c in plan if "fvla_drake.train" in c]
+    assert trained == ["pi05-100", "acp-100", "pi0_f-100", "forcevla-100"]
+    assert not any("fvla_drake.calibrate" in c for c in plan)
+    # the ablation table still needs forcevla2's and pi0's runs (its own rows), and trains each once
+    plan = [c for _, c in s.plan(["main_table_short", "fp_me_cm"])]
+    trained = [Path(c[c.index("--out") + 1]).name for c in plan if "fvla_drake.train" in c]
+    assert trained.count("forcevla2-100") == 1 and trained.count("pi0-100") == 1
+    # the traces need both main-budget runs even when both main rows are evaluated
+    s = sweep(tmp_path, main_steps=300)
+    for v in ("pi0", "pi05", "acp", "pi0_f", "forcevla", "forcevla2"):
+        fake_summary(tmp_path / "results/main_table/eval" / v, list(TASK_COLUMNS), 0.5)
+    plan = [c for _, c in s.plan(["main_table"])]
+    assert [Path(c[c.index("--out") + 1]).name for c in plan if "fvla_drake.train" in c] == \
+        ["forcevla2-300", "pi0-300"]
+    assert "fvla_drake.traces" in plan[-1]
