@@ -763,52 +763,61 @@ def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool,
     n_workers = max(1, min(workers, len(jobs)))
     wave = n_workers * max(1, WORKER_MAX_EPISODES)
     results: list[dict[str, Any]] = []
-    error: BaseException | None = None
+    error: GenerationError | None = None
     bar = tqdm(total=total, initial=total - len(jobs), desc="episodes", unit="ep",
                disable=not progress, file=sys.stderr, dynamic_ncols=True)
     try:
         for first in range(0, len(jobs), wave):
-            if error is not None:
-                break
             executor = ProcessPoolExecutor(max_workers=min(n_workers, len(jobs) - first), mp_context=ctx)
             try:
-                futures = {executor.submit(fn, job): job for job in jobs[first:first + wave]}
-                for fut in as_completed(futures):
-                    job = futures[fut]
-                    try:
-                        r = fut.result()
-                    except CancelledError:
-                        continue
-                    except BrokenProcessPool as exc:
-                        if error is None:
-                            error = GenerationError(
-                                f"a worker process died while episodes were running (killed, or out of "
-                                f"memory?): {str(exc).rstrip('.')}; the committed episodes are kept, rerun with --resume")
-                        continue
-                    except Exception as exc:  # noqa: BLE001 - reported once, the rest cancelled
-                        if error is None:
-                            if isinstance(exc, GenerationError):
-                                error = exc
-                            else:
-                                error = GenerationError(f"task {job.task_name}, episode {job.episode_in_task}: "
-                                                        f"{type(exc).__name__}: {exc}")
-                                error.__cause__ = exc
-                            for other in futures:
-                                other.cancel()
-                        continue
-                    results.append(r)
-                    bar.update(1)
-                    if not r.get("skipped"):
-                        bar.set_postfix_str(f"{r['task']} seed {r['seed']}", refresh=False)
+                error = _run_wave(executor, fn, jobs[first:first + wave], results, bar)
             except KeyboardInterrupt:
                 executor.shutdown(wait=False, cancel_futures=True)
                 raise
             executor.shutdown(wait=True, cancel_futures=True)
+            if error is not None:
+                break
     finally:
         bar.close()
     if error is not None:
         raise error
     return results
+
+
+def _run_wave(executor: ProcessPoolExecutor, fn: Callable[[EpisodeJob], dict[str, Any]], jobs: list[EpisodeJob],
+              results: list[dict[str, Any]], bar) -> GenerationError | None:
+    """One pool's jobs: results appended as they finish; the first failure cancels the jobs not
+    yet started and is returned (None: all done)."""
+    error: GenerationError | None = None
+    futures = {executor.submit(fn, job): job for job in jobs}
+    for fut in as_completed(futures):
+        job = futures[fut]
+        try:
+            r = fut.result()
+        except CancelledError:
+            continue
+        except BrokenProcessPool as exc:
+            if error is None:
+                error = GenerationError(
+                    f"a worker process died while episodes were running (killed, or out of "
+                    f"memory?): {str(exc).rstrip('.')}; the committed episodes are kept, rerun with --resume")
+            continue
+        except Exception as exc:  # noqa: BLE001 - reported once, the rest cancelled
+            if error is None:
+                if isinstance(exc, GenerationError):
+                    error = exc
+                else:
+                    error = GenerationError(f"task {job.task_name}, episode {job.episode_in_task}: "
+                                            f"{type(exc).__name__}: {exc}")
+                    error.__cause__ = exc
+                for other in futures:
+                    other.cancel()
+            continue
+        results.append(r)
+        bar.update(1)
+        if not r.get("skipped"):
+            bar.set_postfix_str(f"{r['task']} seed {r['seed']}", refresh=False)
+    return error
 
 
 # ---------------------------------------------------------------------------- CLI
