@@ -1,0 +1,8 @@
+# The scripted hybrid demonstrator on the main table's and the robustness test's evaluation
+# scenes (seeds 1,000,000-1,000,019 per task), 2026-12-17, 2 cores.
+# wall 534 s
+python -m fvla_drake.eval --policy expert --tasks all --trials 20 --workers 2 --name "demonstrator (hybrid)" --out results/expert_eval_seeds/hybrid
+# wall 47 s
+python -m fvla_drake.eval --policy expert --tasks press_bottle --perturb base_drop --trials 20 --workers 2 --name "demonstrator (hybrid, base_drop)" --out results/expert_eval_seeds/hybrid_base_drop
+# wall 54 s
+python -m fvla_drake.eval --policy expert --tasks clean_vase --perturb vase_rotate --trials 20 --workers 2 --name "demonstrator (hybrid, vase_rotate)" --out results/expert_eval_seeds/hybrid_vase_rotate
