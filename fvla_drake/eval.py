@@ -105,15 +105,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1))
     from fvla_drake.systems.policy_system import PolicyExecutionConfig
     defaults = PolicyExecutionConfig()
-    p.add_argument("--replan-every", type=int, default=defaults.replan_every,
-                   help=f"a new chunk every K action steps (default {defaults.replan_every})")
-    p.add_argument("--temporal-ensemble", action="store_true")
-    p.add_argument("--transition-at-replan-only", action="store_true",
+    # Execution settings: PolicyExecutionConfig's defaults, then the checkpoint's execution.json,
+    # then these flags where given (None: not given).
+    p.add_argument("--replan-every", type=int, default=None,
+                   help=f"a new chunk every K action steps (default: execution.json's, else {defaults.replan_every})")
+    p.add_argument("--temporal-ensemble", action=argparse.BooleanOptionalAction, default=None,
+                   help="ACT-style temporal ensembling of the stored chunks (default: execution.json's, else off)")
+    p.add_argument("--transition-at-replan-only", action="store_true", default=None,
                    help="evaluate s_t only with each new chunk, not on every action step")
     p.add_argument("--transition-threshold", type=float, default=None,
                    help="s_t at which the supervisor advances the subtask (default: the checkpoint's "
                         f"execution.json, from `python -m fvla_drake.calibrate`, else {defaults.transition_threshold})")
-    p.add_argument("--no-replan-on-prompt-change", action="store_true",
+    p.add_argument("--no-replan-on-prompt-change", action="store_true", default=None,
                    help="finish the current chunk when the force prompt changes")
     p.add_argument("--html-failures", action="store_true", help="write an HTML replay of every failed trial")
     p.add_argument("--name", default=None, help="row name in the table (default: the policy)")
@@ -130,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         for t in tasks:
             if args.perturb not in get_task(t).perturbations:
                 p.error(f"task '{t}' has no perturbation '{args.perturb}'")
-    if args.trials < 1 or args.workers < 1 or args.replan_every < 1:
+    if args.trials < 1 or args.workers < 1 or (args.replan_every is not None and args.replan_every < 1):
         p.error("--trials, --workers and --replan-every must be >= 1")
     if args.transition_threshold is not None and not 0.0 < args.transition_threshold <= 1.0:
         p.error(f"--transition-threshold must be in (0, 1], got {args.transition_threshold}")
@@ -147,13 +150,16 @@ def main(argv: list[str] | None = None) -> int:
             stored = read_execution(resolve_checkpoint(args.policy))
         except ValueError as e:
             p.error(f"--policy {args.policy!r}: {e}")
-    threshold = args.transition_threshold
-    if threshold is None:
-        threshold = stored.get("transition_threshold", defaults.transition_threshold)
-    execution = {"replan_every": args.replan_every, "temporal_ensemble": args.temporal_ensemble,
-                 "transition_every_step": not args.transition_at_replan_only,
-                 "transition_threshold": threshold,
-                 "replan_on_prompt_change": not args.no_replan_on_prompt_change}
+    execution = {"replan_every": defaults.replan_every, "temporal_ensemble": defaults.temporal_ensemble,
+                 "transition_every_step": defaults.transition_every_step,
+                 "transition_threshold": defaults.transition_threshold,
+                 "replan_on_prompt_change": defaults.replan_on_prompt_change}
+    execution.update(stored)
+    given = {"replan_every": args.replan_every, "temporal_ensemble": args.temporal_ensemble,
+             "transition_every_step": False if args.transition_at_replan_only else None,
+             "transition_threshold": args.transition_threshold,
+             "replan_on_prompt_change": False if args.no_replan_on_prompt_change else None}
+    execution.update({k: v for k, v in given.items() if v is not None})
 
     args.out.mkdir(parents=True, exist_ok=True)
     log = args.out / "episodes.jsonl"

@@ -38,3 +38,17 @@ def test_generate_train_evaluate(tmp_path):
     episodes = [json.loads(line) for line in (ev / "episodes.jsonl").read_text().splitlines()]
     assert all(e["seed"] >= 1_000_000 for e in episodes)
     assert all("routing" in e["details"] for e in episodes)      # the MoE's gates were logged
+
+    # Every setting stored in execution.json is the evaluation's default; a flag overrides it.
+    doc = json.loads((run / "final" / "execution.json").read_text())
+    doc["execution"].update({"temporal_ensemble": True, "replan_every": 3})
+    (run / "final" / "execution.json").write_text(json.dumps(doc))
+    cases = [([], {"temporal_ensemble": True, "replan_every": 3}),
+             (["--no-temporal-ensemble", "--replan-every", "2"], {"temporal_ensemble": False, "replan_every": 2})]
+    for flags, expected in cases:
+        out = tmp_path / f"eval_{len(flags)}"
+        _run("fvla_drake.eval", "--policy", str(run / "final"), "--tasks", "press_bottle", "--trials", "1",
+             "--workers", "1", "--time-limit", "0.5", "--out", str(out), *flags)
+        execution = json.loads((out / "summary.json").read_text())["execution"]
+        assert {k: execution[k] for k in expected} == expected
+        assert execution["transition_threshold"] == threshold
