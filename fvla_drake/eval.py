@@ -150,15 +150,12 @@ def main(argv: list[str] | None = None) -> int:
             stored = read_execution(resolve_checkpoint(args.policy))
         except ValueError as e:
             p.error(f"--policy {args.policy!r}: {e}")
-    execution = {"replan_every": defaults.replan_every, "temporal_ensemble": defaults.temporal_ensemble,
-                 "transition_every_step": defaults.transition_every_step,
-                 "transition_threshold": defaults.transition_threshold,
-                 "replan_on_prompt_change": defaults.replan_on_prompt_change}
-    execution.update(stored)
     given = {"replan_every": args.replan_every, "temporal_ensemble": args.temporal_ensemble,
              "transition_every_step": False if args.transition_at_replan_only else None,
              "transition_threshold": args.transition_threshold,
              "replan_on_prompt_change": False if args.no_replan_on_prompt_change else None}
+    execution = {k: getattr(defaults, k) for k in given}
+    execution.update(stored)
     execution.update({k: v for k, v in given.items() if v is not None})
 
     args.out.mkdir(parents=True, exist_ok=True)
