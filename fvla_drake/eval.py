@@ -23,12 +23,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-EVAL_SEED_START = 1_000_000
-"""First evaluation seed. Dataset seeds are below it (fvla_drake.data.generate refuses them)."""
-DEV_SEED_START = 2_000_000
-"""First seed of development checks (a checkpoint's progress, a closed-loop setting under test):
-disjoint from the training seeds and from the reported evaluation's EVAL_SEED_START + trials,
-so nothing is ever chosen by looking at the seeds a table reports."""
+from fvla_drake.seeds import DEV_SEED_START, EVAL_SEED_START  # re-exported
+
 TASK_COLUMNS = {"press_bottle": "Press bottle", "clean_vase": "Clean vase", "clean_board": "Clean board",
                 "retrieve_plate": "Retri. plate", "assemble_gears": "Assem. gears"}
 

@@ -81,8 +81,7 @@ from fvla_drake.data.quaternion import orientation_canonical, quat_canonical, qu
 from fvla_drake.policy.labels import PAPER_ALPHA, PAPER_LAMBDA, orientation_alignment, transition_label
 from fvla_drake.tasks import TASK_NAMES
 
-EVALUATION_SEED_START = 1_000_000
-"""Evaluation trials use seeds >= this; dataset generation refuses to reach them."""
+from fvla_drake.seeds import EVAL_SEED_START as EVALUATION_SEED_START  # re-exported
 
 DEFAULT_MAX_TRIES = 5
 """Seeds tried per episode before the run fails (a demonstrator that fails this often on one
