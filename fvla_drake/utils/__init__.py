@@ -1,1 +1,1 @@
-"""Plumbing shared by the package's commands: atomic file writes (`fvla_drake.utils.atomic`)."""
+"""Plumbing shared by the package's commands: atomic file writes (`utils.atomic`), one writer per output folder (`utils.lock`)."""
