@@ -10,10 +10,8 @@ the EE pose and gripper opening, the time since the force prompt started (the fe
 the soft labels, then judged on the development demonstrations by `fvla_drake.calibrate`'s rule
 (first s_t >= threshold within the last 0.5 s of a subtask: on time; before: early; never:
 missed; best threshold of its grid). Three input sets show what each measurement contributes:
-all, without the prompt clock, without the wrench. Last line: JSON.
-
-Measured (session 4, 2-core CPU, 23 s): all inputs 63 % of subtask ends on time (MAE 0.050),
-without the clock 51 %, without the wrench 35 %; the labels themselves score 90 %.
+all, without the prompt clock, without the wrench. Last line: JSON. Measured figures:
+results/README.md.
 """
 
 from __future__ import annotations

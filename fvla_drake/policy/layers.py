@@ -19,9 +19,8 @@ INIT_STD = 0.02
 def make_norm(dim: int, eps: float, kind: str) -> nn.Module:
     """Pre-norm of width `dim`: ``"layernorm"`` or ``"rmsnorm"`` (pi0's Gemma norm).
 
-    LayerNorm is the default because torch runs it as one fused CPU kernel: forward +
-    backward on [32, 148, 128] take about 0.8 ms against 2.9 ms for the composite RMSNorm
-    on our 2-core machine; the two train alike from scratch.
+    LayerNorm, the default, is one fused torch CPU kernel; RMSNorm is a composite of several
+    (their timing and training: docs/performance.md).
     """
     if kind == "layernorm":
         return nn.LayerNorm(dim, eps=eps)

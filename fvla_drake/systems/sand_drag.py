@@ -123,11 +123,10 @@ class SandDrag(LeafSystem):
     updates, one step delayed, no feed-through). An initialization event puts the anchors at the
     points' initial positions, so a body buried at rest starts unloaded.
 
-    Cost: one Python update and one output calculation per step, ~30 us alone and ~60-70 us inside
-    a full station episode: the kinematics comes from the plant's own model evaluated in a private
-    scratch context (reading the plant's body_poses and body_spatial_velocities ports instead
-    converts every body of the plant to Python objects at every step, ~1.5x the cost), and the
-    arithmetic is compiled (numba).
+    Cost: one Python update and one output calculation per step. The kinematics comes from the
+    plant's own model evaluated in a private scratch context, not from the plant's body_poses and
+    body_spatial_velocities ports (which convert every body of the plant to Python objects at
+    every step), and the arithmetic is compiled (numba). Measured: docs/performance.md.
     """
 
     def __init__(self, plant: MultibodyPlant, bodies: Sequence[SandBody], bed: SandBed,
