@@ -10,20 +10,39 @@ skips the finished ones), DIR/summary.json ({"per_task": {task: {"trials", "succ
 `expert_position_only`) evaluates the scripted demonstrators. Evaluation seeds start at
 EVAL_SEED_START: the dataset generator never uses those, and the command refuses seeds below it
 for a learned policy, so no trial repeats a training episode.
+
+Output folder. Every argument is checked before anything in DIR is touched. A non-empty DIR is
+refused unless `--resume` (continue its trials) or `--overwrite` (replace its results) is given.
+`--resume` must repeat the run's arguments (DIR/run.json: policy, perturbation, execution, time
+limit, tasks, trials, seed start) and the summary counts exactly the requested trials; a torn
+last line of episodes.jsonl (a run killed while appending) is dropped with a warning and that
+trial runs again. The run holds DIR's lock (`fvla_drake.utils.lock`) throughout: a second run on
+DIR is refused (exit 2) naming the first. run.json, summary.json and table.md are written
+atomically. Exit codes: 0 done, 2 bad arguments or output folder.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
+import shutil
 import sys
 import time
 from collections import defaultdict
 from pathlib import Path
 
+from fvla_drake.policy_runtime import load_policy_for_scenarios, read_execution, resolve_checkpoint
 from fvla_drake.seeds import DEV_SEED_START, EVAL_SEED_START  # re-exported
+from fvla_drake.systems.policy_system import PolicyExecutionConfig
+from fvla_drake.tasks import TASK_NAMES, get_task
+from fvla_drake.tasks.runner import run_episode
+from fvla_drake.utils.atomic import atomic_write_json, atomic_write_text
+from fvla_drake.utils.lock import LOCK_NAME, FolderLock, FolderLockedError
+
+__all__ = ["DEV_SEED_START", "EVAL_SEED_START", "TASK_COLUMNS", "main", "markdown_table", "summarize"]
 
 TASK_COLUMNS = {"press_bottle": "Press bottle", "clean_vase": "Clean vase", "clean_board": "Clean board",
                 "retrieve_plate": "Retri. plate", "assemble_gears": "Assem. gears"}
@@ -41,14 +60,11 @@ def _init_worker(policy_name: str, execution: dict) -> None:
     if policy_name in ("expert", "expert_position_only"):
         _WORKER_POLICY = policy_name
         return
-    from fvla_drake.policy_runtime import load_policy_for_scenarios
-    from fvla_drake.systems.policy_system import PolicyExecutionConfig
     _WORKER_POLICY = load_policy_for_scenarios(policy_name, PolicyExecutionConfig(**execution), threads=1)
 
 
 def _run_trial(job: tuple) -> dict:
     task, seed, perturb, html, limit = job
-    from fvla_drake.tasks.runner import run_episode
     r = run_episode(task, seed, policy=_WORKER_POLICY, perturb=perturb, html=html, time_limit_s=limit)
     s = dict(r.summary)
     s["policy"] = _WORKER_POLICY if isinstance(_WORKER_POLICY, str) else _WORKER_POLICY.name
@@ -90,8 +106,86 @@ def markdown_table(name: str, summary: dict, tasks: list[str]) -> str:
     return "\n".join([head, sep, markdown_row(name, summary, tasks)])
 
 
+RESULT_FILES = ("episodes.jsonl", "summary.json", "table.md", "run.json")
+"""What an evaluation writes into DIR (besides replays/ with --html-failures and the lock file)."""
+
+
+class EvalUsageError(ValueError):
+    """The arguments or the output folder do not describe a run that can start or resume (exit 2)."""
+
+
+def read_episode_log(log: Path) -> tuple[list[dict], str | None]:
+    """The trials of DIR/episodes.jsonl, and a warning when its last line was torn.
+
+    A run killed while appending leaves at most its last line incomplete: that line is dropped
+    (the trial is run again) and the warning says so. A malformed line before the last is not
+    a torn write: EvalUsageError names it.
+    """
+    text = log.read_text()
+    lines = text.split("\n")
+    episodes, warning = [], None
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            e = json.loads(line)
+            if not isinstance(e, dict) or "task" not in e or "seed" not in e:
+                raise ValueError("not a trial record")
+        except ValueError as exc:
+            if i == len(lines) - 1:             # no newline after it: the write was cut short
+                warning = (f"{log}: dropped its torn last line ({len(line)} bytes, {exc}); "
+                           "that trial runs again")
+                continue
+            raise EvalUsageError(f"--resume: {log} line {i + 1} is malformed ({exc}); it is not a torn "
+                                 "last write, so the log is damaged: fix or delete that line, or start "
+                                 "over with --overwrite") from None
+        episodes.append(e)
+    return episodes, warning
+
+
+def _check_output(out: Path, resume: bool, overwrite: bool) -> bool:
+    """Whether OUT holds anything (besides its lock file); refuses to write into a non-empty
+    OUT without --resume or --overwrite."""
+    if out.exists() and not out.is_dir():
+        raise EvalUsageError(f"--out {out} exists and is not a directory")
+    held = out.is_dir() and any(p.name != LOCK_NAME for p in out.iterdir())
+    if held and not (resume or overwrite):
+        raise EvalUsageError(f"--out {out} exists and is not empty; pass --resume to continue its trials, "
+                             "--overwrite to replace its results, or choose another --out")
+    return held
+
+
+def _check_resume(out: Path, settings: dict, episodes: list[dict], wanted: set[tuple[str, int]]) -> None:
+    """A resume continues the same run: the same settings (run.json) and no trial outside the
+    requested tasks and seeds (so the summary never mixes two runs)."""
+    settings_path = out / "run.json"
+    if settings_path.is_file():
+        try:
+            old = json.loads(settings_path.read_text())
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as e:
+            raise EvalUsageError(f"--resume: {settings_path} is unreadable ({e}); start over with --overwrite "
+                                 "or choose another --out") from None
+        # keys an older run.json lacks are checked through its trials below
+        diff = [f"{k}: {old[k]!r} -> {v!r}" for k, v in settings.items()
+                if (k in old or k not in RESUME_KEYS_ADDED) and old.get(k) != v]
+        if diff:
+            raise EvalUsageError(f"--resume: {out} holds trials run with other settings ({'; '.join(diff)}); "
+                                 "resume with the same arguments, use another --out, or --overwrite to start over")
+    outside = sorted({(e["task"], e["seed"]) for e in episodes} - wanted)
+    if outside:
+        shown = ", ".join(f"{t} seed {s}" for t, s in outside[:3])
+        raise EvalUsageError(f"--resume: {out} holds {len(outside)} trial(s) outside the requested tasks and seeds "
+                             f"(e.g. {shown}); resume with the same --tasks, --trials and --seed-start, "
+                             "use another --out, or --overwrite to start over")
+
+
+RESUME_KEYS_ADDED = ("tasks", "trials", "seed_start")
+"""run.json keys added after its first version; an older run.json's trials are checked instead."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    from fvla_drake.tasks import TASK_NAMES, get_task
     p = argparse.ArgumentParser(prog="python -m fvla_drake.eval", description=__doc__.split("\n")[0])
     p.add_argument("--policy", required=True, help="checkpoint directory, shipped checkpoint name, or 'expert'")
     p.add_argument("--tasks", default="all", help="'all' or a comma-separated list")
@@ -99,7 +193,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed-start", type=int, default=EVAL_SEED_START)
     p.add_argument("--perturb", default=None, help="a perturbation of the chosen task(s)")
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1))
-    from fvla_drake.systems.policy_system import PolicyExecutionConfig
     defaults = PolicyExecutionConfig()
     # Execution settings: PolicyExecutionConfig's defaults, then the checkpoint's execution.json,
     # then these flags where given (None: not given).
@@ -117,14 +210,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--html-failures", action="store_true", help="write an HTML replay of every failed trial")
     p.add_argument("--name", default=None, help="row name in the table (default: the policy)")
     p.add_argument("--time-limit", type=float, default=None, help="override the tasks' time limits, s (smoke tests)")
-    p.add_argument("--resume", action="store_true")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the trials in OUT (the same arguments as the run that wrote them)")
+    p.add_argument("--overwrite", action="store_true", help="replace the results in a non-empty OUT")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
 
+    # --- every argument is checked before anything in OUT is touched
     tasks = list(TASK_NAMES) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",") if t.strip()]
+    if not tasks:
+        p.error("--tasks: no task given; 'all' or a comma-separated list")
     for t in tasks:
         if t not in TASK_NAMES:
             p.error(f"unknown task '{t}'; known: {', '.join(TASK_NAMES)}")
+    if len(set(tasks)) != len(tasks):
+        p.error(f"--tasks lists a task twice: {args.tasks}")
     if args.perturb is not None:
         for t in tasks:
             if args.perturb not in get_task(t).perturbations:
@@ -133,15 +233,20 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--trials, --workers and --replan-every must be >= 1")
     if args.transition_threshold is not None and not 0.0 < args.transition_threshold <= 1.0:
         p.error(f"--transition-threshold must be in (0, 1], got {args.transition_threshold}")
+    if args.time_limit is not None and not (args.time_limit > 0 and math.isfinite(args.time_limit)):
+        p.error(f"--time-limit must be > 0, got {args.time_limit}")
+    if args.resume and args.overwrite:
+        p.error("--resume continues the trials in OUT, --overwrite replaces them: pass one")
     scripted = args.policy in ("expert", "expert_position_only")
     if not scripted and args.seed_start < EVAL_SEED_START:
         p.error(f"--seed-start {args.seed_start} overlaps the dataset's seeds (< {EVAL_SEED_START}); "
                 "evaluation seeds must be held out")
+    if args.seed_start < 0:
+        p.error(f"--seed-start must be >= 0, got {args.seed_start}")
     stored = {}
     if not scripted:
         try:                                    # fail here, once, with a clear message
-            from fvla_drake.policy_runtime import read_execution, resolve_checkpoint
-            from fvla_drake.policy.checkpoint import read_config
+            from fvla_drake.policy.checkpoint import read_config    # (torch: a learned policy's only)
             read_config(resolve_checkpoint(args.policy))
             stored = read_execution(resolve_checkpoint(args.policy))
         except ValueError as e:
@@ -153,36 +258,44 @@ def main(argv: list[str] | None = None) -> int:
     execution = {k: getattr(defaults, k) for k in given}
     execution.update(stored)
     execution.update({k: v for k, v in given.items() if v is not None})
-
-    args.out.mkdir(parents=True, exist_ok=True)
-    log = args.out / "episodes.jsonl"
+    seeds = range(args.seed_start, args.seed_start + args.trials)
     # what the trials in OUT were run with: a resumed run must match it, or its table would mix two
     settings = {"policy": args.policy, "perturb": args.perturb, "execution": execution,
-                "time_limit": args.time_limit}
-    settings_path = args.out / "run.json"
-    if args.resume and log.exists() and settings_path.is_file():
-        old = json.loads(settings_path.read_text())
-        diff = [f"{k}: {old.get(k)!r} -> {v!r}" for k, v in settings.items() if old.get(k) != v]
-        if diff:
-            p.error(f"--resume: {args.out} holds trials run with other settings ({'; '.join(diff)}); "
-                    "use another --out or drop --resume to start over")
-    settings_path.write_text(json.dumps(settings, indent=1) + "\n")
+                "time_limit": args.time_limit, "tasks": tasks, "trials": args.trials,
+                "seed_start": args.seed_start}
+    try:
+        _check_output(args.out, args.resume, args.overwrite)
+        with FolderLock(args.out, "fvla_drake.eval"):
+            return _run(args, tasks, seeds, execution, settings, argv)
+    except (EvalUsageError, FolderLockedError) as e:
+        p.error(str(e))
+
+
+def _run(args, tasks: list[str], seeds: range, execution: dict, settings: dict, argv) -> int:
+    """The trials, under OUT's lock (main has checked the arguments)."""
+    out: Path = args.out
+    log = out / "episodes.jsonl"
+    wanted = {(t, s) for t in tasks for s in seeds}
     done = {}
-    if args.resume and log.exists():
-        for line in log.read_text().splitlines():
-            if line.strip():
-                e = json.loads(line)
-                done[(e["task"], e["seed"])] = e
-    elif log.exists():
-        log.unlink()
-    seeds = range(args.seed_start, args.seed_start + args.trials)
-    if args.time_limit is not None and not args.time_limit > 0:
-        p.error("--time-limit must be > 0")
+    if args.resume:
+        logged, warning = read_episode_log(log) if log.exists() else ([], None)
+        _check_resume(out, settings, logged, wanted)
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
+        done = {(e["task"], e["seed"]): e for e in logged}
+        if log.exists() and (warning or not log.read_bytes().endswith(b"\n")):   # appends start on a line of their own
+            atomic_write_text(log, "".join(json.dumps(e) + "\n" for e in done.values()))
+    else:                                         # (--overwrite, or OUT holds none of eval's files)
+        for name in RESULT_FILES:
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / "replays", ignore_errors=True)
+    atomic_write_json(out / "run.json", settings, indent=1)
     jobs = [(t, s, args.perturb, None, args.time_limit) for t in tasks for s in seeds if (t, s) not in done]
 
     from tqdm import tqdm
     t0 = time.perf_counter()
-    with open(log, "a") as f, tqdm(total=len(tasks) * args.trials, initial=len(done), desc="trials", file=sys.stderr) as bar:
+    with open(log, "a") as f, tqdm(total=len(wanted), initial=len(wanted) - len(jobs), desc="trials",
+                                   file=sys.stderr) as bar:
         if args.workers == 1:
             _init_worker(args.policy, execution)
             results = map(_run_trial, jobs)
@@ -201,12 +314,12 @@ def main(argv: list[str] | None = None) -> int:
         if pool is not None:
             pool.close()
             pool.join()
-    episodes = [e for e in done.values() if e["task"] in tasks]
+    episodes = [done[(t, s)] for t in tasks for s in seeds]       # exactly the requested trials
     if args.html_failures:
         _init_worker(args.policy, execution)
         for e in episodes:
             if not e["success"]:
-                path = args.out / "replays" / f"{e['task']}_seed{e['seed']}.html"
+                path = out / "replays" / f"{e['task']}_seed{e['seed']}.html"
                 _run_trial((e["task"], e["seed"], args.perturb, path, args.time_limit))
                 e["html"] = str(path)
     summary = summarize(episodes, tasks)
@@ -218,8 +331,8 @@ def main(argv: list[str] | None = None) -> int:
     name = args.name or Path(args.policy).name
     table = markdown_table(name, summary, tasks)
     cmd = "python -m fvla_drake.eval " + " ".join(argv if argv is not None else sys.argv[1:])
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (args.out / "table.md").write_text(f"Command: `{cmd}`\n\n{table}\n")
+    atomic_write_json(out / "summary.json", summary, indent=2)
+    atomic_write_text(out / "table.md", f"Command: `{cmd}`\n\n{table}\n")
     print(table)
     print(json.dumps(summary))
     return 0
