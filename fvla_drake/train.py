@@ -60,9 +60,9 @@ from torch import Tensor, nn
 from fvla_drake.data.augment import ImageAugmentation
 from fvla_drake.data.lerobot_v3 import DatasetError
 from fvla_drake.data.reader import LeRobotV3Dataset
-from fvla_drake.policy.checkpoint import CheckpointError, load_pretrained, read_config
+from fvla_drake.policy.checkpoint import CheckpointError, read_config
 from fvla_drake.policy.configuration import PolicyConfig, make_config, tiny_config, VARIANTS
-from fvla_drake.policy.modeling import ForceVLA2Policy, build_policy
+from fvla_drake.policy.modeling import ForceVLA2Policy, build_policy, load_pretrained
 from fvla_drake.policy.normalize import (
     ACP_TARGET_KEY,
     ACTION_KEY,

@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
+import subprocess
+import sys
 import warnings
 
 import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
 
 from fvla_drake.policy.checkpoint import (
     CONFIG_FILE,
@@ -14,10 +20,9 @@ from fvla_drake.policy.checkpoint import (
     TOKENIZER_FILE,
     WEIGHTS_FILE,
     CheckpointError,
-    load_pretrained,
 )
 from fvla_drake.policy.configuration import tiny_config
-from fvla_drake.policy.modeling import ForceVLA2Policy, build_policy
+from fvla_drake.policy.modeling import ForceVLA2Policy, build_policy, load_pretrained
 from fvla_drake.policy.normalize import compute_stats
 from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
 
@@ -94,6 +99,52 @@ def test_overwrite_is_atomic_and_clean(saved):
     assert torch.equal(_predict(load_pretrained(path), batch)["action"], _predict(policy, batch)["action"])
 
 
+def test_saved_files_have_the_default_mode(saved):
+    """Not safetensors' 0600: a shipped checkpoint is readable like the repository's other files."""
+    _, _, path = saved
+    umask = os.umask(0o022)
+    os.umask(umask)
+    for name in (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE, TOKENIZER_FILE):
+        assert stat.S_IMODE((path / name).stat().st_mode) == 0o666 & ~umask, name
+
+
+def test_checkpoint_format_and_model_do_not_import_each_other():
+    """modeling imports checkpoint (the format); checkpoint knows no model class and no torch model
+    module, so neither needs an import inside a function to dodge a cycle."""
+    import ast
+    import inspect
+
+    import fvla_drake.policy.checkpoint as checkpoint
+    import fvla_drake.policy.modeling as modeling
+
+    def imported(module):
+        tree = ast.parse(inspect.getsource(module))
+        names = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names.add(node.module)
+            elif isinstance(node, ast.Import):
+                names.update(a.name for a in node.names)
+        return names
+
+    assert "fvla_drake.policy.modeling" not in imported(checkpoint)
+    assert "fvla_drake.policy.checkpoint" in imported(modeling)
+    code = ("import sys, fvla_drake.policy.checkpoint as c; "
+            "assert 'fvla_drake.policy.modeling' not in sys.modules, 'checkpoint imported modeling'")
+    subprocess.run([sys.executable, "-c", code], check=True)
+    assert issubclass(ForceVLA2Policy, checkpoint.PretrainedPolicy)
+
+
+def _edit_weights(path, value):
+    """One value of one weight tensor set to NaN or inf (the file otherwise intact)."""
+    with safe_open(str(path / WEIGHTS_FILE), framework="pt") as f:
+        metadata = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    name = sorted(k for k, t in tensors.items() if t.is_floating_point())[0]
+    tensors[name].view(-1)[0] = float(value)
+    save_file(tensors, str(path / WEIGHTS_FILE), metadata=metadata)
+
+
 def _edit_config(path, fn):
     doc = json.loads((path / CONFIG_FILE).read_text())
     fn(doc)
@@ -121,6 +172,10 @@ def _edit_config(path, fn):
             r"model\.safetensors: weights are of variant 'forcevla2'",
         ),
         (lambda p: _edit_config(p, lambda d: d["config"].update(widht=3)), r"invalid config: unknown config fields \['widht'\]"),
+        (lambda p: _edit_config(p, lambda d: d.update(chunk_size=10)), r"config\.json: unknown top-level key\(s\) \['chunk_size'\]"),
+        (lambda p: _edit_config(p, lambda d: d.update(library="lerobot")), r"config\.json: library 'lerobot'"),
+        (lambda p: _edit_weights(p, "nan"), r"model\.safetensors: 1 tensor\(s\) hold non-finite weights, e\.g\. '[^']+' \(1 NaN, 0 inf"),
+        (lambda p: _edit_weights(p, "inf"), r"model\.safetensors: 1 tensor\(s\) hold non-finite weights, e\.g\. '[^']+' \(0 NaN, 1 inf"),
         (lambda p: _edit_config(p, lambda d: d["config"].update(vocab_size=5)), r"tokenizer\.json: \d+ tokens but"),
         (
             lambda p: (p / WEIGHTS_FILE).write_bytes((p / WEIGHTS_FILE).read_bytes()[:300]),

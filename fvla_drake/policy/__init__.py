@@ -8,7 +8,9 @@ Layout (LeRobot's configuration / modeling / processor split):
 - `tokenizer`: the offline word-level tokenizer (no torch);
 - `processor`: normalisation + tokenisation of a batch (torch);
 - `layers`, `modeling`: the network and `ForceVLA2Policy` (torch);
-- `checkpoint`: `save_pretrained` / `load_pretrained` / `CheckpointError`.
+- `checkpoint`: the checkpoint format: `save_pretrained`, `read_checkpoint`, `CheckpointError`,
+  and `PretrainedPolicy` (``save_pretrained`` / ``from_pretrained`` of `ForceVLA2Policy`);
+  `modeling.load_pretrained` loads one (modeling imports checkpoint, never the reverse).
 
 The torch-side names are imported lazily, so ``from fvla_drake.policy.labels import
 transition_label`` works in a data pipeline without importing torch. Nothing here imports
@@ -48,7 +50,7 @@ _LAZY = {
     "PolicyProcessor": "fvla_drake.policy.processor",
     "CheckpointError": "fvla_drake.policy.checkpoint",
     "save_pretrained": "fvla_drake.policy.checkpoint",
-    "load_pretrained": "fvla_drake.policy.checkpoint",
+    "load_pretrained": "fvla_drake.policy.modeling",
 }
 
 __all__ = [

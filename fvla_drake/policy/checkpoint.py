@@ -12,12 +12,21 @@ normalization.json     {"format_version", "features": key -> per-feature statist
 tokenizer.json         the word-level vocabulary
 =====================  =====================================================================
 
-`save_pretrained` writes into a temporary sibling directory and moves it into place with
-os.replace, so a reader never sees a half-written checkpoint (an existing checkpoint is
-first moved aside, then deleted). `load_pretrained` checks every file and raises
-`CheckpointError` (a ValueError) that names the file and the problem: missing file,
-malformed JSON, unknown format version, wrong variant, a config that contradicts the
-variant table, vocabulary size, missing / unexpected / mis-shaped weights.
+This module is the file format and knows no model class. `save_pretrained(policy, dir)` writes
+any object with ``config``, ``tokenizer``, ``stats`` and ``state_dict()`` into a temporary
+sibling directory (`fvla_drake.utils.atomic.temporary_path`) and moves it into place with
+os.replace, so a reader never sees a half-written checkpoint (an existing checkpoint is first
+moved aside, then deleted); its files get the process's default mode (0644 under the usual
+umask). `read_checkpoint(dir)` checks every file and returns what a policy is built from;
+`load_state(module, contents)` checks the weights against the module and loads them.
+`PretrainedPolicy` puts both behind ``save_pretrained`` / ``from_pretrained`` on a model class
+(`fvla_drake.policy.modeling.ForceVLA2Policy`, whose module also defines `load_pretrained`), so
+modeling imports this module and never the other way round.
+
+Every problem raises `CheckpointError` (a ValueError) that names the file and the problem:
+missing file, malformed JSON, an unknown top-level key, unknown format version, wrong variant, a
+config that contradicts the variant table, vocabulary size, missing / unexpected / mis-shaped
+weights, weights that are not finite (NaN or inf, naming the tensor).
 """
 
 from __future__ import annotations
@@ -26,12 +35,14 @@ import json
 import os
 import shutil
 import uuid
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save as safetensors_bytes
 
 from fvla_drake.policy.configuration import (
     ADDED_FIELDS,
@@ -40,9 +51,9 @@ from fvla_drake.policy.configuration import (
     PolicyConfig,
     variant_pathway,
 )
-from fvla_drake.policy.modeling import ForceVLA2Policy
-from fvla_drake.policy.normalize import load_stats, save_stats
+from fvla_drake.policy.normalize import Stats, load_stats, save_stats
 from fvla_drake.policy.tokenizer import WordTokenizer
+from fvla_drake.utils.atomic import TMP_SUFFIX, temporary_path, write_file_synced
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -51,6 +62,8 @@ TOKENIZER_FILE = "tokenizer.json"
 CHECKPOINT_FILES: tuple[str, ...] = (CONFIG_FILE, WEIGHTS_FILE, STATS_FILE, TOKENIZER_FILE)
 LIBRARY = "fvla_drake.policy"
 SAVE_DTYPES = {torch.float32: "float32", torch.float16: "float16"}
+CONFIG_KEYS: tuple[str, ...] = ("format_version", "library", "variant", "config")
+"""The top-level keys of config.json (all written by `save_pretrained`; any other is refused)."""
 
 
 class CheckpointError(ValueError):
@@ -61,7 +74,7 @@ def publish_directory(tmp: Path, final: Path) -> None:
     """Moves a finished directory into place atomically (an existing one is moved aside, then
     deleted), so a reader never sees a half-written checkpoint."""
     if final.exists():
-        old = final.parent / f".{final.name}.old-{uuid.uuid4().hex[:8]}"
+        old = final.parent / f".{final.name}.old-{uuid.uuid4().hex[:8]}{TMP_SUFFIX}"
         os.replace(final, old)
         os.replace(tmp, final)
         shutil.rmtree(old, ignore_errors=True)
@@ -69,11 +82,12 @@ def publish_directory(tmp: Path, final: Path) -> None:
         os.replace(tmp, final)
 
 
-def save_pretrained(policy: ForceVLA2Policy, directory: str | Path, dtype: torch.dtype = torch.float32) -> Path:
+def save_pretrained(policy: Any, directory: str | Path, dtype: torch.dtype = torch.float32) -> Path:
     """Write `policy` to `directory` (created or replaced atomically).
 
     Args:
-        policy: the policy to save.
+        policy: the policy to save: any object with ``config`` (a PolicyConfig), ``tokenizer``
+            (a WordTokenizer), ``stats`` and ``state_dict()`` (a ForceVLA2Policy).
         directory: target directory.
         dtype: torch.float32 (default) or torch.float16 (half the size; loads back as float32).
 
@@ -84,7 +98,7 @@ def save_pretrained(policy: ForceVLA2Policy, directory: str | Path, dtype: torch
         raise ValueError(f"dtype must be one of {list(SAVE_DTYPES)}, got {dtype}")
     directory = Path(directory)
     directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = directory.parent / f".{directory.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp = temporary_path(directory)
     tmp.mkdir()
     try:
         cfg = policy.config
@@ -94,13 +108,14 @@ def save_pretrained(policy: ForceVLA2Policy, directory: str | Path, dtype: torch
             "variant": cfg.variant,
             "config": cfg.to_dict(),
         }
-        (tmp / CONFIG_FILE).write_text(json.dumps(config_doc, indent=1))
+        write_file_synced(tmp / CONFIG_FILE, json.dumps(config_doc, indent=1).encode())
         tensors = {
             name: (t.detach().to(dtype) if t.is_floating_point() else t.detach()).contiguous().cpu()
             for name, t in policy.state_dict().items()
         }
         metadata = {"format_version": str(CONFIG_FORMAT_VERSION), "variant": cfg.variant, "dtype": SAVE_DTYPES[dtype]}
-        save_file(tensors, str(tmp / WEIGHTS_FILE), metadata=metadata)
+        # (bytes, then a file of the default mode: safetensors' save_file makes it 0600)
+        write_file_synced(tmp / WEIGHTS_FILE, safetensors_bytes(tensors, metadata=metadata))
         save_stats(policy.stats, tmp / STATS_FILE)
         policy.tokenizer.save(tmp / TOKENIZER_FILE)
         publish_directory(tmp, directory)
@@ -128,10 +143,16 @@ def read_config(directory: str | Path, variant: str | None = None) -> PolicyConf
     doc = _read_json(path)
     if not isinstance(doc, dict) or not isinstance(doc.get("config"), dict):
         raise CheckpointError(f"{path}: expected an object with a 'config' object")
+    unknown = sorted(set(doc) - set(CONFIG_KEYS))
+    if unknown:
+        raise CheckpointError(f"{path}: unknown top-level key(s) {unknown}; known: {list(CONFIG_KEYS)} "
+                              "(settings of the policy belong in 'config')")
     if doc.get("format_version") != CONFIG_FORMAT_VERSION:
         raise CheckpointError(
             f"{path}: format_version {doc.get('format_version')!r}, this code reads {CONFIG_FORMAT_VERSION}"
         )
+    if doc.get("library", LIBRARY) != LIBRARY:
+        raise CheckpointError(f"{path}: library {doc.get('library')!r}, this code reads {LIBRARY!r} checkpoints")
     name = doc.get("variant")
     if name not in VARIANTS:
         raise CheckpointError(f"{path}: unknown variant {name!r}; known: {sorted(VARIANTS)}")
@@ -153,19 +174,28 @@ def read_config(directory: str | Path, variant: str | None = None) -> PolicyConf
     return cfg
 
 
-def load_pretrained(directory: str | Path, variant: str | None = None, map_location: str | torch.device = "cpu") -> ForceVLA2Policy:
-    """Load a checkpoint directory written by `save_pretrained`.
+@dataclass
+class CheckpointContents:
+    """What a checkpoint directory holds, checked file by file (`read_checkpoint`)."""
+
+    directory: Path
+    config: PolicyConfig
+    tokenizer: WordTokenizer
+    stats: Stats
+    tensors: dict[str, torch.Tensor] = field(repr=False)
+    metadata: dict[str, str] = field(default_factory=dict)
+
+
+def read_checkpoint(directory: str | Path, variant: str | None = None) -> CheckpointContents:
+    """Read and check every file of a checkpoint directory written by `save_pretrained`.
 
     Args:
         directory: the checkpoint directory.
         variant: if given, the checkpoint must be of this variant.
-        map_location: device of the returned policy.
-
-    Returns:
-        The policy in eval mode, float32.
 
     Raises:
-        CheckpointError: naming the file and the problem.
+        CheckpointError: naming the file and the problem (the weights' names and shapes are
+            checked against a model by `load_state`).
     """
     directory = Path(directory)
     if not directory.is_dir():
@@ -179,6 +209,8 @@ def load_pretrained(directory: str | Path, variant: str | None = None, map_locat
     try:
         tokenizer = WordTokenizer.from_dict(_read_json(tok_path))
     except ValueError as e:
+        if isinstance(e, CheckpointError):
+            raise
         raise CheckpointError(f"{tok_path}: {e}") from None
     if tokenizer.vocab_size != cfg.vocab_size:
         raise CheckpointError(
@@ -191,10 +223,6 @@ def load_pretrained(directory: str | Path, variant: str | None = None, map_locat
         raise CheckpointError(f"{stats_path}: malformed JSON ({e})") from None
     except ValueError as e:
         raise CheckpointError(f"{stats_path}: {e}") from None
-    try:
-        policy = ForceVLA2Policy(cfg, tokenizer, stats)
-    except ValueError as e:
-        raise CheckpointError(f"{directory}: cannot build the policy: {e}") from None
 
     weights_path = directory / WEIGHTS_FILE
     try:
@@ -207,7 +235,25 @@ def load_pretrained(directory: str | Path, variant: str | None = None, map_locat
         raise CheckpointError(
             f"{weights_path}: weights are of variant {metadata.get('variant')!r} but {CONFIG_FILE} says {cfg.variant!r}"
         )
-    expected = policy.state_dict()
+    bad = [name for name, t in tensors.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        t = tensors[bad[0]]
+        detail = f"{int(torch.isnan(t).sum())} NaN, {int(torch.isinf(t).sum())} inf of {t.numel()} values"
+        raise CheckpointError(f"{weights_path}: {len(bad)} tensor(s) hold non-finite weights, e.g. {bad[0]!r} "
+                              f"({detail}); the training diverged or the file was damaged: use an earlier "
+                              "checkpoint")
+    return CheckpointContents(directory, cfg, tokenizer, stats, tensors, dict(metadata))
+
+
+def load_state(module: torch.nn.Module, contents: CheckpointContents) -> None:
+    """Load the checkpoint's weights into `module` (built from ``contents.config``), as float32.
+
+    Raises:
+        CheckpointError: missing, unexpected or mis-shaped tensors.
+    """
+    weights_path = contents.directory / WEIGHTS_FILE
+    tensors = contents.tensors
+    expected = module.state_dict()
     problems = []
     absent = sorted(set(expected) - set(tensors))
     extra = sorted(set(tensors) - set(expected))
@@ -223,7 +269,43 @@ def load_pretrained(directory: str | Path, variant: str | None = None, map_locat
     if shapes:
         problems.append(f"{len(shapes)} shape mismatch(es): " + "; ".join(shapes[:3]))
     if problems:
-        raise CheckpointError(f"{weights_path}: weights do not match {CONFIG_FILE} ({cfg.variant}): " + " | ".join(problems))
+        raise CheckpointError(f"{weights_path}: weights do not match {CONFIG_FILE} ({contents.config.variant}): "
+                              + " | ".join(problems))
     converted = {k: (t.to(torch.float32) if t.is_floating_point() else t) for k, t in tensors.items()}
-    policy.load_state_dict(converted, strict=True)
-    return policy.to(map_location).eval()
+    module.load_state_dict(converted, strict=True)
+
+
+class PretrainedPolicy:
+    """``save_pretrained`` / ``from_pretrained`` for a policy class (a mixin beside nn.Module).
+
+    The class is built as ``cls(config, tokenizer, stats)`` and holds ``config``, ``tokenizer``,
+    ``stats`` and ``state_dict()`` (LeRobot's PreTrainedPolicy, for this checkpoint layout).
+    """
+
+    def save_pretrained(self, directory: str | Path, dtype: torch.dtype = torch.float32) -> Path:
+        """Write the checkpoint directory atomically (`save_pretrained`)."""
+        return save_pretrained(self, directory, dtype=dtype)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, variant: str | None = None,
+                        map_location: str | torch.device = "cpu"):
+        """Load a checkpoint directory written by `save_pretrained`.
+
+        Args:
+            directory: the checkpoint directory.
+            variant: if given, the checkpoint must be of this variant.
+            map_location: device of the returned policy.
+
+        Returns:
+            The policy in eval mode, float32.
+
+        Raises:
+            CheckpointError: naming the file and the problem.
+        """
+        contents = read_checkpoint(directory, variant)
+        try:
+            policy = cls(contents.config, contents.tokenizer, contents.stats)
+        except ValueError as e:
+            raise CheckpointError(f"{contents.directory}: cannot build the policy: {e}") from None
+        load_state(policy, contents)
+        return policy.to(map_location).eval()

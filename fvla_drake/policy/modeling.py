@@ -10,7 +10,8 @@ call:
   "gates": {"visual", "state", "force"} each [B]}`` (ACP adds ``"acp"`` [B, H, 12]);
 - ``predict_transition(batch) -> {"transition", "gates"}``: the same two from the conditioning
   alone (no flow steps), for the closed loop's every-step transition check;
-- ``save_pretrained(dir)`` / `load_pretrained(dir)` (see checkpoint.py).
+- ``save_pretrained(dir)`` / ``from_pretrained(dir)`` (`load_pretrained(dir)`), from
+  `checkpoint.PretrainedPolicy` (the file format lives in checkpoint.py).
 
 Data flow (ForceVLA2, the default):
 
@@ -45,7 +46,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from fvla_drake.policy.configuration import COND_GROUPS, PolicyConfig
+from fvla_drake.policy.checkpoint import PretrainedPolicy
+from fvla_drake.policy.configuration import COND_GROUPS, PolicyConfig, make_config
 from fvla_drake.policy.layers import (
     INIT_STD,
     ActionExpertBlock,
@@ -303,11 +305,12 @@ class FlowMatchingVLA(nn.Module):
         return self.action_out(out)
 
 
-class ForceVLA2Policy(nn.Module):
+class ForceVLA2Policy(PretrainedPolicy, nn.Module):
     """A policy of one variant: processor (normalisation, tokenizer) + `FlowMatchingVLA`.
 
     Build with `build_policy(...)` or `ForceVLA2Policy(config, tokenizer, stats)`; load with
-    `load_pretrained(dir)`. Call ``.eval()`` before inference, ``.train()`` for training.
+    `load_pretrained(dir)` (= `from_pretrained`); save with ``save_pretrained(dir)`` (both from
+    `checkpoint.PretrainedPolicy`, which holds the file format). Call ``.eval()`` before inference, ``.train()`` for training.
     """
 
     def __init__(self, config: PolicyConfig, tokenizer: WordTokenizer, stats: Stats | None = None):
@@ -499,18 +502,6 @@ class ForceVLA2Policy(nn.Module):
         cfg = self.config
         return torch.optim.AdamW(self.get_optim_params(), lr=cfg.optimizer_lr, betas=cfg.optimizer_betas)
 
-    def save_pretrained(self, directory: str | Path, dtype: torch.dtype = torch.float32) -> Path:
-        """Write the checkpoint directory atomically (see checkpoint.py)."""
-        from fvla_drake.policy.checkpoint import save_pretrained
-
-        return save_pretrained(self, directory, dtype=dtype)
-
-    @classmethod
-    def from_pretrained(cls, directory: str | Path, variant: str | None = None) -> "ForceVLA2Policy":
-        from fvla_drake.policy.checkpoint import load_pretrained
-
-        return load_pretrained(directory, variant=variant)
-
 
 def build_policy(
     config: PolicyConfig | str,
@@ -528,8 +519,6 @@ def build_policy(
         tokenizer: ... or an existing tokenizer.
         stats: normalisation statistics (`normalize.compute_stats`); None = fallbacks.
     """
-    from fvla_drake.policy.configuration import make_config
-
     if isinstance(config, str):
         config = make_config(config, **overrides)
     elif overrides:
@@ -540,3 +529,21 @@ def build_policy(
         bins = config.state_bins if config.state_encoding == "prompt_bins" else 0
         tokenizer = WordTokenizer.build(prompts, state_bins=bins)
     return ForceVLA2Policy(config, tokenizer, stats)
+
+
+def load_pretrained(directory: str | Path, variant: str | None = None,
+                    map_location: str | torch.device = "cpu") -> ForceVLA2Policy:
+    """Load a checkpoint directory written by `save_pretrained` (`ForceVLA2Policy.from_pretrained`).
+
+    Args:
+        directory: the checkpoint directory.
+        variant: if given, the checkpoint must be of this variant.
+        map_location: device of the returned policy.
+
+    Returns:
+        The policy in eval mode, float32.
+
+    Raises:
+        CheckpointError: naming the file and the problem.
+    """
+    return ForceVLA2Policy.from_pretrained(directory, variant=variant, map_location=map_location)
