@@ -53,6 +53,39 @@ EXECUTION_FILE = "execution.json"
 settings chosen for these weights (the supervisor threshold of `python -m fvla_drake.calibrate`)."""
 
 
+def check_execution(settings: object, source: str) -> dict:
+    """`settings` as PolicyExecutionConfig keyword arguments, checked: known fields only, each of its
+    field's type (a bool for a switch, an int for a count, a number for a threshold), valid values.
+
+    Args:
+        settings: the candidate {field: value} (e.g. the "execution" object of execution.json).
+        source: what to name in an error (a file).
+
+    Raises:
+        ValueError: naming `source` and the problem.
+    """
+    if not isinstance(settings, dict):
+        raise ValueError(f"{source}: execution settings must be a JSON object of PolicyExecutionConfig "
+                         f"fields, got {type(settings).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(PolicyExecutionConfig)}
+    unknown = sorted(set(settings) - set(fields))
+    if unknown:
+        raise ValueError(f"{source}: unknown execution settings {unknown}; known: {sorted(fields)}")
+    defaults = PolicyExecutionConfig()
+    for k, v in settings.items():
+        want = type(getattr(defaults, k))
+        ok = (isinstance(v, bool) if want is bool else
+              isinstance(v, int) and not isinstance(v, bool) if want is int else
+              isinstance(v, (int, float)) and not isinstance(v, bool) if want is float else isinstance(v, want))
+        if not ok:
+            raise ValueError(f"{source}: execution setting {k!r} must be {want.__name__}, got {v!r}")
+    try:
+        PolicyExecutionConfig(**settings).validate()
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{source}: {e}") from None
+    return dict(settings)
+
+
 def read_execution(checkpoint: str | Path) -> dict:
     """The execution settings stored with a checkpoint ({} without execution.json).
 
@@ -64,18 +97,10 @@ def read_execution(checkpoint: str | Path) -> dict:
         return {}
     try:
         doc = json.loads(path.read_text())
-        settings = dict(doc["execution"])
+        settings = doc["execution"]
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: malformed (expected {{\"execution\": {{...}}}}: {e})") from None
-    known = {f.name for f in dataclasses.fields(PolicyExecutionConfig)}
-    unknown = sorted(set(settings) - known)
-    if unknown:
-        raise ValueError(f"{path}: unknown execution settings {unknown}; known: {sorted(known)}")
-    try:
-        PolicyExecutionConfig(**settings).validate()
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{path}: {e}") from None
-    return settings
+    return check_execution(settings, str(path))
 
 
 INFERENCE_THREADS = 1
@@ -90,8 +115,9 @@ def load_policy_for_scenarios(path_or_name: str, execution: PolicyExecutionConfi
 
     Without `execution`, the checkpoint's own settings (execution.json, `read_execution`) over
     PolicyExecutionConfig's defaults."""
-    import torch
-    from fvla_drake.policy import load_pretrained
+    import torch                                  # (torch: only where a learned policy runs)
+
+    from fvla_drake.policy.modeling import load_pretrained
     if threads:
         torch.set_num_threads(threads)
     path = resolve_checkpoint(path_or_name)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import shutil
+import stat
+
 import pytest
 import torch
 
@@ -90,3 +93,81 @@ def test_the_calibrated_threshold_travels_with_the_weights(tmp_path, run, capsys
     (path / "final" / EXECUTION_FILE).write_text('{"execution": {"bogus": 1}}')
     assert main(["--run", str(path), "--to", str(tmp_path / "y")]) == 2
     assert "unknown execution settings" in capsys.readouterr().err and not (tmp_path / "y").exists()
+
+
+def test_an_existing_checkpoint_is_replaced_only_with_force(tmp_path, run, capsys):
+    path, _ = run
+    to = tmp_path / "pkg/forcevla2"
+    assert main(["--run", str(path), "--to", str(to)]) == 0
+    before = {p.name: p.read_bytes() for p in to.iterdir()}
+    assert main(["--run", str(path), "--to", str(to), "--dtype", "float16"]) == 2
+    assert "already holds a checkpoint; pass --force" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in to.iterdir()} == before
+    assert main(["--run", str(path), "--to", str(to), "--dtype", "float16", "--force"]) == 0
+    assert "weights stored as float16" in (to / "MODEL_CARD.md").read_text()
+    assert sorted(p.name for p in to.parent.iterdir()) == ["forcevla2"], "no staging directory left"
+
+
+def test_shipped_files_keep_the_repository_mode(tmp_path, run):
+    path, _ = run
+    to = tmp_path / "pkg/forcevla2"
+    assert main(["--run", str(path), "--to", str(to)]) == 0
+    assert {p.name: stat.S_IMODE(p.stat().st_mode) for p in to.iterdir()} == {
+        n: 0o644 for n in ("config.json", "model.safetensors", "normalization.json", "tokenizer.json", "MODEL_CARD.md")}
+    (to / "tokenizer.json").chmod(0o664)                 # a mode chosen for the old file is kept
+    assert main(["--run", str(path), "--to", str(to), "--force"]) == 0
+    assert stat.S_IMODE((to / "tokenizer.json").stat().st_mode) == 0o664
+    assert stat.S_IMODE((to / "model.safetensors").stat().st_mode) == 0o644
+
+
+def test_execution_settings_come_from_the_input_not_a_hand_edit(tmp_path, run, capsys):
+    from fvla_drake.policy_runtime import CHECKPOINTS_DIR, EXECUTION_FILE, read_execution
+
+    path, _ = run
+    shipped = (CHECKPOINTS_DIR / "forcevla2" / EXECUTION_FILE).read_bytes()
+    doc = json.loads(shipped)
+    # the run as calibrate left it (the threshold and how it was chosen) ...
+    (path / "final" / EXECUTION_FILE).write_text(json.dumps(
+        {"execution": {"transition_threshold": doc["execution"]["transition_threshold"]},
+         "calibration": doc["calibration"]}, indent=1) + "\n")
+    # ... and the setting chosen on development seeds afterwards, with how it was chosen
+    chosen = tmp_path / "chosen.json"
+    chosen.write_text(json.dumps({"execution": {"temporal_ensemble": True},
+                                  "execution_choice": doc["execution_choice"]}))
+    to = tmp_path / "pkg/forcevla2"
+    assert main(["--run", str(path), "--to", str(to), "--execution", str(chosen)]) == 0
+    assert (to / EXECUTION_FILE).read_bytes() == shipped           # today's execution.json, regenerated
+    card = (to / "MODEL_CARD.md").read_text()
+    assert '`{"transition_threshold": 0.9, "temporal_ensemble": true}`' in card
+    assert "development seeds 2,000,000-2,000,009" in card and "data/forcevla2_dev" in card
+    # the package's own file as the input reproduces it too (a run without execution.json)
+    (path / "final" / EXECUTION_FILE).unlink()
+    assert main(["--run", str(path), "--to", str(to), "--force",
+                 "--execution", str(CHECKPOINTS_DIR / "forcevla2" / EXECUTION_FILE)]) == 0
+    assert (to / EXECUTION_FILE).read_bytes() == shipped
+    # a bare object of settings is accepted; the run's settings stay where not overridden
+    (path / "final" / EXECUTION_FILE).write_text('{"execution": {"transition_threshold": 0.55, "replan_every": 5}}')
+    chosen.write_text('{"replan_every": 3}')
+    assert main(["--run", str(path), "--to", str(to), "--force", "--execution", str(chosen)]) == 0
+    assert read_execution(to) == {"transition_threshold": 0.55, "replan_every": 3}
+
+
+@pytest.mark.parametrize("text, message", [
+    ('{"temporal_ensembel": true}', r"unknown execution settings \['temporal_ensembel'\]"),
+    ('{"temporal_ensemble": "yes"}', "'temporal_ensemble' must be bool"),
+    ('{"replan_every": 0}', "replan_every must be >= 1"),
+    ('{"transition_threshold": 1.5}', r"transition_threshold must be in \(0, 1\]"),
+    ('{"execution": {}, "execution_choice": {"bogus": "x"}}', "'execution_choice' must map"),
+    ("[1, 2]", "expected a JSON object"),
+    ("{not json", "malformed JSON"),
+])
+def test_bad_execution_input_is_refused_before_anything_is_written(tmp_path, run, capsys, text, message):
+    import re
+
+    path, _ = run
+    bad = tmp_path / "bad.json"
+    bad.write_text(text)
+    assert main(["--run", str(path), "--to", str(tmp_path / "x"), "--execution", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err), err
+    assert not (tmp_path / "x").exists()
