@@ -36,8 +36,15 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
-from fvla_drake.data.lerobot_v3 import atomic_write_bytes
+from fvla_drake.data.reader import LeRobotV3Dataset, collate_samples
+from fvla_drake.policy.checkpoint import CheckpointError
+from fvla_drake.policy.modeling import load_pretrained
+from fvla_drake.policy_runtime import EXECUTION_FILE
+from fvla_drake.seeds import DEV_SEED_START, EVAL_SEED_START
+from fvla_drake.utils.atomic import atomic_write_bytes
 
 ON_TIME_FRAMES = 5
 """Frames (0.5 s at 10 Hz) before a subtask's end within which advancing counts as on time."""
@@ -98,11 +105,6 @@ def choose(table: dict) -> tuple[float, float]:
 
 def predict_all(policy, ds, batch_size: int = 64, progress: bool = True) -> np.ndarray:
     """s_t of the checkpoint on every frame of `ds` (teacher-forced observations)."""
-    import torch
-    from tqdm import tqdm
-
-    from fvla_drake.data.reader import collate_samples
-
     out = np.zeros(len(ds), dtype=np.float32)
     keys = None
     for k in tqdm(range(0, len(ds), batch_size), desc="s_t", disable=not progress, file=sys.stderr):
@@ -116,10 +118,6 @@ def predict_all(policy, ds, batch_size: int = 64, progress: bool = True) -> np.n
 
 def calibrate(checkpoint: Path, data: Path, batch_size: int = 64, progress: bool = True) -> dict:
     """The sweep and the chosen threshold of `checkpoint` on the demonstrations in `data`."""
-    from fvla_drake.data.reader import LeRobotV3Dataset
-    from fvla_drake.eval import DEV_SEED_START, EVAL_SEED_START
-    from fvla_drake.policy import load_pretrained
-
     policy = load_pretrained(checkpoint).eval()
     if not policy.config.predict_transition:
         raise CalibrationError(f"{checkpoint}: variant {policy.config.variant!r} has no transition head "
@@ -159,8 +157,6 @@ def calibrate(checkpoint: Path, data: Path, batch_size: int = 64, progress: bool
 
 def write_execution(checkpoint: Path, result: dict) -> Path:
     """CHECKPOINT/execution.json: the chosen threshold and how it was chosen (atomic)."""
-    from fvla_drake.policy_runtime import EXECUTION_FILE
-
     doc = {"execution": {"transition_threshold": result["transition_threshold"]},
            "calibration": {k: v for k, v in result.items() if k != "transition_threshold"}}
     path = Path(checkpoint) / EXECUTION_FILE
@@ -196,10 +192,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    import torch
-
-    from fvla_drake.policy.checkpoint import CheckpointError
-
     torch.set_num_threads(args.threads)
     if not (args.data / "meta" / "info.json").is_file():
         p.error(f"--data {args.data}: not a dataset (no meta/info.json)")

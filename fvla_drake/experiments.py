@@ -72,7 +72,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fvla_drake.data.generate import GENERATION_CONFIG_PATH, GENERATION_LOG_PATH
-from fvla_drake.eval import EVAL_SEED_START, TASK_COLUMNS
+from fvla_drake.eval import TASK_COLUMNS
+from fvla_drake.policy.configuration import VARIANTS, make_config, same_network_as
+from fvla_drake.policy_runtime import EXECUTION_FILE
+from fvla_drake.seeds import EVAL_SEED_START
 
 PAPER_MAIN_TABLE_PER_TASK = {
     # ForceVLA2 paper, Table 1 (real robot, 20 trials per task), success rate in %:
@@ -103,8 +106,9 @@ ROW_NAMES = {
 }
 PRIORITY = ("forcevla2", "pi0")
 """Trained and evaluated first: the issue's minimum at the paper's budget."""
-SAME_AS_FORCEVLA2 = ("fp_me_cm", "moe_vm_fm", "inject_state_fusion")
-"""Variants whose config equals forcevla2's (configuration._FULL): they reuse its run."""
+SAME_AS_FORCEVLA2 = same_network_as("forcevla2")
+"""Variants whose config equals forcevla2's (from the variant table: fp_me_cm, moe_vm_fm,
+inject_state_fusion): they reuse its run."""
 
 
 @dataclass(frozen=True)
@@ -246,8 +250,6 @@ class Sweep:
     def calibrate_command(self, variant: str, steps: int, data: str = "reference") -> list[str] | None:
         """The threshold calibration of a run with a transition head, or None (no head, or
         RUN/final/execution.json written)."""
-        from fvla_drake.policy.configuration import make_config
-        from fvla_drake.policy_runtime import EXECUTION_FILE
         final = self.run_dir(variant, steps, data) / "final"
         if not make_config(self.trained_variant(variant)).predict_transition or (final / EXECUTION_FILE).is_file():
             return None
@@ -689,7 +691,6 @@ def main(argv: list[str] | None = None) -> int:
                                       "generation; --generate-data will not write into it")
         variants = None
         if args.variants is not None:
-            from fvla_drake.policy.configuration import VARIANTS
             variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
             bad = [v for v in variants if v not in VARIANTS]
             if bad or not variants:

@@ -14,7 +14,7 @@ parameters, same sensor noise) in the closed loop. Written to DIR:
 - `routing_episode.png`: per task, the routing weights of the first policy that logs them, over
   the same time axis, with the frames in contact (|f| > `runner.CONTACT_FORCE_N`) shaded.
 
-Trial seeds default to the first evaluation seed (`fvla_drake.eval.EVAL_SEED_START`): a trace
+Trial seeds default to the first evaluation seed (`fvla_drake.seeds.EVAL_SEED_START`): a trace
 shows an evaluation trial, never a training episode. Rerunning writes the same files (the
 closed loop is deterministic for a seed). A task already in DIR/traces.json is kept unless
 `--force`; outputs are written atomically.
@@ -30,8 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fvla_drake.data.lerobot_v3 import atomic_write_bytes
-from fvla_drake.eval import EVAL_SEED_START
+from fvla_drake.policy_runtime import load_policy_for_scenarios
+from fvla_drake.seeds import EVAL_SEED_START
+from fvla_drake.tasks.runner import CONTACT_FORCE_N, run_episode
+from fvla_drake.utils.atomic import atomic_write_bytes
 
 TASKS = ("press_bottle", "clean_vase", "clean_board", "retrieve_plate", "assemble_gears")
 
@@ -52,8 +54,6 @@ def parse_policy(spec: str) -> tuple[str, str]:
 
 def trace_trial(task: str, seed: int, policy) -> dict:
     """Runs one closed-loop trial and samples the traces at the action rate (10 Hz)."""
-    from fvla_drake.tasks.runner import run_episode
-
     rows: list[tuple[float, float, float, int]] = []
 
     def on_step(t: float, parts: dict) -> None:
@@ -167,7 +167,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.seed < EVAL_SEED_START and any(path not in ("expert", "expert_position_only") for _, path in specs):
             raise TracesError(f"--seed {args.seed}: a learned policy is traced on evaluation seeds "
                               f"(>= {EVAL_SEED_START}), never on a training episode's")
-        from fvla_drake.policy_runtime import load_policy_for_scenarios
         policies = {}
         for name, path in specs:
             policies[name] = path if path in ("expert", "expert_position_only") else load_policy_for_scenarios(path)
@@ -175,7 +174,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
-    from fvla_drake.tasks.runner import CONTACT_FORCE_N
     out_json = args.out / "traces.json"
     data = {"seed": args.seed, "policies": dict(specs), "tasks": {}}
     if out_json.is_file() and not args.force:

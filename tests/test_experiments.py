@@ -351,3 +351,16 @@ def test_finished_rows_are_not_retrained_where_runs_are_gone(tmp_path):
     assert [Path(c[c.index("--out") + 1]).name for c in plan if "fvla_drake.train" in c] == \
         ["forcevla2-300", "pi0-300"]
     assert "fvla_drake.traces" in plan[-1]
+
+
+def test_variants_that_reuse_the_forcevla2_run_come_from_the_variant_table():
+    from fvla_drake.experiments import SAME_AS_FORCEVLA2
+    from fvla_drake.policy.configuration import VARIANTS, make_config, same_network_as
+
+    def network(v):
+        return {k: x for k, x in make_config(v).to_dict().items() if k != "variant"}
+
+    assert SAME_AS_FORCEVLA2 == same_network_as("forcevla2")
+    assert set(SAME_AS_FORCEVLA2) == {v for v in VARIANTS if v != "forcevla2" and network(v) == network("forcevla2")}
+    assert SAME_AS_FORCEVLA2 == ("fp_me_cm", "moe_vm_fm", "inject_state_fusion")     # the paper's "= full" rows
+    assert same_network_as("pi0") == ()

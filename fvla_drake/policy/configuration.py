@@ -559,6 +559,16 @@ def variant_pathway(name: str) -> dict[str, Any]:
     return base.pathway()
 
 
+def same_network_as(name: str) -> tuple[str, ...]:
+    """The other variants whose config equals `name`'s in every field but the name (e.g. the
+    ablation rows that are the full model: they are one network, trained once), in table order."""
+    def network(v: str) -> dict[str, Any]:
+        return {k: x for k, x in make_config(v).to_dict().items() if k != "variant"}
+
+    reference = network(name)
+    return tuple(v for v in VARIANTS if v != name and network(v) == reference)
+
+
 def make_config(variant: str = DEFAULT_VARIANT, **overrides: Any) -> PolicyConfig:
     """The config of `variant` with any field overridden (sizes, flow steps, ...)."""
     if variant not in VARIANTS:

@@ -11,6 +11,8 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageRgba8U
 
 from fvla_drake.config import CAMERA_NAMES, RATES
+from fvla_drake.policy.labels import acp_command, chunk_to_absolute
+from fvla_drake.robot_model import quat_wxyz_to_matrix
 from fvla_drake.systems.force_prompt_supervisor import DEFAULT_TRANSITION_THRESHOLD
 
 
@@ -88,7 +90,7 @@ class PolicySystem(LeafSystem):
                  execution: PolicyExecutionConfig | None = None, rate_hz: float = RATES.frame_hz,
                  offset_s: float = 1e-3, camera_names=CAMERA_NAMES):
         super().__init__()
-        import torch
+        import torch                  # (here: PolicyExecutionConfig's importers need no torch)
         self._torch = torch
         execution = execution or PolicyExecutionConfig()
         execution.validate()
@@ -159,7 +161,6 @@ class PolicySystem(LeafSystem):
 
     # --- the policy step ----------------------------------------------------------------------
     def _update(self, context, state) -> None:
-        from fvla_drake.policy.labels import acp_command, chunk_to_absolute
         torch = self._torch
         mem: _Memory = state.get_mutable_abstract_state(self._mem).get_value()
         out = state.get_mutable_discrete_state(self._out).get_mutable_value()
@@ -208,7 +209,6 @@ class PolicySystem(LeafSystem):
             grip = float(sum(wi * c["gripper"][i] for wi, (i, c) in zip(w, entries)))
             pose = np.asarray(self._ee.Eval(context), dtype=float)
             f_env_S = np.asarray(self._wrench.Eval(context), dtype=float)[:3]
-            from fvla_drake.robot_model import quat_wxyz_to_matrix
             f_env_W = quat_wxyz_to_matrix(pose[3:]) @ f_env_S
             beta = 0.5 * min(1.0, stiff / self._exec.acp_inner_stiffness)
             goal = p_v + f_env_W / stiff
