@@ -60,6 +60,6 @@ def test_probe_names_bad_arguments(checkpoint_and_data, capsys):
     with pytest.raises(SystemExit) as e:
         vg.main([str(ckpt), "--data", str(data), "--leads", "99"])
     assert e.value.code == 2 and "chunk size" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as e:
         vg.main([str(ckpt), "--data", str(data), "--leads", "a,b"])
-    assert "comma-separated" in capsys.readouterr().err
+    assert e.value.code == 2 and "comma-separated" in capsys.readouterr().err

@@ -49,7 +49,7 @@ def test_sweep_and_choice_prefer_on_time_and_break_ties_high():
     assert table["0.30"]["b"]["on_time"] == 1.0
     th, score = C.choose(table)
     assert th == 0.55 and score == 1.0
-    with pytest.raises(C.CalibrationError):
+    with pytest.raises(C.CalibrationError, match="no subtask ends to calibrate on"):
         C.choose({})
 
 

@@ -102,7 +102,8 @@ def test_overload_latches_the_fault_and_holds_softly():
     h.advance(0.5)
     assert h.output("controller_fault")[0] == FAULT_OVERLOAD
     t, w = h.log("contact_wrench")
-    assert np.linalg.norm(w[:3, -1]) < 60.0              # holding, no longer pressing
+    assert np.linalg.norm(w[:3], axis=0).max() > 60.0     # it did press beyond the limit (76 N measured)
+    assert np.linalg.norm(w[:3, -1]) < 1.0               # holding, no longer pressing (0.33 N measured)
     assert np.all(np.isfinite(h.output("joint_torques")))
 
 
@@ -126,15 +127,28 @@ def test_a_non_finite_or_malformed_command_latches_a_fault(bad):
 
 
 def test_torques_saturate_at_the_effort_limits():
-    station = build_station(StationConfig(cameras=[]))
+    """Pressed into the table with a target 0.5 m below it (the error clamp and the overload latch
+    opened up), the controller asks for more torque than joints 2 and 4 have: the commanded
+    torques reach the limits, stay there, and never exceed them."""
+    config = ControllerConfig(max_position_error_m=0.5, overload_force_N=1e4, overload_torque_Nm=1e4)
+    station = build_station(StationConfig(cameras=[], initial_gripper_opening=0.0, controller=config))
     h = StationHarness(station)
-    far = h.home_pose.copy()
-    far[:3] += [0.3, 0.3, 0.3]
-    h.command(target_pose=far)
-    h.advance(0.3)
-    _, tau = h.log("joint_torques")
+    above = h.home_pose.copy()
+    above[2] = 0.03
+    h.command(gripper_command=[0.0])
+    h.move_to(above, 0.5)
+    deep = above.copy()
+    deep[2] = -0.5
+    h.command(target_pose=deep)
+    h.advance(1.0)
+    t, tau = h.log("joint_torques")
     limit = station.model.effort_limit[:, None]
-    assert np.all(np.abs(tau) <= limit + 1e-9)
+    assert np.all(np.abs(tau) <= limit + 1e-9)                       # never beyond a limit
+    held = t > t[-1] - 0.5
+    at_limit = np.abs(tau[:, held]) >= limit - 1e-9
+    assert held.sum() > 100
+    assert at_limit[1].all() and at_limit[3].all(), at_limit.sum(1)   # joints 2 and 4: reached and held
+    assert h.output("controller_fault")[0] == FAULT_NONE
 
 
 @pytest.mark.parametrize("field,value", [

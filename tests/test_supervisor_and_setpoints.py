@@ -71,9 +71,13 @@ def test_after_the_last_subtask_the_prompt_is_empty():
     assert _read(sim, sup) == (3, "")
 
 
-@pytest.mark.parametrize("prompts,threshold", [([], 0.9), (["a"], 0.0), (["a"], 1.5)])
-def test_supervisor_rejects_bad_configuration(prompts, threshold):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize("prompts,threshold,message", [
+    ([], 0.9, "needs at least one subtask"),
+    (["a"], 0.0, r"threshold must be in \(0, 1\], got 0.0"),
+    (["a"], 1.5, r"threshold must be in \(0, 1\], got 1.5"),
+])
+def test_supervisor_rejects_bad_configuration(prompts, threshold, message):
+    with pytest.raises(ValueError, match=message):
         ForcePromptSupervisor(prompts, threshold=threshold)
 
 

@@ -20,8 +20,14 @@ def test_traces_of_two_demonstrators_on_one_seed(tmp_path, capsys):
     assert hybrid["summary"]["success"] and not position["summary"]["success"]
     t, f, f_cmd = (np.asarray(hybrid[k]) for k in ("t_s", "force_N", "force_command_N"))
     assert np.all(np.diff(t) > 0) and len(t) == len(f) == len(f_cmd) == len(hybrid["subtask_index"])
-    # the hybrid demonstrator commands the press force and the measured force follows it
-    assert f_cmd.max() > 15.0 and f.max() > 15.0
+    # the hybrid demonstrator commands the press force (20.2 N measured) and the measured force
+    # follows it: overshoot 13 %, then within 0.1 N over the second half of the press
+    assert f_cmd.max() > 15.0
+    press = np.flatnonzero(f_cmd >= 0.99 * f_cmd.max())
+    assert len(press) >= 10
+    settled = press[len(press) // 2:]
+    assert np.abs(f[settled] - f_cmd[settled]).max() < 0.5
+    assert f[press].max() < 1.3 * f_cmd.max()
     assert np.max(np.asarray(position["force_command_N"])) == 0.0   # position-only: never a force
     assert np.all(np.diff(hybrid["subtask_index"]) >= 0) and hybrid["subtask_index"][-1] >= 3
     assert (out / "force_traces.png").stat().st_size > 1000
