@@ -76,6 +76,7 @@ from fvla_drake.eval import TASK_COLUMNS
 from fvla_drake.policy.configuration import VARIANTS, make_config, same_network_as
 from fvla_drake.policy_runtime import EXECUTION_FILE
 from fvla_drake.seeds import EVAL_SEED_START
+from fvla_drake.traces import TASKS as TRACE_TASKS
 
 PAPER_MAIN_TABLE_PER_TASK = {
     # ForceVLA2 paper, Table 1 (real robot, 20 trials per task), success rate in %:
@@ -280,12 +281,11 @@ class Sweep:
     def traces_command(self, experiment: Experiment) -> list[str] | None:
         """Force and routing traces of ForceVLA2 and pi0 on one evaluation seed per task
         (`fvla_drake.traces`), or None when OUT/traces.json holds every task."""
-        from fvla_drake.traces import TASKS
         out = self.results / experiment.name / "traces"
         done = out / "traces.json"
         if done.is_file():
             try:
-                if set(TASKS) <= set(json.loads(done.read_text()).get("tasks", {})):
+                if set(TRACE_TASKS) <= set(json.loads(done.read_text()).get("tasks", {})):
                     return None
             except json.JSONDecodeError:
                 pass

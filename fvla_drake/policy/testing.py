@@ -11,7 +11,9 @@ from __future__ import annotations
 import torch
 
 from fvla_drake.config import GRIPPER_MAX_OPENING_M
-from fvla_drake.policy.configuration import PolicyConfig
+from fvla_drake.policy.configuration import PolicyConfig, tiny_config
+from fvla_drake.policy.modeling import build_policy
+from fvla_drake.policy.normalize import compute_stats
 
 SYNTHETIC_TASKS: tuple[str, ...] = (
     "wipe the whiteboard with the sponge",
@@ -74,10 +76,6 @@ def synthetic_batch(config: PolicyConfig, batch_size: int, generator: torch.Gene
 def save_tiny_checkpoint(directory, variant: str = "forcevla2", seed: int = 0):
     """An untrained `tiny_config` policy with statistics of a synthetic batch, saved to `directory`
     (for tests of tools that load checkpoints); returns the path."""
-    from fvla_drake.policy.configuration import tiny_config
-    from fvla_drake.policy.modeling import build_policy
-    from fvla_drake.policy.normalize import compute_stats
-
     torch.manual_seed(seed)
     cfg = tiny_config(variant)
     data = synthetic_batch(cfg, 16, torch.Generator().manual_seed(seed))
