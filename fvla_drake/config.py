@@ -1,12 +1,20 @@
 """Every number of the project, once, with its unit and source.
 
 Modules import their numbers from here; the dataclasses are the typed configuration that the
-CLIs and YAML files fill in. See docs/conventions.md for frames and the data contract.
+CLIs and YAML files fill in (`load_config`, `load_station_config`: typed YAML, unknown keys refused). See docs/conventions.md for frames and the data contract.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 # --- the data contract (docs/conventions.md) --------------------------------------------
 CAMERA_NAMES: tuple[str, ...] = ("left", "right", "wrist")
@@ -241,12 +249,18 @@ GRIP_FORCE_RANGE_N = (45.0, 160.0)
 
 @dataclass
 class StationConfig:
-    plant: PlantConfig = None  # type: ignore[assignment]
-    ft_sensor: FTSensorConfig = None  # type: ignore[assignment]
-    controller: ControllerConfig = None  # type: ignore[assignment]
-    gripper: GripperConfig = None  # type: ignore[assignment]
-    cameras: list[CameraConfig] | None = None
-    """None: the default three cameras; []: no cameras (fast, for tests and benchmarks)."""
+    """The station as a scenario: everything `fvla_drake.station.build_station` builds from.
+
+    Every field has its default (the shipped station); a YAML file or string fills in any subset
+    (`load_station_config`), and `dump_station_config` writes one back.
+    """
+
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    ft_sensor: FTSensorConfig = field(default_factory=FTSensorConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    cameras: list[CameraConfig] = field(default_factory=default_cameras)
+    """The default three cameras; []: no cameras (fast, for tests and benchmarks)."""
     initial_q: tuple[float, ...] = HOME_Q
     initial_gripper_opening: float = 0.06
     robot_base_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -258,9 +272,145 @@ class StationConfig:
     visualizer_period: float = 1.0 / 30.0
 
     def __post_init__(self) -> None:
-        self.plant = self.plant or PlantConfig()
-        self.ft_sensor = self.ft_sensor or FTSensorConfig()
-        self.controller = self.controller or ControllerConfig()
-        self.gripper = self.gripper or GripperConfig()
         if self.cameras is None:
+            # Accepted from code written when None meant the defaults (leave the field out instead).
             self.cameras = default_cameras()
+
+
+# --- typed YAML ---------------------------------------------------------------------------
+# pydrake.common.yaml.yaml_load_typed reads neither postponed annotations (this module's
+# `from __future__ import annotations`) nor tuple fields, so this is its equivalent for these
+# dataclasses, with the same conventions: a key left out keeps its default, a nested dataclass
+# merges into its default, a list replaces the default list, and an unknown key is an error.
+
+class ConfigError(ValueError):
+    """A YAML document that does not fit its config's schema (names the key and the fix)."""
+
+
+def _describe(value: Any) -> str:
+    return f"{type(value).__name__} {value!r}"
+
+
+def _convert(schema: Any, value: Any, where: str, default: Any = None) -> Any:
+    origin, args = typing.get_origin(schema), typing.get_args(schema)
+    if dataclasses.is_dataclass(schema):
+        return _merge_dataclass(schema, value, where, default)
+    if origin is typing.Union or origin is types.UnionType:
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:
+            return _convert(inner[0], value, where, default)
+        raise ConfigError(f"{where}: unsupported field type {schema}")
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {_describe(value)}")
+        if origin is list:
+            return [_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: expected a list of {len(args)} values, got {len(value)}")
+        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if schema is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {_describe(value)}")
+        return value
+    if schema is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {_describe(value)}")
+        return float(value)
+    if schema is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {_describe(value)}")
+        return value
+    if schema is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {_describe(value)}")
+        return value
+    raise ConfigError(f"{where}: unsupported field type {schema}")
+
+
+def _merge_dataclass(schema: type, value: Any, where: str, default: Any = None) -> Any:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: expected a mapping of {schema.__name__}'s fields, got {_describe(value)}")
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    unknown = [k for k in value if k not in fields]
+    if unknown:
+        raise ConfigError(f"{where}: unknown key '{unknown[0]}' for {schema.__name__}; "
+                          f"its keys are: {', '.join(fields)}")
+    hints = typing.get_type_hints(schema)
+    kwargs = {}
+    for name, item in value.items():
+        old = getattr(default, name) if default is not None else None
+        kwargs[name] = _convert(hints[name], item, f"{where}.{name}" if where else name, old)
+    if default is not None:
+        return dataclasses.replace(default, **kwargs)
+    missing = [n for n, f in fields.items() if n not in kwargs and f.default is dataclasses.MISSING
+               and f.default_factory is dataclasses.MISSING]
+    if missing:
+        raise ConfigError(f"{where}: {schema.__name__} needs the key '{missing[0]}'")
+    return schema(**kwargs)
+
+
+def load_config(schema: type[T], filename: str | Path | None = None, *, data: str | None = None,
+                defaults: T | None = None) -> T:
+    """Reads a typed config from a YAML file or string (as pydrake's `yaml_load_typed`).
+
+    Args:
+        schema: the dataclass to fill in (e.g. `StationConfig`).
+        filename: a YAML file; exactly one of `filename` and `data`.
+        data: a YAML document as a string.
+        defaults: the values of the keys the document leaves out (default: `schema()`).
+
+    Returns:
+        A new `schema` instance; `defaults` is not modified.
+
+    Raises:
+        ConfigError: an unknown key, a value of the wrong type, or a file that is not YAML.
+    """
+    import yaml
+
+    if (filename is None) == (data is None):
+        raise ValueError("load_config takes exactly one of filename and data")
+    source = str(filename) if filename is not None else "<string>"
+    try:
+        text = Path(filename).read_text() if filename is not None else data
+        document = yaml.safe_load(text)
+    except OSError as e:
+        raise ConfigError(f"{source}: cannot read it ({e.strerror or e})") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{source}: not valid YAML ({e})") from None
+    if document is None:
+        document = {}
+    defaults = copy.deepcopy(defaults) if defaults is not None else schema()
+    try:
+        return _merge_dataclass(schema, document, "", defaults)
+    except ConfigError as e:
+        message = str(e)
+        raise ConfigError(f"{source}: {message[2:] if message.startswith(': ') else message}") from None
+
+
+def _to_yaml_data(value: Any) -> Any:
+    if dataclasses.is_dataclass(value):
+        return {f.name: _to_yaml_data(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (list, tuple)):
+        return [_to_yaml_data(v) for v in value]
+    return value
+
+
+def dump_config(config: Any) -> str:
+    """A YAML document of every field of a config dataclass, that `load_config` reads back equal."""
+    import yaml
+
+    return yaml.safe_dump(_to_yaml_data(config), sort_keys=False, default_flow_style=None)
+
+
+def load_station_config(filename: str | Path | None = None, *, data: str | None = None) -> StationConfig:
+    """`load_config(StationConfig, ...)`: the station scenario from a YAML file or string."""
+    return load_config(StationConfig, filename, data=data)
+
+
+def dump_station_config(config: StationConfig) -> str:
+    """`dump_config` of a `StationConfig`."""
+    return dump_config(config)

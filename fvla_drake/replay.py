@@ -7,6 +7,8 @@ from pathlib import Path
 
 from pydrake.geometry import Meshcat
 
+from fvla_drake.utils.atomic import atomic_write_bytes
+
 
 class Recorder:
     """Records everything the station's Meshcat shows during a simulation, then writes HTML.
@@ -37,7 +39,6 @@ class Recorder:
     def write_html(self, path: str | os.PathLike) -> Path:
         """Stops the recording and writes the replay atomically (readable as any new file under the
         user's umask: it is meant to be shared); returns the path."""
-        from fvla_drake.data.lerobot_v3 import atomic_write_bytes
         self.stop()
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -8,11 +8,13 @@
          +-- joint torques -- HybridForcePositionController <-- target_pose, target_wrench, selection
          +-- finger PD set-points -- GripperDriver <----------- gripper_command
 
-`build_station(config, add_objects, add_systems)` builds it for any task: `add_objects(plant,
-parser)` adds the task's models before the plant is finalised; `add_systems(builder, station)`
-adds task-side systems (dirt markers, sand drag, ...) after. The returned `Station.diagram`
-exports its ports under the stable names of `INPUTS` and `OUTPUTS`, so scenarios and the policy
-wire to them without reaching inside.
+`build_station(config, add_objects, add_systems, meshcat)` builds it for any task, from one typed
+scenario (`StationConfig`, loadable from YAML with `fvla_drake.config.load_station_config`), as
+Drake manipulation's `MakeHardwareStation(scenario, meshcat)` does: `add_objects(plant, parser)`
+adds the task's models before the plant is finalised; `add_systems(builder, station)` adds
+task-side systems (dirt markers, sand drag, ...) after. The returned `Station.diagram` exports its
+ports under the stable names of `INPUTS` and `OUTPUTS_FIXED`, so scenarios and the policy wire to
+them without reaching inside.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, MatrixGain, Multiplexer
 
 from fvla_drake.assets.make_rizon4s_urdf import URDF_PATH
-from fvla_drake.config import StationConfig
+from fvla_drake.config import GRIPPER_MAX_OPENING_M, StationConfig
 from fvla_drake.robot_model import ARM_JOINTS, FINGER_JOINTS, NUM_ARM_JOINTS, RizonModel
 from fvla_drake.systems.cameras import add_rgb_cameras
 from fvla_drake.systems.ee_pose import EndEffectorPoseSensor
@@ -59,7 +61,12 @@ and metrics only, never for a controller or a policy."""
 
 @dataclass
 class Station:
-    diagram: Diagram
+    """The station's parts: what `add_systems` wires task systems into, then the built diagram.
+
+    `build_station` fills in every field before it calls `add_systems`, except `diagram`, which is
+    None until the builder has built it (and `builder`, which is None after).
+    """
+
     plant: MultibodyPlant
     scene_graph: SceneGraph
     config: StationConfig
@@ -68,14 +75,22 @@ class Station:
     model: RizonModel
     controller: HybridForcePositionController
     ft_sensor: ForceTorqueSensor
-    camera_names: tuple[str, ...]
+    camera_names: tuple[str, ...] = ()
     meshcat: Meshcat | None = None
     visualizer: MeshcatVisualizer | None = None
     extras: dict = field(default_factory=dict)
     """Whatever `add_systems` chose to keep (task systems, by name)."""
+    builder: DiagramBuilder | None = None
+    """The station's builder while `add_systems` runs; None once the diagram is built."""
+    diagram: Diagram | None = None
+    """The built station, exporting `INPUTS` and `OUTPUTS_FIXED` (+ cameras)."""
 
     def output_names(self) -> list[str]:
         return [self.diagram.get_output_port(i).get_name() for i in range(self.diagram.num_output_ports())]
+
+
+StationParts = Station
+"""The former name of a station under construction (`add_systems`' argument): one type now."""
 
 
 def make_plant_config(config: StationConfig) -> MultibodyPlantConfig:
@@ -103,8 +118,29 @@ def add_table(plant: MultibodyPlant, config: StationConfig) -> None:
 
 def build_station(config: StationConfig | None = None,
                   add_objects: Callable[[MultibodyPlant, Parser], None] | None = None,
-                  add_systems: Callable[[DiagramBuilder, "StationParts"], None] | None = None,
+                  add_systems: Callable[[DiagramBuilder, Station], None] | None = None,
                   meshcat: Meshcat | None = None) -> Station:
+    """Builds the station diagram of a scenario.
+
+    Args:
+        config: the scenario (plant, sensors, controller, gripper, cameras, initial state, table);
+            None: `StationConfig()`, the shipped station.
+        add_objects: called as `add_objects(plant, parser)` before the plant is finalised, to add
+            a task's models (welded or free bodies, their collision and visual geometry).
+        add_systems: called as `add_systems(builder, station)` after the station's own systems
+            are wired and before the diagram is built, to add task-side systems; it may keep
+            them in `station.extras`.
+        meshcat: the Meshcat to visualise on; None: a new one when `config.meshcat` is set,
+            no visualisation otherwise.
+
+    Returns:
+        The `Station`: its built `diagram` (named "station") with the exported ports of `INPUTS`
+        and `OUTPUTS_FIXED` followed by `camera_<name>` per camera, and the parts inside it.
+
+    Raises:
+        ValueError: an invalid config (initial_q, the plant's time step or contact model, the
+            controller's, gripper's or cameras' settings), or a missing robot model file.
+    """
     config = config or StationConfig()
     q0 = np.asarray(config.initial_q, dtype=float)
     if q0.shape != (NUM_ARM_JOINTS,) or not np.all(np.isfinite(q0)):
@@ -133,7 +169,7 @@ def build_station(config: StationConfig | None = None,
     plant.AddCouplerConstraint(plant.GetJointByName(FINGER_JOINTS[0], robot), plant.GetJointByName(FINGER_JOINTS[1], robot),
                                gear_ratio=1.0, offset=0.0)
     plant.Finalize()
-    finger_q = np.full(2, np.clip(config.initial_gripper_opening, 0.0, 0.095) / 2)
+    finger_q = np.full(2, np.clip(config.initial_gripper_opening, 0.0, GRIPPER_MAX_OPENING_M) / 2)
     plant.SetDefaultPositions(robot, np.concatenate([q0, finger_q]))
 
     import pinocchio as pin
@@ -200,10 +236,11 @@ def build_station(config: StationConfig | None = None,
         cparams.newtons_per_meter = 200.0
         ContactVisualizer.AddToBuilder(builder, plant, meshcat, cparams)
 
-    parts = StationParts(builder=builder, plant=plant, scene_graph=scene_graph, robot=robot, model=model,
-                         controller=controller, ft_sensor=ft, meshcat=meshcat, extras={})
+    station = Station(plant=plant, scene_graph=scene_graph, config=config, robot=robot, model=model,
+                      controller=controller, ft_sensor=ft, camera_names=tuple(cameras), meshcat=meshcat,
+                      visualizer=visualizer, builder=builder)
     if add_systems is not None:
-        add_systems(builder, parts)
+        add_systems(builder, station)
 
     builder.ExportInput(controller.GetInputPort("target_pose"), "target_pose")
     builder.ExportInput(controller.GetInputPort("target_wrench"), "target_wrench")
@@ -223,23 +260,8 @@ def build_station(config: StationConfig | None = None,
     builder.ExportOutput(plant.get_contact_results_output_port(), "contact_results")
     for name, port in cameras.items():
         builder.ExportOutput(port, f"camera_{name}")
-    diagram = builder.Build()
-    diagram.set_name("station")
-    return Station(diagram=diagram, plant=plant, scene_graph=scene_graph, config=config, robot=robot,
-                   model=model, controller=controller, ft_sensor=ft, camera_names=tuple(cameras),
-                   meshcat=meshcat, visualizer=visualizer, extras=parts.extras)
+    station.diagram = builder.Build()
+    station.diagram.set_name("station")
+    station.builder = None
+    return station
 
-
-@dataclass
-class StationParts:
-    """What `add_systems` gets to wire task systems into the station before it is built."""
-
-    builder: DiagramBuilder
-    plant: MultibodyPlant
-    scene_graph: SceneGraph
-    robot: object
-    model: RizonModel
-    controller: HybridForcePositionController
-    ft_sensor: ForceTorqueSensor
-    meshcat: Meshcat | None
-    extras: dict

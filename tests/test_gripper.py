@@ -7,7 +7,7 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.plant import CoulombFriction
 
 from fvla_drake.assets import make_rizon4s_urdf as gen
-from fvla_drake.config import GripperConfig, StationConfig
+from fvla_drake.config import GRIPPER_MAX_OPENING_M, GripperConfig, StationConfig
 from fvla_drake.harness import StationHarness
 from fvla_drake.station import build_station
 from fvla_drake.systems.gripper import GripperDriver
@@ -20,9 +20,9 @@ def test_opening_tracks_the_command_at_the_rated_speed():
     assert h.output("gripper_opening")[0] > 0.045          # still closing: 0.136 m/s in all
     h.advance(1.0)
     assert h.output("gripper_opening")[0] == pytest.approx(0.02, abs=1e-3)
-    h.command(gripper_command=[0.5])                       # beyond the stroke: clipped to 95 mm
+    h.command(gripper_command=[0.5])                       # beyond the stroke: clipped to it
     h.advance(1.5)
-    assert h.output("gripper_opening")[0] == pytest.approx(0.095, abs=1e-3)
+    assert h.output("gripper_opening")[0] == pytest.approx(GRIPPER_MAX_OPENING_M, abs=1e-3)
 
 
 @pytest.mark.parametrize("limit", [45.0, 100.0])

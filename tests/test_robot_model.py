@@ -7,6 +7,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import BodyIndex, JacobianWrtVariable
 
 from fvla_drake.assets import make_rizon4s_urdf as gen
+from fvla_drake.config import GRIPPER_MAX_OPENING_M
 from fvla_drake.robot_model import ARM_JOINTS, RizonModel
 
 
@@ -32,7 +33,7 @@ def test_link_masses_and_limits_match_the_vendor_table():
         assert joint.position_upper_limits()[0] == pytest.approx(hi)
         assert plant.GetJointActuatorByName(f"{name}_motor").effort_limit() == pytest.approx(effort)
     left = plant.GetJointByName("left_finger_joint")
-    assert left.position_upper_limits()[0] * 2 == pytest.approx(0.095)   # AG-95 stroke
+    assert left.position_upper_limits()[0] * 2 == pytest.approx(GRIPPER_MAX_OPENING_M)   # AG-95 stroke
 
 
 def test_every_inertia_is_physically_valid():

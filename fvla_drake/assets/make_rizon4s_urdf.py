@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fvla_drake.config import GRIPPER_MAX_OPENING_M
+
 PI = math.pi
 
 # name, parent, child, xyz, rpy, axis, lower, upper, effort Nm, velocity rad/s (rizon4s.md)
@@ -62,7 +64,7 @@ GRIPPER_BASE_MASS = 0.80       # kg; AG-95 is about 1 kg with its fingers (rizon
 GRIPPER_BASE_SIZE = (0.06, 0.12, 0.11)   # m; x, y, z (z along the tool axis)
 FINGER_MASS = 0.10             # kg each
 FINGER_SIZE = (0.02, 0.012, 0.05)        # m; pad width x, thickness y, length z
-FINGER_STROKE = 0.0475         # m each side: 0-95 mm opening (AG-95)
+FINGER_STROKE = GRIPPER_MAX_OPENING_M / 2   # m each side: the AG-95 opening, 0-95 mm
 PAD_STIFFNESS = 3.0e4         # N/m; rubber finger pads (point-contact stiffness)
 PAD_DISSIPATION = 20.0        # s/m; Hunt-Crossley dissipation of the rubber pads
 PAD_FRICTION = (1.0, 0.9)     # static, dynamic: rubber on most surfaces

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -45,9 +46,29 @@ def build_parser(task_name: str) -> argparse.ArgumentParser:
     p.add_argument("--html", type=Path, default=None, help="replay path (default out/<task>_seed<seed>.html)")
     p.add_argument("--no-html", action="store_true", help="do not record a replay")
     p.add_argument("--summary", type=Path, default=None, help="also write the JSON summary to this file")
+    p.add_argument("--station-config", type=Path, default=None, metavar="YAML",
+                   help="station scenario overrides (fvla_drake.config.StationConfig fields, e.g. "
+                        "'controller: {kp_null: 5.0}'); the trial still sets its start posture, gripper "
+                        "opening, cameras and sensor seed")
     p.add_argument("--cameras", action="store_true", help="render the three cameras (the expert does not need them)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     return p
+
+
+def unwritable_reason(path: Path) -> str | None:
+    """Why a file could not be written at `path`, as far as can be told before writing (None: it
+    can). Missing parent folders are fine (they are created); the nearest existing one must be a
+    writable folder."""
+    if path.is_dir():
+        return "it is a directory"
+    folder = path.absolute().parent
+    while not folder.exists() and not folder.is_symlink() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        return f"{folder} is not a directory"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f"the folder {folder} is not writable"
+    return None
 
 
 def main(task_name: str, argv: list[str] | None = None) -> int:
@@ -61,8 +82,25 @@ def main(task_name: str, argv: list[str] | None = None) -> int:
     if args.perturb is not None and args.perturb not in task_perturbations(task_name):
         parser.error(f"task '{task_name}' has no perturbation '{args.perturb}'; it has: "
                      f"{', '.join(task_perturbations(task_name)) or 'none'}")
+    html = None if args.no_html else (args.html or Path("out") / f"{task_name}_seed{args.seed}.html")
+    # Before the trial: a path that cannot be written would otherwise lose it at the end.
+    for flag, path in (("--html", html), ("--summary", args.summary)):
+        reason = unwritable_reason(path) if path is not None else None
+        if reason is not None:
+            parser.error(f"{flag} {path}: cannot write there: {reason}")
+    if html is not None and args.summary is not None and html.absolute() == args.summary.absolute():
+        parser.error(f"--html and --summary name the same file {html}")
+    station_config = None
+    if args.station_config is not None:
+        from fvla_drake.config import ConfigError, load_station_config
+        try:
+            station_config = load_station_config(args.station_config)
+        except ConfigError as e:
+            parser.error(f"--station-config: {e}")
+
     from fvla_drake.tasks import get_task
-    from fvla_drake.tasks.runner import run_episode
+    from fvla_drake.tasks.runner import make_episode_sim, simulate_episode
+    from fvla_drake.utils.atomic import atomic_write_text
     task = get_task(task_name)
     policy = args.policy
     if policy not in SCRIPTED_POLICIES:
@@ -71,7 +109,6 @@ def main(task_name: str, argv: list[str] | None = None) -> int:
             policy = load_policy_for_scenarios(policy)
         except ValueError as e:
             parser.error(f"--policy {args.policy!r}: {e}")
-    html = None if args.no_html else (args.html or Path("out") / f"{task_name}_seed{args.seed}.html")
 
     interactive = sys.stderr.isatty()
     shown = {"subtask": None}
@@ -85,17 +122,31 @@ def main(task_name: str, argv: list[str] | None = None) -> int:
         text = f"[{task_name}] t={t:5.1f} s  subtask {min(subtask + 1, len(task.subtasks))}/{len(task.subtasks)} {name:<12}"
         print(f"\r{text}" if interactive else text, end="" if interactive else "\n", file=sys.stderr, flush=True)
 
-    result = run_episode(task_name, args.seed, policy=policy, perturb=args.perturb, cameras=args.cameras,
-                         html=html, progress=progress)
+    try:
+        sim = make_episode_sim(task_name, args.seed, policy=policy, perturb=args.perturb, cameras=args.cameras,
+                               html=html, station_config=station_config)
+    except ValueError as e:
+        if station_config is None:
+            raise
+        parser.error(f"--station-config {args.station_config}: {e}")      # a station that does not build
+    result = simulate_episode(sim, progress=progress, write_html=False)
     if not args.quiet and interactive:
         print(file=sys.stderr)
     summary = dict(result.summary)
     summary.pop("details", None)
-    if result.html is not None:
-        print(f"[{task_name}] replay: {result.html}", file=sys.stderr)
-    line = json.dumps(summary)
+    # The summary is printed whatever happens to the files; a file that fails is an error line.
+    errors = []
+    if html is not None:
+        try:
+            print(f"[{task_name}] replay: {sim.write_html()}", file=sys.stderr)
+        except OSError as e:
+            errors.append(f"could not write the replay --html {html}: {e.strerror or e}")
     if args.summary:
-        args.summary.parent.mkdir(parents=True, exist_ok=True)
-        args.summary.write_text(json.dumps(result.summary, indent=2) + "\n")
-    print(line)
-    return 0
+        try:
+            atomic_write_text(args.summary, json.dumps(result.summary, indent=2) + "\n")
+        except OSError as e:
+            errors.append(f"could not write the summary --summary {args.summary}: {e.strerror or e}")
+    for error in errors:
+        print(f"[{task_name}] error: {error}", file=sys.stderr)
+    print(json.dumps(summary), flush=True)
+    return 1 if errors else 0

@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     from fvla_drake.replay import Recorder
     from fvla_drake.station import build_station
 
-    config = StationConfig(cameras=None if args.cameras else [], meshcat=not args.no_html)
+    config = StationConfig(meshcat=not args.no_html) if args.cameras else StationConfig(cameras=[], meshcat=not args.no_html)
     station = build_station(config)
     builder = DiagramBuilder()
     st = builder.AddSystem(station.diagram)

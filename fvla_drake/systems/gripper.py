@@ -16,7 +16,7 @@ class GripperDriver(LeafSystem):
     @system
     name: GripperDriver
     input_ports:
-    - command        (1: target opening between the finger pads, m, clipped to [0, 0.095])
+    - command        (1: target opening between the finger pads, m, clipped to [0, GRIPPER_MAX_OPENING_M])
     output_ports:
     - desired_state  (4: [q_left, q_right, v_left, v_right], m and m/s, per finger)
     @endsystem

@@ -10,7 +10,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageRgba8U
 
-from fvla_drake.config import CAMERA_NAMES, RATES
+from fvla_drake.config import CAMERA_NAMES, GRIPPER_MAX_OPENING_M, RATES
 from fvla_drake.systems.force_prompt_supervisor import DEFAULT_TRANSITION_THRESHOLD
 
 
@@ -222,7 +222,7 @@ class PolicySystem(LeafSystem):
             out[3:7] = _mean_quat([c["q_WE"][i] for i, c in entries], w)
             out[7:13] = sum(wi * c["wrench_S"][i] for wi, (i, c) in zip(w, entries))
             out[13] = float(sum(wi * c["gripper"][i] for wi, (i, c) in zip(w, entries)))
-        out[13] = float(np.clip(out[13], 0.0, 0.095))
+        out[13] = float(np.clip(out[13], 0.0, GRIPPER_MAX_OPENING_M))
         out[14] = mem.transition
         out[15:18] = mem.gates
         if not np.all(np.isfinite(out[:14])):

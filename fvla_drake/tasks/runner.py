@@ -1,5 +1,8 @@
 """One trial: station + task + policy, simulated, judged, optionally recorded and replayed.
 
+`make_episode_sim` builds a trial's diagram and simulator, `simulate_episode` runs it to its end
+and returns the `EpisodeResult`; `run_episode` is the two in one call.
+
     cameras, F/T, EE pose --> policy (ScriptedExpert or PolicySystem) --action--> SetpointInterpolator
             ^                        |  transition                                  |
             |                        v                                              v
@@ -20,12 +23,12 @@ from typing import Any, Callable
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
 from fvla_drake.config import HOME_Q, RATES, ActionNoiseConfig, ControllerConfig, StationConfig
 from fvla_drake.robot_model import RizonModel, inverse_kinematics
-from fvla_drake.station import build_station
+from fvla_drake.station import Station, build_station
 from fvla_drake.systems.action_noise import ActionNoise
 from fvla_drake.systems.cameras import image_to_rgb
 from fvla_drake.systems.force_prompt_supervisor import ForcePromptSupervisor
@@ -93,18 +96,87 @@ def initial_configuration(task: Task, instance: TaskInstance) -> np.ndarray:
     return inverse_kinematics(RizonModel(), task.initial_tcp_pose(instance), np.asarray(HOME_Q))
 
 
-def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb: str | None = None,
-                cameras: bool = False, html: str | Path | None = None, record: bool = False,
-                station_config: StationConfig | None = None, progress: Callable[[float, int, str], None] | None = None,
-                time_limit_s: float | None = None,
-                on_step: Callable[[float, dict], None] | None = None,
-                action_noise: ActionNoiseConfig | None = None) -> EpisodeResult:
-    """Runs one trial and returns its summary (the scenario command's JSON) and, with `record`,
-    its frames (for the dataset).
+@dataclass
+class EpisodeSim:
+    """One trial's diagram and simulator, built and set to its initial state, not yet run.
 
-    `action_noise` (sigma > 0) puts an `ActionNoise` between the agent and the set-point
-    interpolator (DART-style demonstrations): the arm executes the perturbed command, the
-    recorder keeps the agent's own."""
+    `make_episode_sim` builds it (as `make_sim` in Drake's gym examples); `simulate_episode` runs
+    it to its end once and judges it. The fields are the trial's parts, for callers that watch a
+    trial (`on_step`) or inspect it before it runs.
+    """
+
+    task: Task
+    instance: TaskInstance
+    seed: int
+    policy: str | Any
+    """A scripted demonstrator's name (POLICY_EXPERTS) or a loaded policy object."""
+    perturb: str | None
+    config: StationConfig
+    """The trial's station scenario (its start posture, gripper opening, sensor seed filled in)."""
+    station: Station
+    diagram: Diagram
+    """The trial: the station, the agent, set-points, supervisor, monitor and loggers."""
+    simulator: Simulator
+    station_system: Diagram
+    """The station's diagram as a subsystem of `diagram`."""
+    agent: LeafSystem
+    supervisor: ForcePromptSupervisor
+    monitor: LeafSystem
+    force_log: Any
+    """VectorLogSink of the station's contact_wrench at the F/T sensor's rate."""
+    time_limit_s: float
+    recorder: FrameRecorder | None = None
+    """With `record`: the dataset frames."""
+    action_noise: ActionNoise | None = None
+    replay: Any = None
+    """With `html`: the Meshcat recorder (fvla_drake.replay.Recorder)."""
+    html: Path | None = None
+    """Where `write_html` writes the replay."""
+
+    @property
+    def context(self):
+        return self.simulator.get_mutable_context()
+
+    @property
+    def is_expert(self) -> bool:
+        return isinstance(self.policy, str)
+
+    def write_html(self) -> Path | None:
+        """Writes the replay of the trial so far to `html` (atomically); None without `html`."""
+        return self.replay.write_html(self.html) if self.replay is not None else None
+
+
+def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", perturb: str | None = None,
+                     cameras: bool = False, html: str | Path | None = None, record: bool = False,
+                     station_config: StationConfig | None = None, time_limit_s: float | None = None,
+                     action_noise: ActionNoiseConfig | None = None) -> EpisodeSim:
+    """Builds one trial: the task's instance for `seed`, its station, the agent and the judges.
+
+    Args:
+        task_name: a registered task (fvla_drake.tasks.TASK_NAMES).
+        seed: the trial seed (object poses, hidden parameters, sensor noise).
+        policy: a scripted demonstrator's name (POLICY_EXPERTS) or a loaded policy (an object with
+            `make_system(task, station)`, e.g. fvla_drake.policy_runtime.LoadedPolicy).
+        perturb: one of the task's opt-in perturbations, or None.
+        cameras: render the cameras for a scripted demonstrator too (a learned policy and
+            `record` always do).
+        html: record a Meshcat replay, written by `simulate_episode` (or `EpisodeSim.write_html`).
+        record: keep one dataset frame per action step (`EpisodeResult.frames`).
+        station_config: the station scenario to start from (default `StationConfig()`).
+        time_limit_s: the trial's limit of simulated time (default: the task's).
+        action_noise: with sigma > 0, an `ActionNoise` between the agent and the set-point
+            interpolator (DART-style demonstrations): the arm executes the perturbed command, the
+            recorder keeps the agent's own.
+
+    Returns:
+        The `EpisodeSim`, its context at t = 0 with the task's initial state set.
+
+    Raises:
+        ValueError: an unknown task, policy name or perturbation, or an invalid station config.
+    """
+    if isinstance(policy, str) and policy not in POLICY_EXPERTS:
+        raise ValueError(f"unknown policy '{policy}'; the scripted ones are {', '.join(POLICY_EXPERTS)} "
+                         "(a checkpoint is passed as a loaded policy object)")
     task = get_task(task_name)
     instance = task.sample(seed, perturb)
     q0 = initial_configuration(task, instance)
@@ -116,24 +188,19 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
         ft_sensor=dataclasses.replace(base.ft_sensor, seed=int(seed)),     # each trial its own noise
         controller=dataclasses.replace(base.controller, nominal_posture=tuple(q0)))
     station = build_station(config, add_objects=lambda plant, parser: task.add_objects(plant, parser, instance),
-                            add_systems=lambda builder, parts: task.add_systems(builder, parts, instance))
+                            add_systems=lambda builder, station: task.add_systems(builder, station, instance))
 
     builder = DiagramBuilder()
     st = builder.AddNamedSystem("station", station.diagram)
     start_pose = station.model.ee_pose(q0)
-    if isinstance(policy, str) and policy not in POLICY_EXPERTS:
-        raise ValueError(f"unknown policy '{policy}'; the scripted ones are {', '.join(POLICY_EXPERTS)} "
-                         "(a checkpoint is passed as a loaded policy object)")
     if isinstance(policy, str):
         agent = builder.AddNamedSystem("expert", task.make_expert(station, instance, mode=POLICY_EXPERTS[policy]))
         builder.Connect(st.GetOutputPort("body_poses"), agent.GetInputPort("body_poses"))
-        is_expert = True
     else:
         agent = builder.AddNamedSystem("policy", policy.make_system(task, station))
         for name in station.camera_names:
             if agent.HasInputPort(f"camera_{name}"):
                 builder.Connect(st.GetOutputPort(f"camera_{name}"), agent.GetInputPort(f"camera_{name}"))
-        is_expert = False
     for name in ("ee_pose", "contact_wrench", "gripper_opening"):
         builder.Connect(st.GetOutputPort(name), agent.GetInputPort(name))
     interp = builder.AddNamedSystem("setpoints", SetpointInterpolator(start_pose, offset=COMMAND_OFFSET_S,
@@ -174,14 +241,47 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
 
     simulator = Simulator(diagram)
     context = simulator.get_mutable_context()
-    station_ctx = st.GetMyContextFromRoot(context)
     task.set_initial_state(station.plant, station.plant.GetMyMutableContextFromRoot(context), instance)
-    rec = None
+    replay = None
     if html is not None:
         from fvla_drake.replay import Recorder
-        rec = Recorder(station.meshcat, station.visualizer)
-        rec.start()
-    limit = time_limit_s or task.time_limit_s
+        replay = Recorder(station.meshcat, station.visualizer)
+    return EpisodeSim(task=task, instance=instance, seed=int(seed), policy=policy, perturb=perturb, config=config,
+                      station=station, diagram=diagram, simulator=simulator, station_system=st, agent=agent,
+                      supervisor=supervisor, monitor=monitor, force_log=force_log,
+                      time_limit_s=time_limit_s or task.time_limit_s, recorder=recorder, action_noise=noise,
+                      replay=replay, html=Path(html) if html is not None else None)
+
+
+def simulate_episode(sim: EpisodeSim, progress: Callable[[float, int, str], None] | None = None,
+                     on_step: Callable[[float, dict], None] | None = None, write_html: bool = True) -> EpisodeResult:
+    """Runs a trial built by `make_episode_sim` to its end and judges it.
+
+    The trial advances one action step (1 / RATES.frame_hz) at a time until the monitor decides a
+    failure, a demonstrator finishes its plan, a learned policy's success has lasted
+    SUCCESS_GRACE_S, or the time limit; an undecided trial is a timeout.
+
+    Args:
+        sim: a trial not yet run (each `EpisodeSim` runs once).
+        progress: called after each step as `progress(t, subtask_index, "")`.
+        on_step: called after each step as `on_step(t, parts)`, parts naming the context, the
+            station, its subsystem, the agent, monitor, supervisor and action noise.
+        write_html: write the replay to `sim.html` at the end (when the trial records one);
+            False leaves that to the caller (`sim.write_html()`).
+
+    Returns:
+        The `EpisodeResult`: the summary (the scenario command's JSON), the frames with `record`,
+        the contact-force log, the replay's path, the task instance, the routing trace.
+    """
+    context = sim.context
+    if context.get_time() != 0.0:
+        raise ValueError("this trial has already run; build a new one with make_episode_sim")
+    task, policy, agent, monitor, supervisor, st = sim.task, sim.policy, sim.agent, sim.monitor, sim.supervisor, sim.station_system
+    station, simulator, is_expert = sim.station, sim.simulator, sim.is_expert
+    station_ctx = st.GetMyContextFromRoot(context)
+    if sim.replay is not None:
+        sim.replay.start()
+    limit = sim.time_limit_s
     monitor_ctx = monitor.GetMyContextFromRoot(context)
     agent_ctx = agent.GetMyContextFromRoot(context)
     gates_trace = []          # (t, |contact force| N, w_visual, w_state, w_force) of learned policies
@@ -203,7 +303,7 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
             gates_trace.append((t, f, *map(float, g)))
         if on_step is not None:
             on_step(t, {"context": context, "station": station, "station_system": st, "agent": agent,
-                        "monitor": monitor, "supervisor": supervisor, "action_noise": noise})
+                        "monitor": monitor, "supervisor": supervisor, "action_noise": sim.action_noise})
         if monitor.decided(monitor_ctx):
             out = monitor.outcome(monitor_ctx)
             if not out.success:
@@ -220,12 +320,12 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
     outcome = monitor.outcome(monitor_ctx, timed_out=True)
     if not outcome.success and outcome.failure == "undecided":
         outcome.failure = FAILURE_TIMEOUT
-    times, wrench = force_log.FindLog(context).sample_times(), force_log.FindLog(context).data()
+    times, wrench = sim.force_log.FindLog(context).sample_times(), sim.force_log.FindLog(context).data()
     max_force = float(np.max(np.linalg.norm(wrench[:3], axis=0))) if wrench.size else 0.0
     sup_ctx = supervisor.GetMyContextFromRoot(context)
     summary = {
-        "task": task.name, "seed": int(seed), "policy": policy if isinstance(policy, str) else getattr(policy, "name", "policy"),
-        "perturb": perturb, "success": bool(outcome.success), "failure": outcome.failure,
+        "task": task.name, "seed": sim.seed, "policy": policy if isinstance(policy, str) else getattr(policy, "name", "policy"),
+        "perturb": sim.perturb, "success": bool(outcome.success), "failure": outcome.failure,
         "sim_time_s": round(float(context.get_time()), 3), "wall_time_s": round(wall, 3),
         "max_force_N": round(max_force, 3),
         # a policy without a transition head never advances the supervisor: nothing to count
@@ -236,10 +336,27 @@ def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb
     }
     if gates_trace and np.all(np.isfinite(np.array(gates_trace)[:, 2:])):
         summary["details"]["routing"] = routing_summary(np.array(gates_trace))
-    html_path = rec.write_html(html) if rec is not None else None
-    return EpisodeResult(summary=summary, frames=recorder.frames if recorder else None,
-                         force_log=(times, wrench), html=html_path, instance=instance,
+    html_path = sim.write_html() if write_html else None
+    return EpisodeResult(summary=summary, frames=sim.recorder.frames if sim.recorder else None,
+                         force_log=(times, wrench), html=html_path, instance=sim.instance,
                          gates_trace=np.array(gates_trace) if gates_trace else None)
+
+
+def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb: str | None = None,
+                cameras: bool = False, html: str | Path | None = None, record: bool = False,
+                station_config: StationConfig | None = None, progress: Callable[[float, int, str], None] | None = None,
+                time_limit_s: float | None = None,
+                on_step: Callable[[float, dict], None] | None = None,
+                action_noise: ActionNoiseConfig | None = None) -> EpisodeResult:
+    """Runs one trial: `simulate_episode(make_episode_sim(...), progress, on_step)`.
+
+    Returns its `EpisodeResult`: the summary (the scenario command's JSON) and, with `record`, its
+    frames (for the dataset). The arguments are those of `make_episode_sim` and
+    `simulate_episode`."""
+    sim = make_episode_sim(task_name, seed, policy=policy, perturb=perturb, cameras=cameras, html=html,
+                           record=record, station_config=station_config, time_limit_s=time_limit_s,
+                           action_noise=action_noise)
+    return simulate_episode(sim, progress=progress, on_step=on_step)
 
 
 def _advances_subtasks(policy) -> bool:
