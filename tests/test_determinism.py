@@ -39,3 +39,30 @@ def test_same_seed_same_trial_twice_and_in_a_worker(task, seed, perturb, limit):
     assert remote[0] == a[0]
     assert {k: v.tobytes() for k, v in a[1].items()} == remote[1]
     assert remote[2] == a[2] and remote[3] == a[3].tobytes()
+
+
+def test_a_built_trial_runs_once_to_the_result_of_run_episode():
+    """make_episode_sim builds the trial at t = 0; simulate_episode runs it; run_episode is the two."""
+    from fvla_drake.tasks.runner import make_episode_sim, simulate_episode
+
+    sim = make_episode_sim("press_bottle", 5, time_limit_s=1.5)
+    assert sim.context.get_time() == 0.0
+    names = {sim.diagram.GetSubsystemByName(n).get_name() for n in ("station", "expert", "setpoints", "supervisor", "monitor")}
+    assert len(names) == 5 and sim.is_expert and sim.time_limit_s == 1.5
+    assert sim.config.ft_sensor.seed == 5 and sim.config.cameras == []
+    built = simulate_episode(sim)
+    direct = run_episode("press_bottle", 5, time_limit_s=1.5)
+    a, b = dict(built.summary), dict(direct.summary)
+    a.pop("wall_time_s"), b.pop("wall_time_s")
+    assert a == b and a["sim_time_s"] == 1.5
+    np.testing.assert_array_equal(built.force_log[1], direct.force_log[1])
+    with pytest.raises(ValueError, match="already run"):
+        simulate_episode(sim)
+
+
+def test_an_unknown_policy_name_is_refused_before_anything_is_built(monkeypatch):
+    import fvla_drake.tasks.runner as runner
+
+    monkeypatch.setattr(runner, "build_station", lambda *a, **k: pytest.fail("built a station"))
+    with pytest.raises(ValueError, match="unknown policy 'exprt'"):
+        runner.make_episode_sim("press_bottle", 0, policy="exprt")

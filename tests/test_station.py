@@ -1,6 +1,8 @@
-"""The station builder: stable exported ports, build-time errors, HTML replays, the demo CLI."""
+"""The station builder: stable exported ports, build-time errors, HTML replays, the demo CLI,
+the station scenario as typed YAML."""
 
 import base64
+import dataclasses
 import json
 import os
 import re
@@ -8,11 +10,12 @@ import re
 import numpy as np
 import pytest
 
-from fvla_drake.config import PlantConfig, StationConfig
+from fvla_drake.config import (CameraConfig, ConfigError, ControllerConfig, PlantConfig, StationConfig,
+                               dump_station_config, load_station_config)
 from fvla_drake.harness import StationHarness
 from fvla_drake.replay import Recorder
 from fvla_drake.scenarios import station_demo
-from fvla_drake.station import INPUTS, OUTPUTS_FIXED, build_station
+from fvla_drake.station import INPUTS, OUTPUTS_FIXED, Station, StationParts, build_station
 
 
 def test_ports_are_exported_under_stable_names():
@@ -92,3 +95,70 @@ def test_station_demo_rejects_a_force_beyond_the_overload_limit():
     with pytest.raises(SystemExit) as e:
         station_demo.main(["--force", "90", "--no-html"])
     assert e.value.code == 2
+
+
+def test_station_config_defaults_are_set_by_their_fields():
+    """Every field has a real default (no None filled in later), and no two configs share one."""
+    for f in dataclasses.fields(StationConfig):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        assert default is not None and default is not dataclasses.MISSING, f.name
+    a, b = StationConfig(), StationConfig()
+    assert a.controller is not b.controller and a.cameras is not b.cameras
+    assert [c.name for c in a.cameras] == ["left", "right", "wrist"]
+
+
+def test_station_config_defaults_round_trip_through_yaml(tmp_path):
+    text = dump_station_config(StationConfig())
+    assert load_station_config(data=text) == StationConfig()
+    path = tmp_path / "station.yaml"
+    path.write_text(text)
+    loaded = load_station_config(path)
+    assert loaded == StationConfig()
+    assert isinstance(loaded.initial_q, tuple) and isinstance(loaded.cameras[0], CameraConfig)
+    assert load_station_config(data="") == StationConfig()                # an empty file: the defaults
+
+
+def test_station_config_yaml_sets_only_the_keys_it_names():
+    config = load_station_config(data="controller:\n  kp_null: 5\n  kp_pose: [1, 2, 3, 4, 5, 6]\n"
+                                      "cameras:\n  - {name: top, width: 32}\n")
+    assert config.controller.kp_null == 5.0 and isinstance(config.controller.kp_null, float)
+    assert config.controller.kp_pose == (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+    assert config.controller.kd_null == ControllerConfig().kd_null
+    assert config.plant == PlantConfig()
+    assert config.cameras == [CameraConfig(name="top", width=32)]        # a list replaces the default
+
+
+@pytest.mark.parametrize("text,message", [
+    ("controler: {}", "unknown key 'controler' for StationConfig; its keys are: plant, "),
+    ("controller: {kp_nul: 1.0}", "controller: unknown key 'kp_nul' for ControllerConfig"),
+    ("cameras: [{name: a, fov: 60}]", r"cameras\[0\]: unknown key 'fov' for CameraConfig"),
+    ("cameras: [{width: 32}]", r"cameras\[0\]: CameraConfig needs the key 'name'"),
+    ("initial_q: [0, 0, zero, 0, 0, 0, 0]", r"initial_q\[2\]: expected a number, got str 'zero'"),
+    ("table_size: [1.0, 1.0]", "table_size: expected a list of 3 values, got 2"),
+    ("meshcat: 1", "meshcat: expected true or false"),
+    ("plant: 0.001", "plant: expected a mapping of PlantConfig's fields"),
+    ("- 1", "expected a mapping of StationConfig's fields"),
+    ("plant: {time_step: [", "not valid YAML"),
+])
+def test_station_config_yaml_that_does_not_fit_is_refused_by_name(text, message):
+    with pytest.raises(ConfigError, match=message):
+        load_station_config(data=text)
+
+
+def test_a_missing_station_config_file_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match="station.yaml: cannot read it"):
+        load_station_config(tmp_path / "station.yaml")
+
+
+def test_add_systems_gets_the_station_that_build_station_returns():
+    seen = {}
+
+    def add_systems(builder, station):
+        seen.update(station=station, builder=station.builder, diagram=station.diagram, arg=builder)
+        station.extras["mine"] = 1
+
+    station = build_station(StationConfig(cameras=[]), add_systems=add_systems)
+    assert StationParts is Station
+    assert seen["station"] is station and seen["builder"] is seen["arg"] and seen["diagram"] is None
+    assert station.diagram is not None and station.builder is None and station.extras == {"mine": 1}
+    assert station.diagram.get_name() == "station"
