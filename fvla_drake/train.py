@@ -33,7 +33,6 @@ step, and with them the schedule, do not depend on W.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import datetime as _dt
 import hashlib
@@ -42,12 +41,9 @@ import logging
 import math
 import os
 import platform
-import random
-import shutil
 import sys
 import time
-import uuid
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,7 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch import Tensor, nn
+from torch import nn
 
 from fvla_drake.data.augment import ImageAugmentation
 from fvla_drake.data.lerobot_v3 import DatasetError
@@ -73,23 +69,37 @@ from fvla_drake.policy.normalize import (
     compute_stats,
     validate_stats,
 )
+from fvla_drake.training.batches import BatchPlan, flow_sample, iterate_batches, to_device
+from fvla_drake.training.checkpoints import (
+    CHECKPOINTS_DIR,
+    LAST_LINK,
+    TRAINING_STATE_FILE,
+    TRAINING_STATE_VERSION,
+    last_checkpoint,
+    list_checkpoints,
+    load_training_state,
+    remove_stale_temporaries,
+    save_checkpoint,
+    step_dir_name,
+)
+from fvla_drake.training.ema import EMA
+from fvla_drake.training.errors import TrainingError
+from fvla_drake.training.interrupt import DeferredInterrupt
+from fvla_drake.training.loss_log import LossLog, plot_loss
+from fvla_drake.training.rng import STREAM_TORCH, derive_seed, rng_state, set_rng_state
+from fvla_drake.training.schedule import WarmupCosine, warmup_cosine_scheduler
+from fvla_drake.utils.atomic import atomic_write_text
+from fvla_drake.utils.lock import FolderLock, FolderLockedError
 
 logger = logging.getLogger("fvla_drake.train")
 
-CHECKPOINTS_DIR = "checkpoints"
-LAST_LINK = "last"
 FINAL_DIR = "final"
-TRAINING_STATE_FILE = "training_state.pt"
 RUN_CONFIG_FILE = "config.json"
 LOSS_CSV = "loss.csv"
 LOSS_PNG = "loss.png"
-TRAINING_STATE_VERSION = 1
-"""Version of training_state.pt; bump when its layout changes."""
-
-# Streams of the seed tree: every random draw of a step is a function of (seed, stream, ...).
-_STREAM_DATA = 1
-_STREAM_NOISE = 2
-_STREAM_TORCH = 3
+LOCK_WHAT = "fvla_drake.train"
+"""The name a second run on the same --out is told holds the folder (fvla_drake.utils.lock)."""
+EXIT_INTERRUPTED = 130
 
 ACP_STATS_MAX_CHUNKS = 20_000
 """ACP's label statistics (``acp_target``) are taken over at most this many evenly strided
@@ -97,10 +107,6 @@ chunk start frames (they need the chunks themselves, not the reader's exact mome
 
 TRAJECTORY_FIELDS: tuple[str, ...] = ("batch_size", "seed", "decay_steps", "final_lr_ratio", "augment")
 """Run settings besides the policy config that a resumed run must share with its checkpoint."""
-
-
-class TrainingError(RuntimeError):
-    """A problem with the command's inputs (arguments, dataset, output folder, checkpoint)."""
 
 
 # ----------------------------------------------------------------------------- settings
@@ -257,108 +263,9 @@ def _barrier(info: DistInfo) -> None:
         dist.barrier()
 
 
-# ----------------------------------------------------------------------------- seeds
-def derive_seed(*words: int) -> int:
-    """A 63-bit seed from a tuple of non-negative integers (numpy's SeedSequence hash)."""
-    state = np.random.SeedSequence([int(w) for w in words]).generate_state(2, dtype=np.uint32)
-    return int((int(state[0]) << 31) ^ int(state[1])) & ((1 << 63) - 1)
-
-
-def rng_state() -> dict[str, Any]:
-    """The global RNG states (python, numpy, torch, CUDA), in torch.load(weights_only)-safe types."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    state: dict[str, Any] = {
-        "python": random.getstate(),
-        "numpy": [kind, torch.from_numpy(np.asarray(keys, dtype=np.int64)), int(pos), int(has_gauss), float(cached)],
-        "torch": torch.get_rng_state(),
-    }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def set_rng_state(state: Mapping[str, Any]) -> None:
-    version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
-    kind, keys, pos, has_gauss, cached = state["numpy"]
-    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(list(state["cuda"]))
-
-
-# ----------------------------------------------------------------------------- schedule
-class WarmupCosine:
-    """LR multiplier of step s (0-based; the update number s + 1 uses it), optax/openpi style.
-
-    Warm-up: (s + 1) / (warmup + 1) for s < warmup, so the first update is not at lr = 0;
-    then a cosine from 1 at s = warmup to ``final_ratio`` at s = decay_steps, constant after.
-    A callable object (not a closure) so that LambdaLR's state_dict stores its settings.
-    """
-
-    def __init__(self, warmup: int, decay_steps: int, final_ratio: float):
-        self.warmup = int(warmup)
-        self.decay_steps = int(decay_steps)
-        self.final_ratio = float(final_ratio)
-
-    def __call__(self, step: int) -> float:
-        if step < self.warmup:
-            return (step + 1) / (self.warmup + 1)
-        span = max(self.decay_steps - self.warmup, 1)
-        progress = min(max((step - self.warmup) / span, 0.0), 1.0)
-        return self.final_ratio + (1.0 - self.final_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-
 def make_scheduler(optimizer: torch.optim.Optimizer, config: PolicyConfig, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
     """Linear warm-up + cosine decay of every parameter group's learning rate."""
-    fn = WarmupCosine(config.scheduler_warmup_steps, cfg.schedule_steps, cfg.final_lr_ratio)
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, fn)
-
-
-# ----------------------------------------------------------------------------- EMA
-class EMA:
-    """Exponential moving average of a module's parameters: ema <- d * ema + (1 - d) * theta.
-
-    Started from the initial weights and updated after every optimiser step (openpi's
-    ``ema_decay`` convention; with d = 0.99 it averages over the last ~100 steps). Buffers are
-    not averaged: `copy_to` copies them from the trained module.
-    """
-
-    def __init__(self, module: nn.Module, decay: float):
-        if not 0.0 <= decay < 1.0:
-            raise TrainingError(f"ema_decay must be in [0, 1), got {decay}")
-        self.decay = float(decay)
-        self.num_updates = 0
-        self.shadow = {n: p.detach().clone() for n, p in module.named_parameters()}
-
-    @torch.no_grad()
-    def update(self, module: nn.Module) -> None:
-        weight = 1.0 - self.decay
-        for name, p in module.named_parameters():
-            self.shadow[name].lerp_(p.detach(), weight)
-        self.num_updates += 1
-
-    @torch.no_grad()
-    def copy_to(self, source: nn.Module, target: nn.Module) -> None:
-        """Load the averaged parameters (and `source`'s buffers) into `target`."""
-        for name, p in target.named_parameters():
-            p.copy_(self.shadow[name])
-        for (_, b_src), (_, b_dst) in zip(source.named_buffers(), target.named_buffers()):
-            b_dst.copy_(b_src)
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"decay": self.decay, "num_updates": self.num_updates,
-                "shadow": {n: t.detach().cpu() for n, t in self.shadow.items()}}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        missing = sorted(set(self.shadow) - set(state["shadow"]))
-        extra = sorted(set(state["shadow"]) - set(self.shadow))
-        if missing or extra:
-            raise TrainingError(f"EMA state does not match the model: missing {missing[:3]}, unexpected {extra[:3]}")
-        self.decay = float(state["decay"])
-        self.num_updates = int(state["num_updates"])
-        for name, t in state["shadow"].items():
-            self.shadow[name].copy_(t)
+    return warmup_cosine_scheduler(optimizer, config.scheduler_warmup_steps, cfg.schedule_steps, cfg.final_lr_ratio)
 
 
 # ----------------------------------------------------------------------------- data
@@ -401,284 +308,6 @@ def dataset_fingerprint(root: Path) -> str:
         h.update(str(path.relative_to(root)).encode())
         h.update(path.read_bytes())
     return h.hexdigest()
-
-
-class BatchPlan:
-    """The deterministic order of the training samples.
-
-    Epoch e is a permutation of every frame index, drawn from (seed, e); its first
-    ``steps_per_epoch * batch_size`` entries form the global batches of that epoch (the rest,
-    fewer than one batch, is dropped, as DataLoader's drop_last). Global step s uses batch
-    ``s % steps_per_epoch`` of epoch ``s // steps_per_epoch``; rank r of W takes the contiguous
-    slice ``[r * B / W, (r + 1) * B / W)`` of it (a DistributedSampler-like split whose union
-    is exactly the 1-process batch).
-    """
-
-    def __init__(self, num_samples: int, batch_size: int, seed: int, rank: int = 0, world_size: int = 1):
-        if batch_size % world_size:
-            raise TrainingError(f"--batch-size {batch_size} is not divisible by the {world_size} processes")
-        if num_samples < batch_size:
-            raise TrainingError(f"the dataset has {num_samples} frames, fewer than one batch of {batch_size}")
-        self.num_samples = num_samples
-        self.batch_size = batch_size
-        self.seed = seed
-        self.rank = rank
-        self.world_size = world_size
-        self.per_rank = batch_size // world_size
-        self.steps_per_epoch = num_samples // batch_size
-
-    def position(self, step: int) -> tuple[int, int]:
-        """(epoch, batch within the epoch) of global step `step` (0-based)."""
-        return divmod(step, self.steps_per_epoch)
-
-    def epoch_batches(self, epoch: int) -> list[list[int]]:
-        """This rank's index lists of every batch of `epoch`."""
-        g = torch.Generator().manual_seed(derive_seed(self.seed, _STREAM_DATA, epoch))
-        perm = torch.randperm(self.num_samples, generator=g)[: self.steps_per_epoch * self.batch_size]
-        batches = perm.view(self.steps_per_epoch, self.batch_size)
-        lo = self.rank * self.per_rank
-        return batches[:, lo : lo + self.per_rank].tolist()
-
-
-def iterate_batches(ds: LeRobotV3Dataset, plan: BatchPlan, start_step: int, num_workers: int,
-                    pin_memory: bool) -> Iterator[dict[str, Any]]:
-    """This rank's batches from global step `start_step` on, epoch after epoch.
-
-    A new DataLoader per epoch, after ``ds.set_epoch(epoch)``, so that the workers (forked
-    copies of the dataset) draw that epoch's augmentations.
-    """
-    epoch, pos = plan.position(start_step)
-    while True:
-        ds.set_epoch(epoch)
-        batches = plan.epoch_batches(epoch)[pos:]
-        loader = torch.utils.data.DataLoader(
-            ds, batch_sampler=batches, num_workers=num_workers, pin_memory=pin_memory,
-            persistent_workers=False, prefetch_factor=2 if num_workers > 0 else None,
-        )
-        yield from loader
-        epoch, pos = epoch + 1, 0
-
-
-def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
-    non_blocking = device.type == "cuda"
-    return {k: (v.to(device, non_blocking=non_blocking) if isinstance(v, Tensor) else v) for k, v in batch.items()}
-
-
-def flow_sample(policy: ForceVLA2Policy, plan: BatchPlan, step: int, device: torch.device) -> tuple[Tensor, Tensor]:
-    """The flow-matching noise [B/W, H, A] and time [B/W] of this rank at global `step`.
-
-    Drawn for the whole global batch from (seed, step) and sliced like the data, so that the
-    samples of a step see the same noise whatever the number of processes.
-    """
-    cfg = policy.config
-    g = torch.Generator().manual_seed(derive_seed(plan.seed, _STREAM_NOISE, step))
-    noise = torch.randn(plan.batch_size, cfg.chunk_size, cfg.model_action_dim, generator=g)
-    t = policy.sample_time(plan.batch_size, generator=g).cpu()
-    lo = plan.rank * plan.per_rank
-    sl = slice(lo, lo + plan.per_rank)
-    return noise[sl].to(device), t[sl].to(device)
-
-
-# ----------------------------------------------------------------------------- files
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _publish_dir(tmp: Path, final: Path) -> None:
-    """Move a finished directory into place (an existing one is moved aside, then deleted)."""
-    from fvla_drake.policy.checkpoint import publish_directory
-    publish_directory(tmp, final)
-    _fsync_dir(final.parent)
-
-
-def step_dir_name(step: int) -> str:
-    return f"step_{step:06d}"
-
-
-def list_checkpoints(out: Path) -> list[Path]:
-    """The published step checkpoints of a run, oldest first."""
-    ckdir = out / CHECKPOINTS_DIR
-    if not ckdir.is_dir():
-        return []
-    return sorted(p for p in ckdir.iterdir() if p.name.startswith("step_") and p.is_dir() and not p.is_symlink())
-
-
-def remove_stale_temporaries(out: Path) -> None:
-    """Delete what an interrupted checkpoint write left behind (hidden temporary entries)."""
-    ckdir = out / CHECKPOINTS_DIR
-    if ckdir.is_dir():
-        for p in ckdir.iterdir():
-            if p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name):
-                if p.is_dir() and not p.is_symlink():
-                    shutil.rmtree(p, ignore_errors=True)
-                else:
-                    p.unlink(missing_ok=True)
-
-
-def last_checkpoint(out: Path) -> Path | None:
-    """The directory OUT/checkpoints/last points to, or None when there is none."""
-    link = out / CHECKPOINTS_DIR / LAST_LINK
-    if not link.is_symlink() and not link.exists():
-        return None
-    target = link.resolve()
-    if not target.is_dir():
-        raise TrainingError(f"{link} points to {target}, which is not a checkpoint directory")
-    return target
-
-
-def save_checkpoint(out: Path, step: int, export: ForceVLA2Policy, state: dict[str, Any], keep_last: int) -> Path:
-    """Write OUT/checkpoints/step_XXXXXX atomically and point ``last`` at it.
-
-    The directory is built as a hidden temporary sibling (the policy via save_pretrained, then
-    training_state.pt, fsynced) and moved into place with os.replace; then ``last`` (a relative
-    symlink) is replaced atomically by a new link.
-    """
-    ckdir = out / CHECKPOINTS_DIR
-    ckdir.mkdir(parents=True, exist_ok=True)
-    name = step_dir_name(step)
-    tmp = ckdir / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
-        export.save_pretrained(tmp)
-        state_path = tmp / TRAINING_STATE_FILE
-        with open(state_path, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        _fsync_dir(tmp)
-        final = ckdir / name
-        _publish_dir(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    link_tmp = ckdir / f".{LAST_LINK}.tmp-{uuid.uuid4().hex[:8]}"
-    os.symlink(name, link_tmp)
-    os.replace(link_tmp, ckdir / LAST_LINK)
-    _fsync_dir(ckdir)
-    if keep_last:
-        for old in list_checkpoints(out)[:-keep_last]:
-            if old.name != name:
-                shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
-def load_training_state(step_dir: Path) -> dict[str, Any]:
-    path = step_dir / TRAINING_STATE_FILE
-    if not path.is_file():
-        raise TrainingError(f"{step_dir}: missing {TRAINING_STATE_FILE} (not a training checkpoint)")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for truncated / foreign files
-        raise TrainingError(f"{path}: cannot read the training state ({type(exc).__name__}: {exc})") from None
-    if not isinstance(state, dict) or state.get("format_version") != TRAINING_STATE_VERSION:
-        raise TrainingError(f"{path}: format_version {getattr(state, 'get', lambda _: None)('format_version')!r}, "
-                            f"this code reads {TRAINING_STATE_VERSION}")
-    return state
-
-
-class LossLog:
-    """OUT/loss.csv: one row per logged window; the header is fixed by the first row.
-
-    On resume, rows after the resumed step (written after the checkpoint by a run that then
-    died) are dropped, so the file describes exactly one trajectory.
-    """
-
-    def __init__(self, path: Path, resume_step: int | None):
-        self.path = path
-        self.fields: list[str] | None = None
-        self._rows: list[dict[str, str]] = []
-        if resume_step is not None and path.exists():
-            with open(path, newline="") as f:
-                reader = csv.DictReader(f)
-                self.fields = list(reader.fieldnames or []) or None
-                self._rows = [r for r in reader if int(r["step"]) <= resume_step]
-            self._rewrite()
-        elif path.exists():
-            path.unlink()
-
-    def _rewrite(self) -> None:
-        if self.fields is None:
-            return
-        tmp = self.path.parent / f".{self.path.name}.tmp"
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.fields)
-            w.writeheader()
-            w.writerows(self._rows)
-        os.replace(tmp, self.path)
-
-    def write(self, row: Mapping[str, float]) -> None:
-        if self.fields is None:
-            self.fields = list(row)
-            self._rewrite()
-        extra = [k for k in row if k not in self.fields]
-        if extra:
-            raise TrainingError(f"{self.path}: new columns {extra} (the file was written by another variant?)")
-        with open(self.path, "a", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.fields).writerow({k: _fmt_csv(row.get(k, "")) for k in self.fields})
-
-
-def _fmt_csv(value: Any) -> str:
-    if isinstance(value, float):
-        return repr(value)
-    return str(value)
-
-
-def plot_loss(csv_path: Path, png_path: Path) -> Path | None:
-    """Loss curves, learning rate and gradient norm of loss.csv as a PNG (matplotlib, Agg)."""
-    if not csv_path.exists():
-        return None
-    with open(csv_path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return None
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    steps = np.array([int(r["step"]) for r in rows])
-    col = lambda k: np.array([float(r[k]) for r in rows])  # noqa: E731
-    loss_keys = [k for k in rows[0] if k == "loss" or k.endswith("_loss")]
-    fig = Figure(figsize=(11, 4), dpi=100)
-    FigureCanvasAgg(fig)
-    ax_loss, ax_lr, ax_grad = fig.subplots(1, 3)
-    for k in loss_keys:
-        y = col(k)
-        if np.all(y > 0):
-            ax_loss.plot(steps, y, label=k, lw=1.2 if k == "loss" else 0.8)
-    ax_loss.set_yscale("log")
-    ax_loss.set_xlabel("step")
-    ax_loss.set_title("training loss (normalised units)")
-    ax_loss.legend(fontsize=8)
-    ax_loss.grid(alpha=0.3)
-    ax_lr.plot(steps, col("lr"))
-    ax_lr.set_xlabel("step")
-    ax_lr.set_title("learning rate")
-    ax_lr.grid(alpha=0.3)
-    ax_grad.plot(steps, col("grad_norm"))
-    ax_grad.set_xlabel("step")
-    ax_grad.set_title("gradient norm (before clipping)")
-    ax_grad.grid(alpha=0.3)
-    fig.tight_layout()
-    tmp = png_path.parent / f".{png_path.name}.tmp.png"
-    fig.savefig(tmp)
-    os.replace(tmp, png_path)
-    return png_path
 
 
 # ----------------------------------------------------------------------------- resume checks
@@ -744,6 +373,18 @@ def _build_fresh(cfg: TrainConfig, ds: LeRobotV3Dataset, wanted: PolicyConfig) -
     return build_policy(wanted, prompts=dataset_prompts(ds), stats=stats)
 
 
+class TrainingInterrupted(Exception):
+    """The run stopped at a signal (Ctrl-C, SIGTERM) after writing a checkpoint of its last step."""
+
+    def __init__(self, step: int, checkpoint: Path | None, signal_name: str):
+        self.step = step
+        self.checkpoint = checkpoint
+        self.signal_name = signal_name
+        where = f"checkpoint {checkpoint} written" if checkpoint is not None else "checkpoint written by rank 0"
+        super().__init__(f"interrupted ({signal_name}) after step {step}: {where}; continue with the same "
+                         f"command and --resume")
+
+
 def train(cfg: TrainConfig, command: Sequence[str] | None = None) -> Path:
     """Run (or continue) one training run.
 
@@ -756,14 +397,218 @@ def train(cfg: TrainConfig, command: Sequence[str] | None = None) -> Path:
         ended the invocation before ``steps``.
 
     Raises:
-        TrainingError: unusable arguments, dataset, output folder or checkpoint.
+        TrainingError: unusable arguments, dataset, output folder or checkpoint, or another run
+            holds the output folder (its lock, `fvla_drake.utils.lock`).
+        TrainingInterrupted: a SIGINT or SIGTERM stopped the run after a complete step; that
+            step's checkpoint is written, so ``--resume`` continues exactly there.
     """
-    info, device = init_distributed(cfg.device)
+    is_main = int(os.environ.get("RANK", "0")) == 0
+    lock = FolderLock(cfg.out, LOCK_WHAT) if is_main else None
+    if lock is not None:
+        try:
+            lock.acquire()
+        except FolderLockedError as exc:
+            raise TrainingError(f"--out {exc}") from None
     try:
-        return _train(cfg, info, device, list(command or []))
+        info, device = init_distributed(cfg.device)
+        try:
+            return _train(cfg, info, device, list(command or []))
+        finally:
+            if info.enabled and dist.is_initialized():
+                dist.destroy_process_group()
     finally:
-        if info.enabled and dist.is_initialized():
-            dist.destroy_process_group()
+        if lock is not None:
+            lock.release()
+
+
+def _resume_point(cfg: TrainConfig, wanted: PolicyConfig, fingerprint: str) -> tuple[Path | None, dict[str, Any] | None]:
+    """The checkpoint to continue and its training state, or (None, None) for a fresh run."""
+    out = cfg.out
+    step_dir = last_checkpoint(out)
+    if cfg.resume:
+        if step_dir is None:
+            raise TrainingError(f"--resume: no checkpoint to resume in {out / CHECKPOINTS_DIR} "
+                                f"(no '{LAST_LINK}' link); run without --resume to start")
+        state = load_training_state(step_dir)
+        check_resume(step_dir, state, cfg, wanted, fingerprint)
+        return step_dir, state
+    if step_dir is not None or (out / FINAL_DIR).exists() or list_checkpoints(out):
+        raise TrainingError(f"--out {out} already holds a run; pass --resume to continue it, or choose another --out")
+    return None, None
+
+
+def _open_dataset(cfg: TrainConfig, wanted: PolicyConfig) -> LeRobotV3Dataset:
+    transform = ImageAugmentation() if cfg.augment else None
+    try:
+        return LeRobotV3Dataset(cfg.data, chunk_size=wanted.chunk_size, frame_cache=cfg.frame_cache,
+                                cache_dir=cfg.cache_dir, transform=transform, seed=cfg.seed, verify=True)
+    except (DatasetError, OSError) as exc:
+        raise TrainingError(f"--data {cfg.data}: {exc}") from exc
+
+
+@dataclass
+class _Run:
+    """Everything one invocation trains with, and the checkpoint of a step."""
+
+    cfg: TrainConfig
+    info: DistInfo
+    device: torch.device
+    ds: LeRobotV3Dataset
+    plan: BatchPlan
+    fingerprint: str
+    policy: ForceVLA2Policy
+    model: nn.Module
+    export: ForceVLA2Policy
+    ema: EMA
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    start_step: int
+    resumed: bool
+    window: _Window = field(default_factory=_Window)
+
+    @classmethod
+    def build(cls, cfg: TrainConfig, info: DistInfo, device: torch.device, ds: LeRobotV3Dataset,
+              wanted: PolicyConfig, fingerprint: str, step_dir: Path | None,
+              state: dict[str, Any] | None) -> "_Run":
+        """Model, optimiser, schedule and EMA: fresh, or restored from `state` (same draws of the
+        global RNG in the same order either way, so a fresh and a resumed run agree)."""
+        plan = BatchPlan(len(ds), cfg.batch_size, cfg.seed, info.rank, info.world_size)
+        if state is not None:
+            torch.manual_seed(cfg.seed)
+            policy = load_pretrained(step_dir, variant=cfg.variant)  # tokenizer + stats of the run
+            policy.load_state_dict(state["model"], strict=True)
+            policy.train()
+        else:
+            policy = _build_fresh(cfg, ds, wanted)
+        config = policy.config
+        policy.to(device)
+        export = build_policy(config, tokenizer=policy.tokenizer, stats=policy.stats).to(device).eval()
+        for p in export.parameters():
+            p.requires_grad_(False)
+        ema = EMA(policy, config.ema_decay)
+        optimizer = policy.make_optimizer()
+        scheduler = make_scheduler(optimizer, config, cfg)
+        start_step = 0
+        window = _Window()
+        if state is not None:
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            ema.load_state_dict(state["ema"])
+            set_rng_state(state["rng"])
+            start_step = int(state["step"])
+            saved_window = state.get("log_window")
+            if saved_window:
+                window.steps = int(saved_window["steps"])
+                window.sums = {str(k): float(v) for k, v in saved_window["sums"].items()}
+            if int(state.get("world_size", 1)) != info.world_size and info.is_main:
+                logger.warning("resuming a %d-process run with %d processes: same samples per step, but the "
+                               "gradient averaging differs, so the result is not bit-identical",
+                               int(state["world_size"]), info.world_size)
+        model: nn.Module = policy
+        if info.enabled:
+            # find_unused_parameters: the sparse top-1 MoE may leave an expert without tokens in
+            # a step; the buffers are constant normalisation statistics, not broadcast.
+            model = nn.parallel.DistributedDataParallel(
+                policy, device_ids=[device.index] if device.type == "cuda" else None,
+                find_unused_parameters=True, broadcast_buffers=False)
+        return cls(cfg=cfg, info=info, device=device, ds=ds, plan=plan, fingerprint=fingerprint, policy=policy,
+                   model=model, export=export, ema=ema, optimizer=optimizer, scheduler=scheduler,
+                   start_step=start_step, resumed=state is not None, window=window)
+
+    def run_document(self, command: list[str], end_step: int) -> dict[str, Any]:
+        """OUT/config.json: the command, the settings, the dataset, the versions."""
+        cfg, ds, policy = self.cfg, self.ds, self.policy
+        return {
+            "command": command,
+            "train": cfg.to_dict(),
+            "policy": policy.config.to_dict(),
+            "num_parameters": policy.num_parameters(),
+            "dataset": {"root": str(cfg.data.resolve()), "fingerprint": self.fingerprint, "frames": len(ds),
+                        "episodes": len(ds.episodes), "tasks": list(ds.tasks),
+                        "steps_per_epoch": self.plan.steps_per_epoch},
+            "world_size": self.info.world_size,
+            "device": str(self.device),
+            "resumed_from_step": self.start_step if self.resumed else None,
+            "versions": {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__},
+            "started": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
+        }
+
+    def state(self, step: int) -> dict[str, Any]:
+        """The training state of `step` (training_state.pt), the unlogged window included."""
+        epoch, pos = self.plan.position(step)
+        cfg = self.cfg
+        return {
+            "format_version": TRAINING_STATE_VERSION,
+            "step": step,
+            "run": cfg.trajectory(),
+            "dataset_fingerprint": self.fingerprint,
+            "world_size": self.info.world_size,
+            "model": {k: v.detach().cpu() for k, v in self.policy.state_dict().items()},
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "ema": self.ema.state_dict(),
+            "rng": rng_state(),
+            "data": {"epoch": epoch, "batch_in_epoch": pos, "samples_seen": step * cfg.batch_size,
+                     "steps_per_epoch": self.plan.steps_per_epoch, "seed": cfg.seed},
+            "log_window": {"steps": self.window.steps, "sums": dict(self.window.sums)},
+        }
+
+    def checkpoint(self, step: int) -> Path | None:
+        """Write the checkpoint of `step` (rank 0; every rank waits for it)."""
+        _barrier(self.info)
+        path = None
+        if self.info.is_main:
+            self.ema.copy_to(self.policy, self.export)
+            path = save_checkpoint(self.cfg.out, step, self.export, self.state(step), self.cfg.keep_last)
+        _barrier(self.info)
+        return path
+
+    def step(self, batch: Mapping[str, Any], step: int, data_s: float) -> None:
+        """One optimiser step on `batch` (global step `step`, 0-based), added to the window."""
+        cfg, info, policy, optimizer = self.cfg, self.info, self.policy, self.optimizer
+        torch.manual_seed(derive_seed(cfg.seed, STREAM_TORCH, step, info.rank))
+        noise, t = flow_sample(policy, self.plan, step, self.device)
+        lr = optimizer.param_groups[0]["lr"]
+        loss, values = self.model(batch, noise=noise, time=t)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"step {step + 1}: the loss is {float(loss)} ({values})")
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), policy.config.optimizer_grad_clip_norm)
+        optimizer.step()
+        self.scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+        self.ema.update(policy)
+        self.window.add({**values, "lr": lr, "grad_norm": float(grad_norm)}, data_s)
+
+    def log_row(self, step: int, log: LossLog | None, bar: Any) -> None:
+        """Write the window's means as the loss.csv row of `step` and start a new window."""
+        cfg, window = self.cfg, self.window
+        means = _reduce_means(window, self.info, self.device)
+        elapsed = time.perf_counter() - window.t0
+        if self.info.is_main:
+            row: dict[str, Any] = {"step": step, "loss": means.pop("loss")}
+            lr_mean, gn = means.pop("lr"), means.pop("grad_norm")
+            row.update(means)
+            row.update({"lr": lr_mean, "grad_norm": gn, "epoch": self.plan.position(step - 1)[0],
+                        "step_s": elapsed / window.steps, "data_s": window.data_s / window.steps,
+                        "samples_per_s": window.steps * cfg.batch_size / elapsed})
+            assert log is not None
+            log.write(row)
+            if bar is not None:
+                bar.set_postfix(loss=f"{row['loss']:.4f}", lr=f"{lr_mean:.2e}",
+                                sps=f"{row['samples_per_s']:.1f}", refresh=False)
+            else:
+                logger.info("step %d/%d loss %.4f lr %.2e grad %.3f %.1f samples/s", step, cfg.steps,
+                            row["loss"], lr_mean, gn, row["samples_per_s"])
+        self.window = _Window()
+
+    def agree(self, flag: bool) -> bool:
+        """`flag` of any rank (every rank stops at the same step)."""
+        if not self.info.enabled:
+            return flag
+        t = torch.tensor([1.0 if flag else 0.0], device=self.device)
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item() > 0)
 
 
 def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, command: list[str]) -> Path:
@@ -774,189 +619,73 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, command: list
         raise TrainingError(f"--data {cfg.data}: not a dataset (no meta/info.json)")
     wanted = cfg.policy_config()
     fingerprint = dataset_fingerprint(cfg.data)
-
-    # --- the checkpoint to continue, or a fresh output folder --------------------------
-    step_dir = last_checkpoint(out)
-    state: dict[str, Any] | None = None
-    if cfg.resume:
-        if step_dir is None:
-            raise TrainingError(f"--resume: no checkpoint to resume in {out / CHECKPOINTS_DIR} "
-                                f"(no '{LAST_LINK}' link); run without --resume to start")
-        state = load_training_state(step_dir)
-        check_resume(step_dir, state, cfg, wanted, fingerprint)
-    elif step_dir is not None or (out / FINAL_DIR).exists() or list_checkpoints(out):
-        raise TrainingError(f"--out {out} already holds a run; pass --resume to continue it, or choose another --out")
+    step_dir, state = _resume_point(cfg, wanted, fingerprint)
     if info.is_main:
         remove_stale_temporaries(out)
-
-    transform = ImageAugmentation() if cfg.augment else None
-    try:
-        ds = LeRobotV3Dataset(cfg.data, chunk_size=wanted.chunk_size, frame_cache=cfg.frame_cache,
-                              cache_dir=cfg.cache_dir, transform=transform, seed=cfg.seed, verify=True)
-    except (DatasetError, OSError) as exc:
-        raise TrainingError(f"--data {cfg.data}: {exc}") from exc
-    plan = BatchPlan(len(ds), cfg.batch_size, cfg.seed, info.rank, info.world_size)
-
-    # --- model, optimiser, schedule, EMA --------------------------------------------------
-    if state is not None:
-        torch.manual_seed(cfg.seed)
-        policy = load_pretrained(step_dir, variant=cfg.variant)  # tokenizer + stats of the run
-        policy.load_state_dict(state["model"], strict=True)
-        policy.train()
-    else:
-        policy = _build_fresh(cfg, ds, wanted)
-    config = policy.config
-    policy.to(device)
-    export = build_policy(config, tokenizer=policy.tokenizer, stats=policy.stats).to(device).eval()
-    for p in export.parameters():
-        p.requires_grad_(False)
-    ema = EMA(policy, config.ema_decay)
-    optimizer = policy.make_optimizer()
-    scheduler = make_scheduler(optimizer, config, cfg)
-    start_step = 0
-    if state is not None:
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        ema.load_state_dict(state["ema"])
-        set_rng_state(state["rng"])
-        start_step = int(state["step"])
-        if int(state.get("world_size", 1)) != info.world_size and info.is_main:
-            logger.warning("resuming a %d-process run with %d processes: same samples per step, but the "
-                           "gradient averaging differs, so the result is not bit-identical",
-                           int(state["world_size"]), info.world_size)
-    model: nn.Module = policy
-    if info.enabled:
-        # find_unused_parameters: the sparse top-1 MoE may leave an expert without tokens in
-        # a step; the buffers are constant normalisation statistics, not broadcast.
-        model = nn.parallel.DistributedDataParallel(
-            policy, device_ids=[device.index] if device.type == "cuda" else None,
-            find_unused_parameters=True, broadcast_buffers=False)
+    ds = _open_dataset(cfg, wanted)
+    run = _Run.build(cfg, info, device, ds, wanted, fingerprint, step_dir, state)
+    del state
     _barrier(info)
 
+    start_step = run.start_step
     end_step = min(cfg.steps, cfg.stop_after) if cfg.stop_after is not None else cfg.steps
-    run_doc = {
-        "command": command,
-        "train": cfg.to_dict(),
-        "policy": config.to_dict(),
-        "num_parameters": policy.num_parameters(),
-        "dataset": {"root": str(cfg.data.resolve()), "fingerprint": fingerprint, "frames": len(ds),
-                    "episodes": len(ds.episodes), "tasks": list(ds.tasks), "steps_per_epoch": plan.steps_per_epoch},
-        "world_size": info.world_size,
-        "device": str(device),
-        "resumed_from_step": start_step if state is not None else None,
-        "versions": {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__},
-        "started": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
-    }
     log: LossLog | None = None
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
-        _write_atomic(out / RUN_CONFIG_FILE, json.dumps(run_doc, indent=1))
-        log = LossLog(out / LOSS_CSV, start_step if state is not None else None)
+        atomic_write_text(out / RUN_CONFIG_FILE, json.dumps(run.run_document(command, end_step), indent=1))
+        log = LossLog(out / LOSS_CSV, start_step if run.resumed else None)
         logger.info("%s: %s parameters, %d frames (%d episodes), %d steps/epoch, global batch %d on %d "
-                    "process(es), device %s, steps %d -> %d", config.variant, f"{policy.num_parameters():,}",
-                    len(ds), len(ds.episodes), plan.steps_per_epoch, cfg.batch_size, info.world_size, device,
-                    start_step, end_step)
+                    "process(es), device %s, steps %d -> %d", run.policy.config.variant,
+                    f"{run.policy.num_parameters():,}", len(ds), len(ds.episodes), run.plan.steps_per_epoch,
+                    cfg.batch_size, info.world_size, device, start_step, end_step)
 
-    def make_state(step: int) -> dict[str, Any]:
-        epoch, pos = plan.position(step)
-        return {
-            "format_version": TRAINING_STATE_VERSION,
-            "step": step,
-            "run": cfg.trajectory(),
-            "dataset_fingerprint": fingerprint,
-            "world_size": info.world_size,
-            "model": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
-            "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "ema": ema.state_dict(),
-            "rng": rng_state(),
-            "data": {"epoch": epoch, "batch_in_epoch": pos, "samples_seen": step * cfg.batch_size,
-                     "steps_per_epoch": plan.steps_per_epoch, "seed": cfg.seed},
-        }
-
-    def checkpoint(step: int) -> Path | None:
-        _barrier(info)
-        path = None
-        if info.is_main:
-            ema.copy_to(policy, export)
-            path = save_checkpoint(out, step, export, make_state(step), cfg.keep_last)
-        _barrier(info)
-        return path
-
-    # --- the loop ---------------------------------------------------------------------------
     step = start_step
-    saved_at = start_step if state is not None else None
+    saved_at = start_step if run.resumed else None
     bar = None
     if info.is_main and cfg.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, initial=start_step, desc=f"train {config.variant}", unit="step",
+        bar = tqdm(total=cfg.steps, initial=start_step, desc=f"train {run.policy.config.variant}", unit="step",
                    dynamic_ncols=True, file=sys.stderr)
-    batches = iterate_batches(ds, plan, start_step, cfg.num_workers, device.type == "cuda")
-    window = _Window()
-    policy.train()
-    try:
-        while step < end_step:
-            t_data = time.perf_counter()
-            batch = to_device(next(batches), device)
-            data_s = time.perf_counter() - t_data
-            torch.manual_seed(derive_seed(cfg.seed, _STREAM_TORCH, step, info.rank))
-            noise, t = flow_sample(policy, plan, step, device)
-            lr = optimizer.param_groups[0]["lr"]
-            loss, values = model(batch, noise=noise, time=t)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"step {step + 1}: the loss is {float(loss)} ({values})")
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), config.optimizer_grad_clip_norm)
-            optimizer.step()
-            scheduler.step()
-            optimizer.zero_grad(set_to_none=True)
-            ema.update(policy)
-            step += 1
-            window.add({**values, "lr": lr, "grad_norm": float(grad_norm)}, data_s)
+    batches = iterate_batches(ds, run.plan, start_step, cfg.num_workers, device.type == "cuda")
+    run.policy.train()
+    with DeferredInterrupt() as interrupt:
+        try:
+            while step < end_step:
+                t_data = time.perf_counter()
+                batch = to_device(next(batches), device)
+                run.step(batch, step, time.perf_counter() - t_data)
+                step += 1
+                if bar is not None:
+                    bar.update(1)
+                if step % cfg.log_every == 0 or step == end_step:
+                    run.log_row(step, log, bar)
+                if step % cfg.save_every == 0 or step == end_step:
+                    run.checkpoint(step)
+                    saved_at = step
+                if step < end_step and run.agree(interrupt.requested is not None):
+                    path = run.checkpoint(step) if saved_at != step else (
+                        out / CHECKPOINTS_DIR / step_dir_name(step) if info.is_main else None)
+                    raise TrainingInterrupted(step, path, interrupt.name or "a signal on another rank")
+        finally:
+            batches.close()
             if bar is not None:
-                bar.update(1)
-            if step % cfg.log_every == 0 or step == end_step:
-                means = _reduce_means(window, info, device)
-                elapsed = time.perf_counter() - window.t0
-                if info.is_main:
-                    row: dict[str, Any] = {"step": step, "loss": means.pop("loss")}
-                    lr_mean, gn = means.pop("lr"), means.pop("grad_norm")
-                    row.update(means)
-                    row.update({"lr": lr_mean, "grad_norm": gn, "epoch": plan.position(step - 1)[0],
-                                "step_s": elapsed / window.steps, "data_s": window.data_s / window.steps,
-                                "samples_per_s": window.steps * cfg.batch_size / elapsed})
-                    assert log is not None
-                    log.write(row)
-                    if bar is not None:
-                        bar.set_postfix(loss=f"{row['loss']:.4f}", lr=f"{lr_mean:.2e}",
-                                        sps=f"{row['samples_per_s']:.1f}", refresh=False)
-                    else:
-                        logger.info("step %d/%d loss %.4f lr %.2e grad %.3f %.1f samples/s", step, cfg.steps,
-                                    row["loss"], lr_mean, gn, row["samples_per_s"])
-                window = _Window()
-            if step % cfg.save_every == 0 or step == end_step:
-                checkpoint(step)
-                saved_at = step
-    finally:
-        batches.close()
-        if bar is not None:
-            bar.close()
+                bar.close()
 
-    if saved_at != step:
-        checkpoint(step)
-    result = out / CHECKPOINTS_DIR / step_dir_name(step)
-    if step >= cfg.steps:
+        if saved_at != step:
+            run.checkpoint(step)
+        result = out / CHECKPOINTS_DIR / step_dir_name(step)
+        if step >= cfg.steps:
+            if info.is_main:
+                run.ema.copy_to(run.policy, run.export)
+                run.export.save_pretrained(out / FINAL_DIR)
+                logger.info("finished %d steps: EMA weights in %s", step, out / FINAL_DIR)
+            result = out / FINAL_DIR
+        elif info.is_main:
+            logger.info("stopped after step %d of %d; continue with --resume", step, cfg.steps)
         if info.is_main:
-            ema.copy_to(policy, export)
-            export.save_pretrained(out / FINAL_DIR)
-            logger.info("finished %d steps: EMA weights in %s", step, out / FINAL_DIR)
-        result = out / FINAL_DIR
-    elif info.is_main:
-        logger.info("stopped after step %d of %d; continue with --resume", step, cfg.steps)
-    if info.is_main:
-        plot_loss(out / LOSS_CSV, out / LOSS_PNG)
-    _barrier(info)
+            plot_loss(out / LOSS_CSV, out / LOSS_PNG)
+        _barrier(info)
     return result
 
 
@@ -1035,6 +764,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except TrainingError as exc:
         logger.error("%s", exc)
         return 2
+    except TrainingInterrupted as exc:
+        logger.warning("%s", exc)
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt:
+        try:
+            last = last_checkpoint(args.out)
+        except TrainingError:
+            last = None
+        kept = (f"the newest checkpoint is {last}; continue with the same command and --resume" if last is not None
+                else "no checkpoint was written yet; rerun the command to start again")
+        logger.warning("interrupted: %s", kept)
+        return EXIT_INTERRUPTED
     return 0
 
 
