@@ -28,15 +28,20 @@ episode's metadata. Demonstrations that fail under the noise are retried on the 
 any failure is.
 
 Parallelism. A pool of K worker processes ("spawn" start method: pydrake and fork do not mix)
-each simulate, convert and commit whole episodes under pre-assigned episode indices
+each simulate, convert and stage whole episodes under pre-assigned episode indices
 (`episode_index_for(task position, e, N)`; tasks in the registry order of
 `fvla_drake.tasks.TASK_NAMES`, whatever order `--tasks` lists them in); a fresh pool takes over
-every K x `WORKER_MAX_EPISODES` episodes (memory). The parent shows a tqdm bar, then calls
-`finalize()` and writes the generation log.
+every K x `WORKER_MAX_EPISODES` episodes (memory). The parent is the dataset's one writer: it
+commits each staged episode (checked against its hashes) as it arrives, shows a tqdm bar, writes
+the generation log and calls `finalize()`. Workers ignore Ctrl-C and die with the parent
+(`PR_SET_PDEATHSIG` on Linux, and a parent-pid watchdog), so a killed run leaves no worker that
+could go on writing. The run holds DIR's lock (`fvla_drake.utils.lock`): a second run on the same
+DIR is refused with exit code 2, naming the holder.
 
 Resume. `--resume` skips the committed episodes (the writer's records) and redoes any that were
-interrupted; the arguments must match the run being resumed (`.fvla/generate.json`). Without
-`--resume`, an existing non-empty DIR is an error.
+interrupted, and any whose files no longer match their record (corrupt; a warning names them);
+the arguments must match the run being resumed (`.fvla/generate.json`). Without `--resume`, an
+existing non-empty DIR is an error.
 
 Outputs beside the LeRobot v3 layout:
 - `meta/generation_log.jsonl`: one JSON line per episode (index order): task, episode within
@@ -44,6 +49,8 @@ Outputs beside the LeRobot v3 layout:
   sim time, peak force, task figures). Deterministic (no wall-clock times), written atomically.
 - `.fvla/generate.json` (the run's arguments) and `.fvla/generate/episode_XXXXXX.json` (the log
   entry of each episode, written before the episode is committed): the journal for `--resume`.
+- `meta/fvla_checksums.json` (written by `finalize`): the SHA-256 of every data, video and meta
+  file, checked by the reader.
 
 Exit codes: 0 done; 1 generation failed (a task's demonstrator failed on every tried seed, or a
 worker died), the committed episodes are kept, fix and rerun with `--resume`; 2 bad arguments;
@@ -53,10 +60,15 @@ worker died), the committed episodes are kept, fix and rerun with `--resume`; 2 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import json
 import math
 import multiprocessing
+import os
+import signal
 import sys
+import threading
 import time
 from concurrent.futures import CancelledError, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -78,8 +90,15 @@ from fvla_drake.data.lerobot_v3 import (
     episode_index_for,
 )
 from fvla_drake.data.quaternion import orientation_canonical, quat_canonical, quat_conj, quat_mul, quat_normalize
-from fvla_drake.policy.labels import PAPER_ALPHA, PAPER_LAMBDA, orientation_alignment, transition_label
+from fvla_drake.policy.labels import (  # the s_hat_t labelling of recorded subtasks, re-exported
+    MIN_END_FORCE_N,
+    TRANSITION_DISTANCE_UNIT_M,
+    label_sources,
+    subtask_force_range,
+    subtask_transition_label,
+)
 from fvla_drake.tasks import TASK_NAMES
+from fvla_drake.utils.lock import LOCK_NAME, FolderLock, FolderLockedError
 
 from fvla_drake.seeds import EVAL_SEED_START as EVALUATION_SEED_START  # re-exported
 
@@ -87,17 +106,13 @@ DEFAULT_MAX_TRIES = 5
 """Seeds tried per episode before the run fails (a demonstrator that fails this often on one
 episode's seeds is broken, not unlucky: press_bottle's succeeds on essentially every seed)."""
 
-TRANSITION_DISTANCE_UNIT_M = 0.1
-"""Unit of the remaining distance l in s_hat_t, m. The paper gives lambda = 2 without a unit; with
-l in metres exp(-2 l) only falls from 1 to 0.82 over a 10 cm approach, so the label could not
-tell an unfinished approach from a finished one. With l in units of 0.1 m it is 0.14 at 10 cm,
-0.67 at 2 cm and 0.98 at 1 mm: the label rises as the subtask's goal is reached."""
-
 POLICY = "expert"
 """The scripted hybrid demonstrator (`fvla_drake.tasks.base.POLICY_EXPERTS`)."""
 
 GENERATION_LOG_PATH = "meta/generation_log.jsonl"
 GENERATION_CONFIG_PATH = f"{JOURNAL_DIR}/generate.json"
+LOCK_WHAT = "fvla_drake.data.generate"
+"""The name a second run on the same --out is told holds the folder (fvla_drake.utils.lock)."""
 GENERATION_ENTRIES_DIR = f"{JOURNAL_DIR}/generate"
 CONFIG_FORMAT = 1
 
@@ -148,123 +163,6 @@ def check_seed_range(base_seed: int, episodes_per_task: int, max_tries: int = DE
             f"--seed {base_seed} with {episodes_per_task} episodes per task and {max_tries} tries "
             f"reaches seed {top}, but seeds >= {EVALUATION_SEED_START} are evaluation seeds; "
             f"use --seed <= {limit}")
-
-
-# ---------------------------------------------------------------------------- labels
-def subtask_transition_label(
-    p_WE: np.ndarray,
-    q_WE: np.ndarray,
-    contact_wrench: np.ndarray,
-    goal_p: np.ndarray,
-    goal_q: np.ndarray,
-    *,
-    contact: bool,
-    force_range_N: tuple[float, float],
-    dwell_fraction: np.ndarray | float | None = None,
-) -> np.ndarray:
-    """The transition label s_hat_t (paper section 3.2.2) of frames of one subtask, in [0, 1].
-
-    s_hat = Theta^alpha * exp(-lambda * l) * (f - n) / (m - n) * dwell, with alpha = lambda = 2
-    (`fvla_drake.policy.labels.transition_label`) and:
-
-    - Theta = `orientation_alignment(q_WE, goal_q)` (q and -q count as the same rotation);
-    - l = ||p_WE - goal_p|| in units of `TRANSITION_DISTANCE_UNIT_M` (0.1 m; see there why);
-    - f = ||contact force|| (the force part of the contact wrench), clipped to [n, m] =
-      `force_range_N`, for **contact** subtasks. For free-space subtasks (`contact` False) the
-      force factor is replaced by 1: the paper's product is 0 without contact, so an approach
-      or a lift could never complete. (Our extension.)
-    - dwell = `dwell_fraction` in [0, 1], the fraction of the subtask's hold time done, for
-      subtasks with a hold (`Subtask.dwell_s > 0`; pass None for the others: factor 1). The
-      paper's label has no hold time, but holding the force is part of e.g. press_bottle's goal,
-      so the label only reaches 1 once the hold is over. (Our extension.)
-
-    Args:
-        p_WE: EE positions [T, 3], m, in W.
-        q_WE: EE orientations [T, 4], wxyz.
-        contact_wrench: [T, 6] (or [T, 3]) contact wrench in S, N (Nm); its force norm is used.
-        goal_p, goal_q: the subtask's goal position [T, 3] (m) and orientation [T, 4] per frame.
-        contact: whether the subtask is a contact subtask (`Subtask.contact`).
-        force_range_N: (n, m) of the force term, N, m > n (`Subtask.force_range_N`).
-        dwell_fraction: [T] (or scalar) hold fraction, or None for subtasks without a hold.
-
-    Returns:
-        s_hat [T], float64, in [0, 1].
-    """
-    theta = orientation_alignment(q_WE, goal_q)
-    dist_m = np.linalg.norm(np.asarray(p_WE, np.float64) - np.asarray(goal_p, np.float64), axis=-1)
-    l = dist_m / TRANSITION_DISTANCE_UNIT_M  # noqa: E741 - the paper's name
-    n, m = (float(v) for v in force_range_N)
-    if contact:
-        f = np.linalg.norm(np.asarray(contact_wrench, np.float64)[..., :3], axis=-1)
-        s = transition_label(theta, l, f, n, m)
-    else:
-        s = np.clip(theta, 0.0, 1.0) ** PAPER_ALPHA * np.exp(-PAPER_LAMBDA * np.maximum(l, 0.0))
-    if dwell_fraction is not None:
-        s = s * np.clip(np.asarray(dwell_fraction, np.float64), 0.0, 1.0)
-    return np.clip(s, 0.0, 1.0)
-
-
-MIN_END_FORCE_N = 0.5
-"""Lower bound of m, the force at which a contact subtask's force factor reaches 1 (N)."""
-
-
-def subtask_force_range(subtask: Any, end_wrench: np.ndarray) -> tuple[float, float]:
-    """[n, m] of the force term of a contact subtask, from the recorded episode itself.
-
-    The paper computes s_hat_t "based on the observed quantities", with subtask boundaries
-    annotated offline. We do the same: a subtask's goal is what the demonstrator reached at the
-    subtask's last frame: its pose (goal position and orientation) and its contact force,
-    m = ||f|| there (at least MIN_END_FORCE_N), n = the task's lower bound. So s_hat_t is exactly 1
-    (times the hold fraction) on the frame that completes the subtask, whatever threshold the
-    demonstrator used to decide it, and rises towards it as the pose and force approach the goal.
-    """
-    n = float(subtask.force_range_N[0])
-    m = max(float(np.linalg.norm(np.asarray(end_wrench, np.float64)[:3])), n + MIN_END_FORCE_N)
-    return n, m
-
-
-def label_sources(expert_transition: np.ndarray, subtask_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Which frame's expert label describes each frame's subtask, and whether it is finished.
-
-    The demonstrator (`ScriptedExpert`) raises its transition indicator on the action step that
-    starts its next subtask, and from that step on its `label` output describes the next
-    subtask; the supervisor advances `subtask_index` (and the force prompt) one step later. So
-    on the frame where the indicator is 1 the frame's subtask is still the old one, already
-    completed by the demonstrator, while the frame's label belongs to the new one. This maps
-    each frame t to the latest frame t' <= t whose label describes subtask `subtask_index[t]`.
-
-    Args:
-        expert_transition: [T] the demonstrator's indicator (1.0 on the step a subtask ends).
-        subtask_index: [T] the supervisor's subtask index of each frame (non-decreasing).
-
-    Returns:
-        (source [T] int64, completed [T] bool): `completed[t]` says that the demonstrator has
-        finished the frame's subtask by frame t: its last primitive ended at frame t (the
-        indicator rises on frame t + 1) or earlier.
-
-    Raises:
-        ValueError: the indices are inconsistent (the supervisor ahead of the demonstrator,
-            or no frame describes a subtask), naming the frame.
-    """
-    ind = np.asarray(expert_transition, np.float64).reshape(-1) >= 0.5
-    sub = np.asarray(subtask_index).reshape(-1).astype(np.int64)
-    T = sub.shape[0]
-    expert_sub = np.cumsum(ind)  # the demonstrator's subtask at each frame
-    source = np.empty(T, dtype=np.int64)
-    latest: dict[int, int] = {}
-    for t in range(T):
-        latest[int(expert_sub[t])] = t
-        s = int(sub[t])
-        if s > expert_sub[t]:
-            raise ValueError(f"subtask_index: frame {t} is in subtask {s}, but the demonstrator "
-                             f"has only reached subtask {int(expert_sub[t])}")
-        if s not in latest:
-            raise ValueError(f"subtask_index: frame {t} is in subtask {s}, but no frame up to it "
-                             f"carries the demonstrator's label of subtask {s}")
-        source[t] = latest[s]
-    ahead = np.concatenate([expert_sub[1:], expert_sub[-1:]]) if T else expert_sub
-    completed = (expert_sub > sub) | (ahead > sub)
-    return source, completed
 
 
 # ---------------------------------------------------------------------------- conversion
@@ -524,13 +422,16 @@ def entry_path(root: Path, episode_index: int) -> Path:
 
 
 def generate_episode(job: EpisodeJob) -> dict[str, Any]:
-    """Simulate, convert and commit one episode (runs in a worker process).
+    """Simulate, convert and stage one episode (runs in a worker process); the parent commits it.
 
-    Tries the job's seeds in order until the demonstrator succeeds, writes the episode's log
-    entry (atomically), then commits the episode through the writer (atomically, last).
+    Tries the job's seeds in order until the demonstrator succeeds, then builds the episode's
+    files in the dataset's staging folder (`LeRobotV3Writer.stage_episode`). Nothing in the dataset
+    itself is written here: `commit_episode` (the parent, the dataset's one writer) writes the
+    generation-log entry and commits the staged files.
 
     Returns:
-        timing and identity of the episode (for the progress bar and benchmarks; not written).
+        identity and timing of the episode, its staged files (`"staged"`) and its generation-log
+        entry (`"entry"`); `{"episode_index", "skipped": True}` for an already committed one.
 
     Raises:
         GenerationError: the demonstrator failed on every seed, or the recording could not be
@@ -590,13 +491,24 @@ def generate_episode(job: EpisodeJob) -> dict[str, Any]:
                                                                       episode.subtask_index).items())],
         "attempts": attempts,
     }
-    path = entry_path(root, index)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, (_json_line(entry) + "\n").encode())
-    writer.write_episode(episode, index, overwrite=False)
+    staged = writer.stage_episode(episode, index)
     return {"episode_index": index, "skipped": False, "task": job.task_name, "seed": seed,
             "tries": len(tried_seeds), "frames": episode.length, "sim_wall_s": sim_wall,
-            "wall_s": time.perf_counter() - wall0}
+            "wall_s": time.perf_counter() - wall0, "staged": staged, "entry": entry}
+
+
+def commit_episode(writer: LeRobotV3Writer, result: dict[str, Any]) -> None:
+    """Commit what `generate_episode` staged (the parent's side): the generation-log entry first
+    (atomically), then the episode's files and record (`LeRobotV3Writer.commit`, the commit point).
+    A result without staged files (a skipped episode) commits nothing."""
+    staged = result.pop("staged", None)
+    entry = result.pop("entry", None)
+    if staged is None:
+        return
+    path = entry_path(writer.root, staged.episode_index)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, (_json_line(entry) + "\n").encode())
+    writer.commit(staged, overwrite=False)
 
 
 # ---------------------------------------------------------------------------- the run
@@ -636,7 +548,7 @@ def _prepare_output(root: Path, config: GenerationConfig, resume: bool) -> LeRob
     config_path = root / GENERATION_CONFIG_PATH
     if root.exists() and not root.is_dir():
         raise GenerationUsageError(f"--out {root} exists and is not a directory")
-    non_empty = root.is_dir() and any(root.iterdir())
+    non_empty = root.is_dir() and any(p.name != LOCK_NAME for p in root.iterdir())
     if non_empty and not resume:
         raise GenerationUsageError(f"output directory {root} exists and is not empty; pass --resume "
                                    "to continue that run, or choose another --out")
@@ -700,17 +612,38 @@ def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: in
         raise GenerationUsageError(f"--max-tries must be >= 1, got {max_tries}")
     check_seed_range(config.seed, config.episodes_per_task, max_tries)
     root = Path(out_dir)
+    if root.exists() and not root.is_dir():
+        raise GenerationUsageError(f"--out {root} exists and is not a directory")
+    try:
+        lock = FolderLock(root, LOCK_WHAT).acquire()
+    except FolderLockedError as exc:
+        raise GenerationUsageError(f"--out {exc}") from None
+    try:
+        return _run_generation_locked(config, root, workers, resume, max_tries, progress)
+    finally:
+        lock.release()
+
+
+def _run_generation_locked(config: GenerationConfig, root: Path, workers: int, resume: bool,
+                           max_tries: int, progress: bool) -> dict[str, Any]:
     wall0 = time.perf_counter()
     writer = _prepare_output(root, config, resume)
     done = set(writer.completed())
+    for index in sorted(done):
+        problem = writer.damage(index)
+        if problem is not None:
+            print(f"warning: episode {index}: {problem}; generating it again", file=sys.stderr)
+            writer.uncommit(index)
+            done.discard(index)
     jobs = [EpisodeJob(str(root), name, pos, k, config.episodes_per_task, config.seed, max_tries, config.action_noise_m)
             for pos, name in enumerate(config.tasks) for k in range(config.episodes_per_task)]
     pending = [j for j in jobs if j.episode_index not in done]
     results: list[dict[str, Any]] = []
     if pending:
-        results = _run_pool(pending, workers, total=len(jobs), progress=progress)
-    info = writer.finalize(expected_episodes=config.total_episodes)
+        results = _run_pool(pending, workers, total=len(jobs), progress=progress,
+                            on_result=lambda r: commit_episode(writer, r))
     entries = _write_generation_log(root, config.total_episodes)
+    info = writer.finalize(expected_episodes=config.total_episodes)
     wall = time.perf_counter() - wall0
     generated = [r for r in results if not r.get("skipped")]
     low = sorted({e["task"] for e in entries
@@ -750,11 +683,16 @@ generation hung after the first 50 episodes, with no worker left and no error.""
 
 
 def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool,
-              fn: Callable[[EpisodeJob], dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+              fn: Callable[[EpisodeJob], dict[str, Any]] | None = None,
+              on_result: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Run the jobs (`fn`, default `generate_episode`) in spawn process pools under a progress bar;
-    first failure stops the rest (episodes already running still finish and commit). Each pool
-    runs at most `workers * WORKER_MAX_EPISODES` jobs, then a fresh one takes the next (the
-    memory bound of long runs, WORKER_MAX_EPISODES)."""
+    `on_result` (in this process: the commit) takes each result as it arrives. The first failure
+    stops the rest (episodes already running still finish and are committed). Each pool runs at
+    most `workers * WORKER_MAX_EPISODES` jobs, then a fresh one takes the next (the memory bound
+    of long runs, WORKER_MAX_EPISODES).
+
+    The workers ignore SIGINT and die with this process (`_worker_init`); on KeyboardInterrupt
+    they are killed before it propagates, so nothing is left running or waited for at exit."""
     from tqdm import tqdm
 
     fn = generate_episode if fn is None else fn
@@ -767,11 +705,12 @@ def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool,
                disable=not progress, file=sys.stderr, dynamic_ncols=True)
     try:
         for first in range(0, len(jobs), wave):
-            executor = ProcessPoolExecutor(max_workers=min(n_workers, len(jobs) - first), mp_context=ctx)
+            executor = ProcessPoolExecutor(max_workers=min(n_workers, len(jobs) - first), mp_context=ctx,
+                                           initializer=_worker_init, initargs=(os.getpid(),))
             try:
-                error = _run_wave(executor, fn, jobs[first:first + wave], results, bar)
-            except KeyboardInterrupt:
-                executor.shutdown(wait=False, cancel_futures=True)
+                error = _run_wave(executor, fn, jobs[first:first + wave], results, bar, on_result)
+            except BaseException:
+                _stop_workers(executor)
                 raise
             executor.shutdown(wait=True, cancel_futures=True)
             if error is not None:
@@ -783,16 +722,65 @@ def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool,
     return results
 
 
+PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal a process gets when its parent dies (Linux)."""
+
+
+def _worker_init(parent_pid: int) -> None:
+    """A worker's first act: leave Ctrl-C to the parent, and die with it.
+
+    SIGINT is ignored (the parent stops the workers itself). On Linux `prctl(PR_SET_PDEATHSIG,
+    SIGKILL)` makes the kernel kill the worker when its parent dies, however it dies; a daemon
+    thread also polls the parent pid (other systems, and the window before prctl)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), name="fvla-parent-watchdog", daemon=True).start()
+
+
+def _watch_parent(parent_pid: int, period_s: float = 0.5) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(period_s)
+    os._exit(1)
+
+
+def _stop_workers(executor: ProcessPoolExecutor) -> None:
+    """Kill a pool's workers and let it go (on Ctrl-C or an error in this process). A second Ctrl-C
+    during this is ignored: it is short, and an interrupted stop is what used to hang at exit."""
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if threading.current_thread() is threading.main_thread() else None
+    try:
+        procs = list((getattr(executor, "_processes", None) or {}).values())
+        for proc in procs:
+            with contextlib.suppress(Exception):
+                proc.kill()
+        executor.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            with contextlib.suppress(Exception):
+                proc.join(timeout=10)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+
+
 def _run_wave(executor: ProcessPoolExecutor, fn: Callable[[EpisodeJob], dict[str, Any]], jobs: list[EpisodeJob],
-              results: list[dict[str, Any]], bar) -> GenerationError | None:
-    """One pool's jobs: results appended as they finish; the first failure cancels the jobs not
-    yet started and is returned (None: all done)."""
+              results: list[dict[str, Any]], bar,
+              on_result: Callable[[dict[str, Any]], None] | None = None) -> GenerationError | None:
+    """One pool's jobs: results committed (`on_result`) and appended as they finish; the first
+    failure cancels the jobs not yet started and is returned (None: all done)."""
     error: GenerationError | None = None
     futures = {executor.submit(fn, job): job for job in jobs}
     for fut in as_completed(futures):
         job = futures[fut]
         try:
             r = fut.result()
+            if on_result is not None:
+                on_result(r)
         except CancelledError:
             continue
         except BrokenProcessPool as exc:

@@ -7,20 +7,32 @@ that worker processes write independently):
     meta/stats.json                                 per feature: min max mean std count q01 q10 q50 q90 q99
     meta/tasks.parquet                              task prompt (pandas index "task") -> task_index
     meta/episodes/chunk-000/file-000.parquet        one row per episode: frame range, file locations
+    meta/fvla_checksums.json                        SHA-256 and size of every other file (ours)
     data/chunk-{c:03d}/file-{f:03d}.parquet         the frames of episode c * chunks_size + f
     videos/observation.images.{cam}/chunk-{c:03d}/file-{f:03d}.mp4
     .fvla/                                          the writer's journal (spec, episode records)
 
 Commit protocol (crash safety and resume):
-1. `write_episode` builds every file of the episode in `.fvla/staging/<episode>-<pid>-<token>/`.
-2. It moves the videos, then the data file, into place with `os.replace` (atomic on one
-   filesystem, so no reader ever sees a truncated file).
-3. It writes the episode's record `.fvla/episodes/episode_XXXXXX.json` (atomically, last): the
+1. `stage_episode` builds every file of the episode in `.fvla/staging/<episode>-<pid>-<token>/`
+   and returns a `StagedEpisode` whose record holds every file's SHA-256 (a worker process may
+   stage; it never writes into the dataset itself).
+2. `commit` (the dataset's one writer) checks the staged files against those hashes, moves the
+   videos, then the data file, into place with `os.replace` (atomic on one filesystem, so no
+   reader ever sees a truncated file), and
+3. writes the episode's record `.fvla/episodes/episode_XXXXXX.json` (atomically, last): the
    record is the commit point. Files of an episode without a record are leftovers of an
    interrupted write; a rerun overwrites them and `finalize` deletes any that remain.
+   `write_episode` is the two in one.
 4. `finalize()` rebuilds `meta/` from the records alone and fills the dataset-wide columns
-   (`index`, `task_index`) of each data file. It is idempotent, so an interrupted finalize is
-   simply run again.
+   (`index`, `task_index`) of each data file, after checking every video and data file against
+   its record. It is idempotent, so an interrupted finalize is simply run again.
+
+Integrity: `finalize` writes, last, `meta/fvla_checksums.json`: the SHA-256 and size of every data
+file, every video and every other file under meta/. LeRobot ignores the file; our reader checks
+the data and meta files against it at every open (and the videos with `verify=True`), so a
+corrupt file is refused with its name instead of being read as wrong numbers. `damage(i)` tells
+whether a committed episode's files still match its record (`generate --resume` redoes those
+that do not).
 
 Each episode's files depend only on its content and its pre-assigned episode index
 (`episode_index_for`), and `finalize` only on the set of records, so any split of the episodes
@@ -54,6 +66,9 @@ from fvla_drake.config import (
 )
 from fvla_drake.data.episode import Episode
 from fvla_drake.data.video import VideoConfig, encode_video, video_info
+from fvla_drake.utils.atomic import atomic_write_bytes, is_temporary, write_file_synced
+
+# atomic_write_bytes is re-exported: calibrate, traces, generate, replay and ship import it from here
 
 CODEBASE_VERSION = "v3.0"
 INFO_PATH = "meta/info.json"
@@ -62,8 +77,13 @@ TASKS_PATH = "meta/tasks.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+CHECKSUMS_PATH = "meta/fvla_checksums.json"
+CHECKSUMS_FORMAT = 1
 JOURNAL_DIR = ".fvla"
 RECORD_FORMAT = 1
+REPAIR_HINT = ("restore the file, or rerun the `python -m fvla_drake.data.generate` command that made the "
+               "dataset with --resume (it redoes damaged episodes and rewrites meta/), or regenerate it")
+"""What a corrupt file's error tells the user to do."""
 
 DEFAULT_CHUNKS_SIZE = 1000
 """Files per chunk directory (LeRobot's default); at most 1000 so `file-{:03d}` stays sortable."""
@@ -227,23 +247,6 @@ def sha256_file(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def _write_file(path: Path, data: bytes) -> None:
-    """Write `data` to `path` and flush it to disk (no atomicity: used inside staging)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Replace `path` by a file holding `data`, atomically (temporary file + os.replace)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    _write_file(tmp, data)
-    os.replace(tmp, path)
 
 
 def _json_bytes(obj: Any) -> bytes:
@@ -485,7 +488,7 @@ class LeRobotV3Writer:
 
     # -------------------------------------------------------------- writing
     def write_episode(self, episode: Episode, episode_index: int, overwrite: bool = False) -> dict:
-        """Validate and write one episode; return its record.
+        """Validate and write one episode; return its record (`stage_episode`, then `commit`).
 
         Args:
             episode: the demonstration (validated against the spec here).
@@ -496,6 +499,21 @@ class LeRobotV3Writer:
             ValueError: the episode breaks the data contract (names the field).
             DatasetError: the episode is already committed and `overwrite` is False.
         """
+        record_path = self.record_path(episode_index)
+        if record_path.exists() and not overwrite:
+            raise DatasetError("already written (pass overwrite=True to replace it)", episode_index, record_path)
+        staged = self.stage_episode(episode, episode_index)
+        return self.commit(staged, overwrite=overwrite)
+
+    def stage_episode(self, episode: Episode, episode_index: int) -> "StagedEpisode":
+        """Build every file of one episode in the journal's staging folder; nothing is published.
+
+        A worker process stages, the one writer of the dataset (the parent) `commit`s: a worker
+        that outlives its parent can leave a staging folder behind, never a file in the dataset.
+
+        Raises:
+            ValueError: the episode breaks the data contract (names the field).
+        """
         spec = self.spec
         if episode_index < 0:
             raise ValueError(f"episode_index {episode_index} < 0")
@@ -504,13 +522,6 @@ class LeRobotV3Writer:
             cameras=spec.cameras,
             image_shapes={c: spec.image_shape for c in spec.cameras},
         )
-        record_path = self.record_path(episode_index)
-        if record_path.exists():
-            if not overwrite:
-                raise DatasetError("already written (pass overwrite=True to replace it)",
-                                   episode_index, record_path)
-            record_path.unlink()  # un-commit first: a crash below leaves the episode absent
-
         prefix = f"{episode_index:06d}-"
         for stale in self.staging_dir.glob(prefix + "*"):
             shutil.rmtree(stale, ignore_errors=True)
@@ -519,24 +530,22 @@ class LeRobotV3Writer:
         try:
             videos: dict[str, dict] = {}
             histograms: dict[str, list] = {}
-            staged: list[tuple[Path, Path]] = []
+            files: list[tuple[str, str]] = []
             for cam in spec.cameras:
                 key = image_key(cam)
                 frames = episode.images[cam]
                 data = encode_video(frames, spec.fps, spec.video)
                 rel = self.video_relpath(episode_index, key)
-                src = stage / f"{cam}.mp4"
-                _write_file(src, data)
-                staged.append((src, self.root / rel))
+                write_file_synced(stage / f"{cam}.mp4", data)
+                files.append((f"{cam}.mp4", rel))
                 videos[key] = {"path": rel, "sha256": _sha256(data), "bytes": len(data)}
                 histograms[key] = image_histogram(frames).tolist()
             # dataset-wide columns are provisional until finalize(): index from 0, task_index -1
             table = episode_table(episode, episode_index, first_index=0, task_index=-1)
             data_rel = self.data_relpath(episode_index)
-            src = stage / "data.parquet"
-            _write_file(src, _table_bytes(table))
-            staged.append((src, self.root / data_rel))
-
+            data_bytes = _table_bytes(table)
+            write_file_synced(stage / "data.parquet", data_bytes)
+            files.append(("data.parquet", data_rel))
             record = {
                 "format": RECORD_FORMAT,
                 "episode_index": int(episode_index),
@@ -547,15 +556,75 @@ class LeRobotV3Writer:
                 "success": bool(episode.success),
                 "metadata": dict(sorted(episode.metadata.items())),
                 "data_path": data_rel,
+                "data_sha256": _sha256(data_bytes),
+                "data_content_sha256": data_content_sha256(table),
                 "videos": videos,
                 "image_histograms": histograms,
             }
-            for src, dst in staged:
-                _publish(src, dst)
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            raise
+        return StagedEpisode(int(episode_index), str(stage), tuple(files), record)
+
+    def commit(self, staged: "StagedEpisode", overwrite: bool = False) -> dict:
+        """Publish a staged episode into the dataset layout and write its record (the commit).
+
+        Every staged file is checked against the SHA-256 its record holds first, so a file torn
+        by a dying worker is refused, not published.
+
+        Raises:
+            DatasetError: a staged file is missing or does not match its record, or the episode is
+                already committed and `overwrite` is False.
+        """
+        index = staged.episode_index
+        stage = Path(staged.stage)
+        record = staged.record
+        record_path = self.record_path(index)
+        try:
+            if record_path.exists():
+                if not overwrite:
+                    raise DatasetError("already written (pass overwrite=True to replace it)", index, record_path)
+                record_path.unlink()  # un-commit first: a crash below leaves the episode absent
+            want = {record["data_path"]: record["data_sha256"],
+                    **{v["path"]: v["sha256"] for v in record["videos"].values()}}
+            for name, rel in staged.files:
+                src = stage / name
+                if not src.is_file() or sha256_file(src) != want.get(rel):
+                    raise DatasetError("staged file is missing or does not match its record (its writer died "
+                                       "while writing it?); generate the episode again", index, src)
+            for name, rel in staged.files:
+                _publish(stage / name, self.root / rel)
             atomic_write_bytes(record_path, _json_bytes(record))
         finally:
             shutil.rmtree(stage, ignore_errors=True)
         return record
+
+    def uncommit(self, episode_index: int) -> None:
+        """Forget a committed episode (its record goes; its files go at the next `finalize`)."""
+        self.record_path(episode_index).unlink(missing_ok=True)
+
+    def damage(self, episode_index: int) -> str | None:
+        """What is wrong with a committed episode's files, or None when they match its record.
+
+        Checks the videos' sizes and SHA-256 and the data file's values (`data_content_sha256`
+        against the record; records written before that field existed are checked for
+        readability only).
+        """
+        try:
+            r = self.read_record(episode_index)
+            for key, v in r["videos"].items():
+                path = self.root / v["path"]
+                if not path.is_file():
+                    return f"video {key} is missing ({path})"
+                if path.stat().st_size != v["bytes"] or sha256_file(path) != v["sha256"]:
+                    return f"video {key} does not match its record ({path})"
+            data_path = self.root / r["data_path"]
+            table = _read_data_table(data_path, episode_index, r["length"])
+            if "data_content_sha256" in r and data_content_sha256(table) != r["data_content_sha256"]:
+                return f"data file does not match its record ({data_path})"
+        except (DatasetError, KeyError, TypeError) as exc:
+            return str(exc)
+        return None
 
     # -------------------------------------------------------------- finalize
     def finalize(self, expected_episodes: int | None = None) -> dict:
@@ -597,6 +666,7 @@ class LeRobotV3Writer:
         per_feature: dict[str, list[np.ndarray]] = {k: [] for k in NUMERIC_FEATURES}
         episode_rows: list[dict[str, Any]] = []
         hist_total = {k: np.zeros((3, 256), dtype=np.int64) for k in spec.video_keys}
+        checksums: dict[str, dict[str, Any]] = {}
         first = 0
         for r in records:
             i, T = r["episode_index"], r["length"]
@@ -610,6 +680,9 @@ class LeRobotV3Writer:
             data_path = self.root / r["data_path"]
             referenced.add(data_path.resolve())
             table = _read_data_table(data_path, i, T)
+            if "data_content_sha256" in r and data_content_sha256(table) != r["data_content_sha256"]:
+                raise DatasetError("data file does not match its record (corrupt); rerun the generation "
+                                   "with --resume to redo the episode", i, data_path)
             new = table.set_column(
                 DATA_COLUMNS.index("index"), "index",
                 _arrow_column("index", np.arange(first, first + T, dtype=np.int64)),
@@ -620,6 +693,9 @@ class LeRobotV3Writer:
             new_bytes = _table_bytes(new)
             if data_path.read_bytes() != new_bytes:
                 atomic_write_bytes(data_path, new_bytes)
+            checksums[r["data_path"]] = {"sha256": _sha256(new_bytes), "bytes": len(new_bytes)}
+            for v in r["videos"].values():
+                checksums[v["path"]] = {"sha256": v["sha256"], "bytes": v["bytes"]}
 
             row: dict[str, Any] = {
                 "episode_index": i,
@@ -691,9 +767,24 @@ class LeRobotV3Writer:
             "features": spec.features(),
         }
         atomic_write_bytes(self.root / INFO_PATH, _json_bytes(info))
+        self._write_checksums(checksums)
         shutil.rmtree(self.staging_dir, ignore_errors=True)
         self.staging_dir.mkdir(parents=True, exist_ok=True)
         return info
+
+    def _write_checksums(self, files: dict[str, dict[str, Any]]) -> None:
+        """meta/fvla_checksums.json: SHA-256 and size of every data and video file and of every
+        other file under meta/ (written last; LeRobot ignores it, our reader checks it)."""
+        meta = self.root / "meta"
+        out = dict(files)
+        for p in sorted(meta.rglob("*")):
+            rel = p.relative_to(self.root).as_posix()
+            if p.is_file() and rel != CHECKSUMS_PATH and not is_temporary(p):
+                data = p.read_bytes()
+                out[rel] = {"sha256": _sha256(data), "bytes": len(data)}
+        doc = {"format": CHECKSUMS_FORMAT, "algorithm": "sha256",
+               "files": {k: out[k] for k in sorted(out)}}
+        atomic_write_bytes(self.root / CHECKSUMS_PATH, _json_bytes(doc))
 
     def _remove_orphans(self, referenced: set[Path]) -> None:
         """Delete files under data/ and videos/ that no committed episode owns."""
@@ -721,6 +812,36 @@ def _read_data_table(path: Path, episode_index: int, length: int) -> pa.Table:
         raise DatasetError(f"data file has {table.num_rows} rows, expected {length}",
                            episode_index, path)
     return table
+
+
+def data_content_sha256(table: pa.Table) -> str:
+    """SHA-256 of an episode's data values: every column but the dataset-wide `index` and
+    `task_index` (which `finalize` fills), independent of how the parquet file encodes them."""
+    h = hashlib.sha256()
+    for name in DATA_COLUMNS:
+        if name in ("index", "task_index"):
+            continue
+        h.update(name.encode() + b"\0")
+        if name in STRING_FEATURES:
+            h.update("\0".join(table.column(name).to_pylist()).encode())
+        else:
+            dtype, shape = NUMERIC_FEATURES[name]
+            h.update(np.ascontiguousarray(column_to_numpy(table.column(name), shape, dtype)).tobytes())
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class StagedEpisode:
+    """An episode's files built in the journal's staging folder by `stage_episode` (picklable:
+    a worker process returns it to the writer that commits it)."""
+
+    episode_index: int
+    stage: str
+    """The staging folder."""
+    files: tuple[tuple[str, str], ...]
+    """(file name in the staging folder, path in the dataset) of every file."""
+    record: dict
+    """The episode's record, written by `commit` (holds every file's SHA-256)."""
 
 
 def _tasks_parquet_bytes(tasks: list[str]) -> bytes:

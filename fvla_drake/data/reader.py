@@ -45,10 +45,12 @@ from torch.utils.data import Dataset
 from fvla_drake.config import CAMERA_NAMES, CHUNK_SIZE
 from fvla_drake.data.episode import Episode, prompt_time
 from fvla_drake.data.lerobot_v3 import (
+    CHECKSUMS_PATH,
     CODEBASE_VERSION,
     DATA_SCHEMA,
     INFO_PATH,
     NUMERIC_FEATURES,
+    REPAIR_HINT,
     STATS_PATH,
     TASKS_PATH,
     DatasetError,
@@ -58,6 +60,7 @@ from fvla_drake.data.lerobot_v3 import (
 )
 from fvla_drake.data.quaternion import quat_canonical, quat_conj, quat_mul
 from fvla_drake.data.video import VideoDecodeError, decode_video
+from fvla_drake.utils.atomic import atomic_write_text, temporary_path
 
 REQUIRED_FEATURES: dict[str, tuple[str, tuple[int, ...]]] = {
     k: NUMERIC_FEATURES[k]
@@ -165,8 +168,9 @@ class LeRobotV3Dataset(Dataset):
                 torch.Generator seeded from (seed, epoch, index), so augmentation is
                 reproducible whatever the DataLoader's worker split (see `set_epoch`).
             seed: base seed of the transform's generators.
-            verify: check every video file's SHA-256 against meta/episodes (catches corrupt
-                or replaced files at open time; about 1 s per GB).
+            verify: also check every video file's SHA-256 (catches corrupt or replaced files
+                at open time; about 1 s per GB). The data and meta files are always checked
+                against meta/fvla_checksums.json when the dataset has one (they are small).
             load_frames: False skips frames altogether (numeric data only, e.g. statistics);
                 image keys are then absent from samples.
 
@@ -185,6 +189,9 @@ class LeRobotV3Dataset(Dataset):
         self.lru_bytes = int(lru_bytes)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else self.root / ".cache" / "frames"
 
+        self.checksums = self._load_checksums()
+        """relpath -> {"sha256", "bytes"} of meta/fvla_checksums.json ({} for datasets without it)."""
+        self._check_files({rel: None for rel in self.checksums if rel.startswith("meta/")})
         self.info = self._load_info()
         self.fps = float(self.info["fps"])
         self.video_keys = [k for k, v in self.info["features"].items() if v["dtype"] == "video"]
@@ -192,6 +199,12 @@ class LeRobotV3Dataset(Dataset):
         self.image_shapes = {k: tuple(self.info["features"][k]["shape"]) for k in self.video_keys}
         self.tasks = self._load_tasks()
         self.episodes = self._load_episodes()
+        owners: dict[str, int | None] = {}
+        for ep in self.episodes:
+            owners[ep.data_path.relative_to(self.root).as_posix()] = ep.episode_index
+            if verify:
+                owners.update({p.relative_to(self.root).as_posix(): ep.episode_index for p in ep.video_paths.values()})
+        self._check_files(owners)
         self._ep_from = np.array([e.from_index for e in self.episodes], dtype=np.int64)
         self._ep_len = np.array([e.length for e in self.episodes], dtype=np.int64)
         self.num_frames = int(self._ep_len.sum())
@@ -203,7 +216,7 @@ class LeRobotV3Dataset(Dataset):
         starts[self._ep_from[self._ep_len > 0]] = True
         self.prompt_time = prompt_time(self.data["subtask_index"], self.data["timestamp"], starts)
         """[N] float32: s since the current force prompt started (`observation.prompt_time`)."""
-        if verify:
+        if verify and not self.checksums:
             self.verify_videos()
         self._mm: dict[str, np.memmap] | None = None
         self._lru: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
@@ -212,6 +225,36 @@ class LeRobotV3Dataset(Dataset):
             self.build_frame_cache()
 
     # ------------------------------------------------------------------ metadata
+    def _load_checksums(self) -> dict[str, dict]:
+        path = self.root / CHECKSUMS_PATH
+        if not path.exists():
+            return {}
+        try:
+            doc = json.loads(path.read_text())
+            files = doc["files"]
+            if doc.get("algorithm") != "sha256" or not all(
+                    isinstance(v.get("sha256"), str) and isinstance(v.get("bytes"), int) for v in files.values()):
+                raise ValueError("not a list of sha256 and bytes per file")
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise DatasetError(f"unreadable ({exc}); {REPAIR_HINT}", path=path) from exc
+        return files
+
+    def _check_files(self, owners: dict[str, int | None]) -> None:
+        """Check the files `owners` names (relpath -> owning episode or None) against
+        meta/fvla_checksums.json (a file it does not list is not checked)."""
+        for rel, episode in owners.items():
+            want = self.checksums.get(rel)
+            if want is None:
+                continue
+            path = self.root / rel
+            kind = ("data file" if rel.startswith("data/") else
+                    f"video {rel.split('/')[1]}" if rel.startswith("videos/") else rel)
+            if not path.is_file():
+                raise DatasetError(f"{kind} is missing; {REPAIR_HINT}", episode, path)
+            if path.stat().st_size != want["bytes"] or sha256_file(path) != want["sha256"]:
+                raise DatasetError(f"{kind} does not match its SHA-256 in {CHECKSUMS_PATH} (corrupt or "
+                                   f"modified); {REPAIR_HINT}", episode, path)
+
     def _load_info(self) -> dict:
         path = self.root / INFO_PATH
         if not path.exists():
@@ -442,7 +485,7 @@ class LeRobotV3Dataset(Dataset):
         tmp_paths = {}
         maps = {}
         for k in self.video_keys:
-            tmp = self.cache_dir / f".{k}.u8.{os.getpid()}.tmp"
+            tmp = temporary_path(self.cache_dir / f"{k}.u8")
             tmp_paths[k] = tmp
             maps[k] = np.memmap(tmp, dtype=np.uint8, mode="w+",
                                 shape=(max(self.num_frames, 1),) + self.image_shapes[k])
@@ -468,9 +511,7 @@ class LeRobotV3Dataset(Dataset):
         manifest = {"format": _CACHE_FORMAT, "fingerprint": fingerprint,
                     "num_frames": self.num_frames,
                     "shapes": {k: list(self.image_shapes[k]) for k in self.video_keys}}
-        tmp = manifest_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(manifest, indent=2))
-        os.replace(tmp, manifest_path)
+        atomic_write_text(manifest_path, json.dumps(manifest, indent=2))
 
     def _memmaps(self) -> dict[str, np.memmap]:
         if self._mm is None:

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from fvla_drake.config import FORCE_SCALE
+from fvla_drake.utils.atomic import atomic_write_text
 
 SKILLS = ("Wipe", "Push", "Grasp", "Rotate", "Explore")
 """The paper's five skills (appendix B), in its order of presentation."""
@@ -286,14 +287,23 @@ def main(argv: list[str] | None = None) -> int:
                         help="skill-segmentation window, s (the paper's unspecified 'period')")
     args = parser.parse_args(argv)
     th = SkillThresholds(window_s=args.window_s)
-    stats = compute_statistics(args.dataset, bins=args.bins, th=th)
+    from fvla_drake.data.lerobot_v3 import DatasetError
+
+    if not args.dataset.is_dir():
+        print(f"error: {args.dataset}: no such dataset directory", file=sys.stderr)
+        return 2
+    try:
+        stats = compute_statistics(args.dataset, bins=args.bins, th=th)
+    except DatasetError as exc:
+        print(f"error: {args.dataset}: {exc}", file=sys.stderr)
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     figures = write_figures(stats, args.out)
     stats.pop("_examples")
     stats["figures"] = [p.name for p in figures]
     stats["command"] = "python -m fvla_drake.data.stats " + " ".join(
         sys.argv[1:] if argv is None else argv)
-    (args.out / "dataset_stats.json").write_text(json.dumps(stats, indent=1) + "\n")
+    atomic_write_text(args.out / "dataset_stats.json", json.dumps(stats, indent=1) + "\n")
     summary = {s: round(v["fraction"], 4) for s, v in stats["overall_skills"].items()}
     print(json.dumps({"frames": stats["total_frames"], "episodes": stats["total_episodes"],
                       "overall_skills": summary, "out": str(args.out)}))

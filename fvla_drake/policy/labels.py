@@ -2,6 +2,8 @@
 
 - `orientation_alignment(q, q_target)`: the paper's Theta (section 3.2.2) from two quaternions.
 - `transition_label(theta, l, f, n, m)`: the paper's transition label s_hat_t (eq. 10).
+- `subtask_transition_label`, `subtask_force_range`, `label_sources`: s_hat_t of the frames of a
+  recorded subtask, as the dataset generator (`fvla_drake.data.generate`) labels them.
 - `acp_stiffness_label`, `acp_targets_from_actions`, `acp_labels_from_batch`: ACP's labels
   (anchors.md).
 - `chunk_to_absolute`, `acp_command`: a predicted chunk (relative to the chunk's first state,
@@ -116,6 +118,131 @@ def transition_label_from_poses(
     dist = np.linalg.norm(np.asarray(p_WT, np.float64) - np.asarray(p_WE, np.float64), axis=-1)
     force = np.linalg.norm(np.asarray(f_contact, np.float64)[..., :3], axis=-1)
     return transition_label(theta, dist, force, n, m, alpha=alpha, lam=lam)
+
+
+# --- s_hat_t of a recorded subtask (the dataset's labels) ------------------------------
+TRANSITION_DISTANCE_UNIT_M = 0.1
+"""Unit of the remaining distance l in s_hat_t, m. The paper gives lambda = 2 without a unit; with
+l in metres exp(-2 l) only falls from 1 to 0.82 over a 10 cm approach, so the label could not
+tell an unfinished approach from a finished one. With l in units of 0.1 m it is 0.14 at 10 cm,
+0.67 at 2 cm and 0.98 at 1 mm: the label rises as the subtask's goal is reached."""
+
+
+def subtask_transition_label(
+    p_WE: np.ndarray,
+    q_WE: np.ndarray,
+    contact_wrench: np.ndarray,
+    goal_p: np.ndarray,
+    goal_q: np.ndarray,
+    *,
+    contact: bool,
+    force_range_N: tuple[float, float],
+    dwell_fraction: np.ndarray | float | None = None,
+) -> np.ndarray:
+    """The transition label s_hat_t (paper section 3.2.2) of frames of one subtask, in [0, 1].
+
+    s_hat = Theta^alpha * exp(-lambda * l) * (f - n) / (m - n) * dwell, with alpha = lambda = 2
+    (`fvla_drake.policy.labels.transition_label`) and:
+
+    - Theta = `orientation_alignment(q_WE, goal_q)` (q and -q count as the same rotation);
+    - l = ||p_WE - goal_p|| in units of `TRANSITION_DISTANCE_UNIT_M` (0.1 m; see there why);
+    - f = ||contact force|| (the force part of the contact wrench), clipped to [n, m] =
+      `force_range_N`, for **contact** subtasks. For free-space subtasks (`contact` False) the
+      force factor is replaced by 1: the paper's product is 0 without contact, so an approach
+      or a lift could never complete. (Our extension.)
+    - dwell = `dwell_fraction` in [0, 1], the fraction of the subtask's hold time done, for
+      subtasks with a hold (`Subtask.dwell_s > 0`; pass None for the others: factor 1). The
+      paper's label has no hold time, but holding the force is part of e.g. press_bottle's goal,
+      so the label only reaches 1 once the hold is over. (Our extension.)
+
+    Args:
+        p_WE: EE positions [T, 3], m, in W.
+        q_WE: EE orientations [T, 4], wxyz.
+        contact_wrench: [T, 6] (or [T, 3]) contact wrench in S, N (Nm); its force norm is used.
+        goal_p, goal_q: the subtask's goal position [T, 3] (m) and orientation [T, 4] per frame.
+        contact: whether the subtask is a contact subtask (`Subtask.contact`).
+        force_range_N: (n, m) of the force term, N, m > n (`Subtask.force_range_N`).
+        dwell_fraction: [T] (or scalar) hold fraction, or None for subtasks without a hold.
+
+    Returns:
+        s_hat [T], float64, in [0, 1].
+    """
+    theta = orientation_alignment(q_WE, goal_q)
+    dist_m = np.linalg.norm(np.asarray(p_WE, np.float64) - np.asarray(goal_p, np.float64), axis=-1)
+    l = dist_m / TRANSITION_DISTANCE_UNIT_M  # noqa: E741 - the paper's name
+    n, m = (float(v) for v in force_range_N)
+    if contact:
+        f = np.linalg.norm(np.asarray(contact_wrench, np.float64)[..., :3], axis=-1)
+        s = transition_label(theta, l, f, n, m)
+    else:
+        s = np.clip(theta, 0.0, 1.0) ** PAPER_ALPHA * np.exp(-PAPER_LAMBDA * np.maximum(l, 0.0))
+    if dwell_fraction is not None:
+        s = s * np.clip(np.asarray(dwell_fraction, np.float64), 0.0, 1.0)
+    return np.clip(s, 0.0, 1.0)
+
+
+MIN_END_FORCE_N = 0.5
+"""Lower bound of m, the force at which a contact subtask's force factor reaches 1 (N)."""
+
+
+def subtask_force_range(subtask: Any, end_wrench: np.ndarray) -> tuple[float, float]:
+    """[n, m] of the force term of a contact subtask, from the recorded episode itself.
+
+    The paper computes s_hat_t "based on the observed quantities", with subtask boundaries
+    annotated offline. We do the same: a subtask's goal is what the demonstrator reached at the
+    subtask's last frame: its pose (goal position and orientation) and its contact force,
+    m = ||f|| there (at least MIN_END_FORCE_N), n = the task's lower bound. So s_hat_t is exactly 1
+    (times the hold fraction) on the frame that completes the subtask, whatever threshold the
+    demonstrator used to decide it, and rises towards it as the pose and force approach the goal.
+    """
+    n = float(subtask.force_range_N[0])
+    m = max(float(np.linalg.norm(np.asarray(end_wrench, np.float64)[:3])), n + MIN_END_FORCE_N)
+    return n, m
+
+
+def label_sources(expert_transition: np.ndarray, subtask_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which frame's expert label describes each frame's subtask, and whether it is finished.
+
+    The demonstrator (`ScriptedExpert`) raises its transition indicator on the action step that
+    starts its next subtask, and from that step on its `label` output describes the next
+    subtask; the supervisor advances `subtask_index` (and the force prompt) one step later. So
+    on the frame where the indicator is 1 the frame's subtask is still the old one, already
+    completed by the demonstrator, while the frame's label belongs to the new one. This maps
+    each frame t to the latest frame t' <= t whose label describes subtask `subtask_index[t]`.
+
+    Args:
+        expert_transition: [T] the demonstrator's indicator (1.0 on the step a subtask ends).
+        subtask_index: [T] the supervisor's subtask index of each frame (non-decreasing).
+
+    Returns:
+        (source [T] int64, completed [T] bool): `completed[t]` says that the demonstrator has
+        finished the frame's subtask by frame t: its last primitive ended at frame t (the
+        indicator rises on frame t + 1) or earlier.
+
+    Raises:
+        ValueError: the indices are inconsistent (the supervisor ahead of the demonstrator,
+            or no frame describes a subtask), naming the frame.
+    """
+    ind = np.asarray(expert_transition, np.float64).reshape(-1) >= 0.5
+    sub = np.asarray(subtask_index).reshape(-1).astype(np.int64)
+    T = sub.shape[0]
+    expert_sub = np.cumsum(ind)  # the demonstrator's subtask at each frame
+    source = np.empty(T, dtype=np.int64)
+    latest: dict[int, int] = {}
+    for t in range(T):
+        latest[int(expert_sub[t])] = t
+        s = int(sub[t])
+        if s > expert_sub[t]:
+            raise ValueError(f"subtask_index: frame {t} is in subtask {s}, but the demonstrator "
+                             f"has only reached subtask {int(expert_sub[t])}")
+        if s not in latest:
+            raise ValueError(f"subtask_index: frame {t} is in subtask {s}, but no frame up to it "
+                             f"carries the demonstrator's label of subtask {s}")
+        source[t] = latest[s]
+    ahead = np.concatenate([expert_sub[1:], expert_sub[-1:]]) if T else expert_sub
+    completed = (expert_sub > sub) | (ahead > sub)
+    return source, completed
+
 
 
 # --- ACP (Adaptive Compliance Policy) labels --------------------------------------------
