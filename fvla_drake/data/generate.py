@@ -744,6 +744,21 @@ def _worker_init(parent_pid: int) -> None:
     threading.Thread(target=_watch_parent, args=(parent_pid,), name="fvla-parent-watchdog", daemon=True).start()
 
 
+@contextlib.contextmanager
+def _children_ignore_sigint():
+    """SIGINT ignored while the pool spawns its workers (`submit` starts them): an ignored signal
+    is inherited across exec, so a worker ignores Ctrl-C from its first instruction, not only
+    once `_worker_init` runs. (The parent misses a Ctrl-C only during these few milliseconds.)"""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _watch_parent(parent_pid: int, period_s: float = 0.5) -> None:
     while os.getppid() == parent_pid:
         time.sleep(period_s)
@@ -774,7 +789,8 @@ def _run_wave(executor: ProcessPoolExecutor, fn: Callable[[EpisodeJob], dict[str
     """One pool's jobs: results committed (`on_result`) and appended as they finish; the first
     failure cancels the jobs not yet started and is returned (None: all done)."""
     error: GenerationError | None = None
-    futures = {executor.submit(fn, job): job for job in jobs}
+    with _children_ignore_sigint():
+        futures = {executor.submit(fn, job): job for job in jobs}
     for fut in as_completed(futures):
         job = futures[fut]
         try:
@@ -887,6 +903,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a further Ctrl-C must not cut the exit short
         print(f"interrupted: the committed episodes in {args.out} are kept; rerun with --resume",
               file=sys.stderr)
         return 130

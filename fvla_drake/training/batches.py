@@ -7,6 +7,7 @@ sees the same samples and noise at every step.
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Iterator, Mapping
 from typing import Any
 
@@ -68,9 +69,15 @@ def iterate_batches(ds: Any, plan: BatchPlan, start_step: int, num_workers: int,
         loader = torch.utils.data.DataLoader(
             ds, batch_sampler=batches, num_workers=num_workers, pin_memory=pin_memory,
             persistent_workers=False, prefetch_factor=2 if num_workers > 0 else None,
+            worker_init_fn=_leave_interrupts_to_the_parent if num_workers > 0 else None,
         )
         yield from loader
         epoch, pos = epoch + 1, 0
+
+
+def _leave_interrupts_to_the_parent(worker_id: int) -> None:
+    """A DataLoader worker ignores Ctrl-C: the training process checkpoints and stops them."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
