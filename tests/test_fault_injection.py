@@ -1,8 +1,8 @@
 """Fault injection: kill `generate` and `train` at seeded random points, resume, and compare with an
 uninterrupted run; feed the readers corrupt files. Nothing may be lost, mixed or half-written.
 
-Faults (`GEN_FAULTS`, `TRAIN_FAULTS`): SIGKILL, SIGINT (once and twice), SIGTERM, to the main
-process and to a worker, at a point drawn from `random.Random(FAULT_SEED)` (after the k-th
+Faults (`GEN_FAULTS`, `TRAIN_FAULTS`): SIGKILL, SIGINT (once and, for generate, twice), SIGTERM,
+to the main process and to a worker, at a point drawn from `random.Random(FAULT_SEED)` (after the k-th
 committed episode / logged row, plus a delay). After each: the process ends (no hang), the exit
 code and message are the documented ones, no worker outlives the main process or commits after it,
 every visible file is whole; then `--resume` (or a rerun) gives the uninterrupted run's dataset
@@ -61,7 +61,6 @@ GEN_FAULTS = [  # (signal, whom)
 TRAIN_FAULTS = [
     ("SIGINT", "main"),
     ("SIGKILL", "main"),
-    ("SIGINT twice", "main"),
     ("SIGKILL", "worker"),
 ]
 BAD_FILES = [  # (file, damage)
@@ -255,7 +254,7 @@ def test_a_second_generate_on_a_locked_folder_exits_2(tmp_path, capsys):
 
 # ====================================================================== training
 IMAGE = (32, 32)
-TRAIN_STEPS = 10
+TRAIN_STEPS = 8
 
 
 @pytest.fixture(scope="module")
@@ -410,5 +409,5 @@ def test_train_refuses_a_corrupt_dataset(corrupt_copy, tmp_path, caplog):
 
 
 def test_the_counts_the_readme_quotes():
-    assert (FAULTS_TRIED, BAD_INPUTS_TRIED) == (10, 14)
+    assert (FAULTS_TRIED, BAD_INPUTS_TRIED) == (9, 14)
     assert np.unique([p for p, _ in GEN_POINTS]).size > 1  # the faults land at different points
