@@ -232,7 +232,7 @@ def _rank_losses_of_first_step(dataset: Path, cfg: T.TrainConfig, world: int) ->
         plan = T.BatchPlan(len(ds), cfg.batch_size, cfg.seed, rank, world)
         ds.set_epoch(0)
         batch = torch.utils.data.default_collate([ds[i] for i in plan.epoch_batches(0)[0]])
-        torch.manual_seed(T.derive_seed(cfg.seed, T._STREAM_TORCH, 0, rank))
+        torch.manual_seed(T.derive_seed(cfg.seed, T.STREAM_TORCH, 0, rank))
         noise, t = T.flow_sample(policy, plan, 0, torch.device("cpu"))
         with torch.no_grad():
             losses.append(float(policy(batch, noise=noise, time=t)[0]))
