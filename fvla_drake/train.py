@@ -24,6 +24,15 @@ seed and the step, never of the process history). The exported weights (``step_X
 ``final/``) are the exponential moving average of the trained weights (the paper's EMA decay
 0.99, appendix C; openpi likewise exports its EMA parameters).
 
+Interrupts: the first Ctrl-C (SIGINT) or SIGTERM lets the current optimiser step finish, writes
+its checkpoint and exits with code 130, saying to continue with ``--resume`` (which then
+reproduces the uninterrupted run, loss.csv included: the unlogged window of the loss log is part
+of the checkpoint); a second one stops at once (the checkpoints written so far stay valid). The
+run holds OUT's lock (`fvla_drake.utils.lock`): a second run on the same OUT exits with code 2,
+naming the holder. Exit codes: 0 done, 2 bad arguments / dataset / output folder / checkpoint,
+130 interrupted. The plumbing lives in `fvla_drake.training` (checkpoints, RNG streams, EMA,
+schedule, batch plan, loss log, interrupts).
+
 Under ``torchrun`` (WORLD_SIZE > 1) the command runs data-parallel with
 DistributedDataParallel: gloo on the CPU, NCCL on CUDA. ``--batch-size`` is the *global* batch:
 each of the W ranks takes its own contiguous 1/W of every global batch, so the samples of a
