@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import stat
@@ -12,6 +13,8 @@ import warnings
 import pytest
 import torch
 from safetensors import safe_open
+from safetensors.torch import load as safetensors_load
+from safetensors.torch import save as safetensors_bytes
 from safetensors.torch import save_file
 
 from fvla_drake.policy.checkpoint import (
@@ -20,6 +23,7 @@ from fvla_drake.policy.checkpoint import (
     TOKENIZER_FILE,
     WEIGHTS_FILE,
     CheckpointError,
+    canonical_safetensors,
 )
 from fvla_drake.policy.configuration import tiny_config
 from fvla_drake.policy.modeling import ForceVLA2Policy, build_policy, load_pretrained
@@ -77,6 +81,20 @@ def test_save_load_identical_outputs(tmp_path, variant):
     assert torch.equal(la, lb)
     config_doc = json.loads((path / CONFIG_FILE).read_text())
     assert config_doc["variant"] == variant and config_doc["format_version"] == 1
+
+
+def test_the_same_weights_give_the_same_bytes(tmp_path, saved):
+    """Checkpoint files are reproducible: safetensors writes its metadata map in an arbitrary
+    order, the saved header is canonical (sorted keys) so two saves are byte-identical."""
+    policy, _, path = saved
+    again = policy.save_pretrained(tmp_path / "again")
+    for name in sorted(p.name for p in path.iterdir()):
+        assert (path / name).read_bytes() == (again / name).read_bytes(), name
+    canon = {hashlib.sha256(canonical_safetensors(safetensors_bytes({"w": torch.zeros(2)},
+                                                                   metadata={k: k for k in "abcdefgh"}))).hexdigest()
+             for _ in range(20)}
+    assert len(canon) == 1
+    assert safetensors_load(canonical_safetensors(safetensors_bytes({"w": torch.arange(3.0)})))["w"].tolist() == [0, 1, 2]
 
 
 def test_float16_weights(tmp_path, saved):

@@ -81,6 +81,21 @@ def publish_directory(tmp: Path, final: Path) -> None:
         os.replace(tmp, final)
 
 
+def canonical_safetensors(data: bytes) -> bytes:
+    """The same safetensors file with its JSON header's keys sorted, so that the same weights and
+    metadata always give the same bytes (`safetensors.torch.save` writes the `__metadata__` map in
+    an arbitrary order). The data section and every tensor's offsets are unchanged; the header is
+    padded with spaces to a multiple of 8 bytes, as the format asks.
+    """
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n].decode("utf-8"))
+    if isinstance(header.get("__metadata__"), dict):
+        header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    text = json.dumps(dict(sorted(header.items())), separators=(",", ":")).encode("utf-8")
+    text += b" " * (-len(text) % 8)
+    return len(text).to_bytes(8, "little") + text + data[8 + n:]
+
+
 def save_pretrained(policy: Any, directory: str | Path, dtype: torch.dtype = torch.float32) -> Path:
     """Write `policy` to `directory` (created or replaced atomically).
 
@@ -114,7 +129,7 @@ def save_pretrained(policy: Any, directory: str | Path, dtype: torch.dtype = tor
         }
         metadata = {"format_version": str(CONFIG_FORMAT_VERSION), "variant": cfg.variant, "dtype": SAVE_DTYPES[dtype]}
         # (bytes, then a file of the default mode: safetensors' save_file makes it 0600)
-        write_file_synced(tmp / WEIGHTS_FILE, safetensors_bytes(tensors, metadata=metadata))
+        write_file_synced(tmp / WEIGHTS_FILE, canonical_safetensors(safetensors_bytes(tensors, metadata=metadata)))
         save_stats(policy.stats, tmp / STATS_FILE)
         policy.tokenizer.save(tmp / TOKENIZER_FILE)
         publish_directory(tmp, directory)
