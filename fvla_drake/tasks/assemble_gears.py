@@ -25,15 +25,22 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.geometry import Box, Cylinder
-from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import CoulombFriction
-from pydrake.multibody.tree import SpatialInertia, UnitInertia
+from pydrake.multibody.tree import SpatialInertia
 
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
-from fvla_drake.tasks.base import TOOL_DOWN, Subtask, Task, TaskInstance, TaskMonitor, contact_properties
-from fvla_drake.tasks.expert import Gripper, GuardedMove, MoveTo, Obs, Primitive, Command, PressHold, ScriptedExpert, Step
+from fvla_drake.tasks.base import COMMON_FAILURES, FAILURE_TIMEOUT, FAILURE_UNDECIDED, TOOL_DOWN, Subtask, Task, TaskInstance, contact_properties
+from fvla_drake.tasks.expert import PAD_BELOW_TCP_ROUNDED as PAD_BELOW_TCP
+from fvla_drake.tasks.expert import Command, Gripper, GuardedMove, MoveTo, Obs, PressHold, Primitive, ScriptedExpert, Step, lifted
+from fvla_drake.tasks.monitor import HoldTimer, TaskMonitor
 
-PAD_BELOW_TCP = 0.01
+FAILURE_NOT_SEATED = "not_seated"
+"""The trial ended with the gear lifted but not seated on the shaft (or not released)."""
+FAILURE_GEAR_NOT_LIFTED = "gear_not_lifted"
+"""The trial ended with the gear never lifted and away from the shaft: the grasp missed."""
+FAILURE_GEAR_DROPPED = "gear_dropped"
+"""The gear fell off the table."""
 
 
 @dataclass(frozen=True)
@@ -82,10 +89,6 @@ class AssembleGearsConfig:
 CFG = AssembleGearsConfig()
 
 
-def _rz(a: float) -> RotationMatrix:
-    return RotationMatrix.MakeZRotation(a)
-
-
 class AssembleGears(Task):
     name = "assemble_gears"
     prompt = "insert the gear onto the shaft so that it meshes with the other gear"
@@ -98,7 +101,7 @@ class AssembleGears(Task):
         Subtask("seat", "push the gear down to the base with about 8 N, then release it", contact=True,
                 force_range_N=(0.0, 8.0)),
     )
-    failure_classes = ("overload", "timeout", "invalid_command", "not_seated", "gear_not_lifted", "gear_dropped")
+    failure_classes = COMMON_FAILURES + (FAILURE_NOT_SEATED, FAILURE_GEAR_NOT_LIFTED, FAILURE_GEAR_DROPPED)
     time_limit_s = 40.0
     gripper_opening = 0.078
 
@@ -143,7 +146,7 @@ class AssembleGears(Task):
         radial = c.key_protrusion + 0.0005
         r_key = c.shaft_radius + c.key_protrusion - radial / 2
         ka = p["key_angle"]
-        X_WK = RigidTransform(_rz(ka), [sx + r_key * math.cos(ka), sy + r_key * math.sin(ka), pz + key_h / 2])
+        X_WK = RigidTransform(RotationMatrix.MakeZRotation(ka), [sx + r_key * math.cos(ka), sy + r_key * math.sin(ka), pz + key_h / 2])
         key_id = plant.RegisterCollisionGeometry(world, X_WK, Box(radial, c.key_width, key_h), "shaft_key", friction)
         instance.extras["shaft_ids"] = [shaft_id, key_id]
         plant.RegisterVisualGeometry(world, X_WK, Box(radial, c.key_width, key_h), "shaft_key_visual", [0.7, 0.7, 0.72, 1])
@@ -160,7 +163,7 @@ class AssembleGears(Task):
         self._gear_visual(plant, gear, RigidTransform(), c.gear_outer_radius * math.cos(math.pi / c.n_sides), 18,
                           [0.85, 0.6, 0.15, 1], "gear")
         gx, gy = p["gear_xy"]
-        plant.SetDefaultFloatingBaseBodyPose(gear, RigidTransform(_rz(p["gear_yaw"]), [gx, gy, c.gear_thickness / 2 + 1e-4]))
+        plant.SetDefaultFloatingBaseBodyPose(gear, RigidTransform(RotationMatrix.MakeZRotation(p["gear_yaw"]), [gx, gy, c.gear_thickness / 2 + 1e-4]))
         instance.extras["seated_z"] = pz + c.gear_thickness / 2
         instance.extras["shaft_tip_z"] = pz + h
 
@@ -181,7 +184,7 @@ class AssembleGears(Task):
         for k in range(1, n):                                   # k = 0 is the key slot
             a = k * 2 * half
             r = r_bore + spoke_len / 2
-            X = RigidTransform(_rz(a), [r * math.cos(a), r * math.sin(a), 0])
+            X = RigidTransform(RotationMatrix.MakeZRotation(a), [r * math.cos(a), r * math.sin(a), 0])
             plant.RegisterCollisionGeometry(gear, X, Box(spoke_len, spoke_w, t), f"gear_spoke_{k}", friction)
         return [disc]
 
@@ -191,7 +194,7 @@ class AssembleGears(Task):
         tooth = Box(0.004, 0.004, t * 0.95)
         for k in range(teeth):
             a = 2 * math.pi * k / teeth
-            X = X_BG @ RigidTransform(_rz(a), [(radius + 0.0015) * math.cos(a), (radius + 0.0015) * math.sin(a), 0])
+            X = X_BG @ RigidTransform(RotationMatrix.MakeZRotation(a), [(radius + 0.0015) * math.cos(a), (radius + 0.0015) * math.sin(a), 0])
             plant.RegisterVisualGeometry(body, X, tooth, f"{name}_tooth_{k}", rgba)
 
     def add_systems(self, builder, parts, instance):
@@ -266,7 +269,7 @@ class AssembleGears(Task):
                 Step(3, over_shaft(0.0, tip - c.key_start_below_tip - 0.001), "key (nominal angle)"),
                 Step(4, over_shaft(0.0, seated - c.gear_thickness / 2 - 0.001), "to full depth"),
                 Step(4, lambda o, m: Gripper(c.grip_open_m, wait_s=1.0), "release"),
-                Step(4, lambda o, m: MoveTo(_lift(o, 0.06), speed=0.08, tol=0.005), "retract"),
+                Step(4, lambda o, m: MoveTo(lifted(o.ee_pose, 0.06), speed=0.08, tol=0.005), "retract"),
             ]
         else:
             plan += [
@@ -274,7 +277,7 @@ class AssembleGears(Task):
                 Step(3, lambda o, m: KeySearch(lo, hi, offset, c.search_force_N, np.radians(c.search_speed_deg_s), (sx, sy)), "turn into line"),
                 Step(4, lambda o, m: PressHold(c.seat_force_N, hold_s=0.6, tolerance=1.5, timeout_s=6.0), "seat"),
                 Step(4, lambda o, m: Gripper(c.grip_open_m, wait_s=1.0, wrench=[0, 0, -2.0, 0, 0, 0]), "release"),
-                Step(4, lambda o, m: MoveTo(_lift(o, 0.06), speed=0.08, tol=0.005), "retract"),
+                Step(4, lambda o, m: MoveTo(lifted(o.ee_pose, 0.06), speed=0.08, tol=0.005), "retract"),
             ]
         return ScriptedExpert(plan, self.subtasks, bodies, self.initial_tcp_pose(instance), self.gripper_opening)
 
@@ -319,7 +322,24 @@ class KeySearch(Primitive):
 
 
 class AssembleGearsMonitor(TaskMonitor):
-    """Seated within 1 mm of full depth, within 2.5 mm of the axis, upright, and released."""
+    """Success: the gear seated within `seated_tolerance_m` of full depth, within
+    `axis_tolerance_m` of the axis, upright (< 5 deg) and released, for `settle_s`. gear_dropped:
+    it fell off the table. At the end of a trial left undecided: gear_not_lifted (never lifted,
+    away from the shaft) or not_seated.
+
+    @system
+    name: AssembleGearsMonitor
+    input_ports:
+    - controller_fault (1)
+    - body_poses       (abstract: the gear's pose, privileged)
+    - gripper_opening  (1: m)
+    @endsystem
+
+    Memory: ok_since (s, -1 while not seated), max_height (the gear centre's highest z, m),
+    min_depth_error (m).
+    """
+
+    memory_fields = {"ok_since": -1.0, "max_height": 0.0, "min_depth_error": 1.0}
 
     def __init__(self, plant, cfg: AssembleGearsConfig, instance: TaskInstance):
         super().__init__()
@@ -330,51 +350,47 @@ class AssembleGearsMonitor(TaskMonitor):
         self._rest_z = cfg.gear_thickness / 2           # the gear's centre lying flat on the table
         self.DeclareAbstractInputPort("body_poses", _poses_value())
         self.DeclareVectorInputPort("gripper_opening", 1)
-        self._mem = self.DeclareDiscreteState(np.array([-1.0, 0.0, 1.0]))   # [ok since, max height, min depth error]
-        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / 50.0, 0.0, self._track)
+        self._seated = HoldTimer("ok_since")
 
     def gear_errors(self, X_WG: RigidTransform) -> tuple[float, float, float]:
+        """(depth error m, distance from the axis m, tilt deg) of gear pose X_WG."""
         p = X_WG.translation()
         depth = abs(p[2] - self._seated_z)
         radial = float(np.linalg.norm(p[:2] - self._axis))
         tilt = float(np.degrees(math.acos(min(1.0, X_WG.rotation().matrix()[2, 2]))))
         return depth, radial, tilt
 
-    def _track(self, context, state):
-        mem = context.get_discrete_state(self._mem).get_value().copy()
+    def track(self, context, mem, t):
         X_WG = self.GetInputPort("body_poses").Eval(context)[self._gear]
         depth, radial, tilt = self.gear_errors(X_WG)
         released = self.GetInputPort("gripper_opening").Eval(context)[0] >= self._cfg.released_opening_m
         ok = depth <= self._cfg.seated_tolerance_m and radial <= self._cfg.axis_tolerance_m and tilt < 5.0 and released
-        t = context.get_time()
-        mem[0] = (mem[0] if mem[0] >= 0 else t) if ok else -1.0
-        mem[1] = max(mem[1], X_WG.translation()[2])
-        mem[2] = min(mem[2], depth)
-        state.get_mutable_vector(self._mem).set_value(mem)
+        self._seated.update(mem, t, ok)
+        mem.max_height = max(mem.max_height, X_WG.translation()[2])
+        mem.min_depth_error = min(mem.min_depth_error, depth)
 
-    def _check(self, context):
-        mem = context.get_discrete_state(self._mem).get_value()
+    def check(self, context, mem):
         X_WG = self.GetInputPort("body_poses").Eval(context)[self._gear]
         if X_WG.translation()[2] < -0.05:
-            return False, "gear_dropped"
-        return bool(mem[0] >= 0 and context.get_time() - mem[0] >= self._cfg.settle_s), None
+            return False, FAILURE_GEAR_DROPPED
+        return self._seated.held(mem, context.get_time(), self._cfg.settle_s), None
 
     def outcome(self, context, timed_out=False):
         out = super().outcome(context, timed_out)
-        if not out.success and out.failure in ("timeout", "undecided") and timed_out:
-            out.failure = "gear_not_lifted" if self.never_lifted(context) else "not_seated"
+        if not out.success and out.failure in (FAILURE_TIMEOUT, FAILURE_UNDECIDED) and timed_out:
+            out.failure = FAILURE_GEAR_NOT_LIFTED if self.never_lifted(context) else FAILURE_NOT_SEATED
         return out
 
     def never_lifted(self, context) -> bool:
         """The grasp missed: the gear never rose `lifted_height_m` and lies away from the shaft."""
-        max_z = context.get_discrete_state(self._mem).get_value()[1]
+        max_z = self.memory(context).max_height
         _, radial, _ = self.gear_errors(self.GetInputPort("body_poses").Eval(context)[self._gear])
         return bool(max_z - self._rest_z < self._cfg.lifted_height_m and radial > self._cfg.gear_outer_radius)
 
     def details(self, context):
         X_WG = self.GetInputPort("body_poses").Eval(context)[self._gear]
         depth, radial, tilt = self.gear_errors(X_WG)
-        max_z = context.get_discrete_state(self._mem).get_value()[1]
+        max_z = self.memory(context).max_height
         return {"depth_error_mm": round(depth * 1e3, 2), "axis_error_mm": round(radial * 1e3, 2), "tilt_deg": round(tilt, 2),
                 "max_lift_mm": round(max(0.0, max_z - self._rest_z) * 1e3, 1)}
 
@@ -398,9 +414,3 @@ def _yaw(R: np.ndarray) -> float:
 def _pose(x: float, y: float, z: float, psi: float) -> np.ndarray:
     R = RotationMatrix.MakeZRotation(psi) @ RotationMatrix(quat_wxyz_to_matrix(TOOL_DOWN))
     return np.concatenate([[x, y, z], matrix_to_quat_wxyz(R.matrix())])
-
-
-def _lift(o: Obs, dz: float) -> np.ndarray:
-    pose = o.ee_pose.copy()
-    pose[2] += dz
-    return pose

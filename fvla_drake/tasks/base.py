@@ -23,7 +23,13 @@ SUCCESS = "none"
 FAILURE_OVERLOAD = "overload"
 """The controller's latched overload fault: the paper's "arm overload"."""
 FAILURE_TIMEOUT = "timeout"
+"""The trial ended (its time limit, or the demonstrator's plan) without a decision."""
 FAILURE_INVALID = "invalid_command"
+"""The controller's latched fault on a command it cannot execute (non-finite, out of range)."""
+FAILURE_UNDECIDED = "undecided"
+"""What a monitor reports while a trial runs undecided (never a final failure class)."""
+COMMON_FAILURES = (FAILURE_OVERLOAD, FAILURE_TIMEOUT, FAILURE_INVALID)
+"""The failure classes of every task, in the order each task's `failure_classes` starts with."""
 
 EXPERT_MODES = ("hybrid", "position_only")
 POLICY_EXPERTS = {"expert": "hybrid", "expert_position_only": "position_only"}
@@ -89,7 +95,7 @@ class Task(abc.ABC):
     prompt: ClassVar[str]
     subtasks: ClassVar[tuple[Subtask, ...]]
     perturbations: ClassVar[tuple[str, ...]] = ()
-    failure_classes: ClassVar[tuple[str, ...]] = (FAILURE_OVERLOAD, FAILURE_TIMEOUT, FAILURE_INVALID)
+    failure_classes: ClassVar[tuple[str, ...]] = COMMON_FAILURES
     time_limit_s: ClassVar[float] = 30.0
     gripper_opening: ClassVar[float] = 0.0
     """Initial finger opening, m."""
@@ -123,7 +129,7 @@ class Task(abc.ABC):
     # --- judging --------------------------------------------------------------------------
     @abc.abstractmethod
     def make_monitor(self, station, instance: TaskInstance) -> "TaskMonitor":
-        """The success monitor: a LeafSystem on privileged state (see TaskMonitor)."""
+        """The success monitor: a LeafSystem on privileged state (see tasks/monitor.py)."""
 
     # --- the demonstrator -----------------------------------------------------------------
     @abc.abstractmethod
@@ -145,70 +151,17 @@ class Task(abc.ABC):
         return "| # | subtask | force prompt |\n|---|---|---|\n" + "\n".join(rows)
 
 
-class TaskMonitor(LeafSystem):
-    """Judges a trial from privileged simulator state, at a fixed rate.
-
-    Subclasses implement `_check(context) -> (success_now: bool, failure: str | None)`, reading
-    privileged ports (body poses, plant state, contact results) connected by the task. The monitor
-    latches the first failure or the success; `outcome(context)` reads it. The controller's fault
-    is an input too, so an overload fails every task the same way.
-    """
-
-    def __init__(self, rate_hz: float = 50.0):
-        super().__init__()
-        self._fault_port = self.DeclareVectorInputPort("controller_fault", 1)
-        # [status (0 running, 1 success, 2 failure), failure code, time of decision]
-        self._status = self.DeclareDiscreteState(np.zeros(3))
-        self._failure_names: list[str] = [SUCCESS]
-        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, 0.0, self._update)
-
-    def _code(self, failure: str) -> int:
-        if failure not in self._failure_names:
-            self._failure_names.append(failure)
-        return self._failure_names.index(failure)
-
-    def _update(self, context, state) -> None:
-        status = context.get_discrete_state(self._status).get_value()
-        if status[0] != 0:
-            return
-        fault = int(self._fault_port.Eval(context)[0])
-        if fault == 1:
-            new = [2.0, self._code(FAILURE_OVERLOAD), context.get_time()]
-        elif fault == 2:
-            new = [2.0, self._code(FAILURE_INVALID), context.get_time()]
-        else:
-            ok, failure = self._check(context)
-            if failure is not None:
-                new = [2.0, self._code(failure), context.get_time()]
-            elif ok:
-                new = [1.0, 0.0, context.get_time()]
-            else:
-                return
-        state.get_mutable_vector(self._status).set_value(new)
-
-    @abc.abstractmethod
-    def _check(self, context) -> tuple[bool, str | None]:
-        ...
-
-    def decided(self, context) -> bool:
-        return context.get_discrete_state(self._status).get_value()[0] != 0
-
-    def outcome(self, context, timed_out: bool = False) -> Outcome:
-        status, code, t = context.get_discrete_state(self._status).get_value()
-        if status == 1:
-            return Outcome(True, SUCCESS, {"decided_at_s": float(t), **self.details(context)})
-        if status == 2:
-            return Outcome(False, self._failure_names[int(code)], {"decided_at_s": float(t), **self.details(context)})
-        return Outcome(False, FAILURE_TIMEOUT if timed_out else "undecided", self.details(context))
-
-    def details(self, context) -> dict[str, Any]:
-        """Task-specific measured figures for the summary (override)."""
-        return {}
-
-
 def _stable_hash(text: str) -> int:
     """A process-independent hash (Python's hash() is salted per process)."""
     h = 0
     for ch in text.encode():
         h = (h * 131 + ch) % (2**31 - 1)
     return h
+
+
+def __getattr__(name: str):
+    # TaskMonitor moved to fvla_drake.tasks.monitor (which imports this module); old imports still work.
+    if name == "TaskMonitor":
+        from fvla_drake.tasks.monitor import TaskMonitor
+        return TaskMonitor
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

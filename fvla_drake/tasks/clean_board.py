@@ -36,11 +36,15 @@ from pydrake.multibody.tree import SpatialInertia, UnitInertia
 
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from fvla_drake.systems.dirt_markers import DirtMarkerConfig, DirtMarkers
-from fvla_drake.tasks.base import FAILURE_TIMEOUT, TOOL_DOWN, Subtask, Task, TaskMonitor, contact_properties
-from fvla_drake.tasks.expert import GuardedMove, MoveTo, ScriptedExpert, Step, SurfacePath
+from fvla_drake.tasks.base import COMMON_FAILURES, FAILURE_TIMEOUT, TOOL_DOWN, Subtask, Task, contact_properties
+from fvla_drake.tasks.expert import (GuardedMove, MoveTo, ScriptedExpert, Step, SurfacePath, arm_stiffness,
+                                     position_press_depth)
+from fvla_drake.tasks.monitor import TaskMonitor
 
 FAILURE_MARKERS_LEFT = "markers_left"
+"""The surface was touched, but fewer than `success_fraction` of the markers were wiped."""
 FAILURE_EXCESS_FORCE = "excess_force"
+"""The normal force stayed above `excess_force_N` for `excess_time_s` in total: scratched."""
 
 
 # --- the sponge, shared with clean_vase -------------------------------------------------------
@@ -136,7 +140,13 @@ class WipeMonitor(TaskMonitor):
     - dirt_wiped       (N: the DirtMarkers' wiped flags)
     - dirt_wipe_force  (1: the wiper's normal force on the surface, N)
     @endsystem
+
+    Memory (times summed over the monitor's ticks, s): excess_time (force above the excess
+    limit), contact_time (above the contact threshold), window_time (inside the wipe window),
+    and peak_force (N).
     """
+
+    memory_fields = {"excess_time": 0.0, "contact_time": 0.0, "window_time": 0.0, "peak_force": 0.0}
 
     def __init__(self, num_markers: int, success_fraction: float, excess_force_N: float, excess_time_s: float,
                  force_window_N: tuple[float, float], contact_threshold_N: float, rate_hz: float = 50.0):
@@ -149,39 +159,34 @@ class WipeMonitor(TaskMonitor):
         self._dt = 1.0 / rate_hz
         self._wiped = self.DeclareVectorInputPort("dirt_wiped", num_markers)
         self._force = self.DeclareVectorInputPort("dirt_wipe_force", 1)
-        # [time above the excess limit, time in contact, time inside the window, peak force]
-        self._mem = self.DeclareDiscreteState(np.zeros(4))
-        self.DeclarePeriodicDiscreteUpdateEvent(self._dt, 0.0, self._track)
 
-    def _track(self, context, state) -> None:
-        mem = context.get_discrete_state(self._mem).get_value().copy()
+    def track(self, context, mem, t) -> None:
         f = float(self._force.Eval(context)[0])
-        mem[0] += self._dt if f > self._excess_N else 0.0
-        mem[1] += self._dt if f > self._contact_N else 0.0
-        mem[2] += self._dt if self._window[0] <= f <= self._window[1] else 0.0
-        mem[3] = max(mem[3], f)
-        state.get_mutable_vector(self._mem).set_value(mem)
+        mem.excess_time += self._dt if f > self._excess_N else 0.0
+        mem.contact_time += self._dt if f > self._contact_N else 0.0
+        mem.window_time += self._dt if self._window[0] <= f <= self._window[1] else 0.0
+        mem.peak_force = max(mem.peak_force, f)
 
     def wiped_fraction(self, context) -> float:
         return float(np.mean(self._wiped.Eval(context) > 0.5))
 
-    def _check(self, context):
-        if context.get_discrete_state(self._mem).get_value()[0] >= self._excess_s:
+    def check(self, context, mem):
+        if mem.excess_time >= self._excess_s:
             return False, FAILURE_EXCESS_FORCE
         return self.wiped_fraction(context) >= self._success_fraction - 1e-9, None
 
     def outcome(self, context, timed_out=False):
         out = super().outcome(context, timed_out)
-        if not out.success and out.failure == FAILURE_TIMEOUT and context.get_discrete_state(self._mem).get_value()[1] > 0:
+        if not out.success and out.failure == FAILURE_TIMEOUT and self.memory(context).contact_time > 0:
             out.failure = FAILURE_MARKERS_LEFT
         return out
 
     def details(self, context):
-        mem = context.get_discrete_state(self._mem).get_value()
+        mem = self.memory(context)
         return {"wiped_fraction": round(self.wiped_fraction(context), 4),
                 "markers_wiped": int(np.sum(self._wiped.Eval(context) > 0.5)), "markers_total": self._n,
-                "contact_time_s": round(float(mem[1]), 3), "time_in_window_s": round(float(mem[2]), 3),
-                "peak_wipe_force_N": round(float(mem[3]), 3)}
+                "contact_time_s": round(float(mem.contact_time), 3), "time_in_window_s": round(float(mem.window_time), 3),
+                "peak_wipe_force_N": round(float(mem.peak_force), 3)}
 
 
 # --- the task ------------------------------------------------------------------------------
@@ -214,9 +219,8 @@ class CleanBoardConfig:
     marker_jitter: float = 0.005
     """Uniform jitter of each marker about its grid point, m."""
     markers: DirtMarkerConfig = DirtMarkerConfig(force_window_N=(8.0, 17.0))
-    """The wipe window, 12 N -4/+5 N (robosuite's Wipe: contact above 1 N, failure at 60 N). With
-    6-20 N the position-only demonstrator succeeded on 7 of seeds 0-19, too close to the 40 %
-    bound; the hybrid one's force while wiping stays within 12 +- 0.7 N (touch transients aside)."""
+    """The wipe window, 12 N -4/+5 N (robosuite's Wipe: contact above 1 N, failure at 60 N; see
+    docs/tasks.md for how it was chosen)."""
     success_fraction: float = 0.9
     excess_force_N: float = 35.0
     excess_time_s: float = 0.3
@@ -270,7 +274,7 @@ class CleanBoard(Task):
     prompt = "wipe the dirt off the board with the sponge"
     subtasks = _subtasks(CFG)
     perturbations = ()
-    failure_classes = ("overload", "timeout", "invalid_command", FAILURE_MARKERS_LEFT, FAILURE_EXCESS_FORCE)
+    failure_classes = COMMON_FAILURES + (FAILURE_MARKERS_LEFT, FAILURE_EXCESS_FORCE)
     time_limit_s = 30.0
     gripper_opening = SPONGE.size[1]
     """The fingers closed on the sponge."""
@@ -396,7 +400,7 @@ class CleanBoard(Task):
             # nominal height, pressed in by the depth that gives the target force at the arm's
             # stiffness, under position control on every axis.
             touch_z = c.top_height_nominal + face
-            depth = p["press_force"] / station.config.controller.kp_pose[2]
+            depth = position_press_depth(p["press_force"], arm_stiffness(station))
             touch = first.copy()
             touch[2] = touch_z
             strokes = self.stroke_points(p, X_vis, touch_z - depth)

@@ -45,10 +45,11 @@ from pydrake.systems.framework import LeafSystem
 
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from fvla_drake.systems.dirt_markers import DirtMarkerConfig
-from fvla_drake.tasks.base import Subtask, Task, TaskInstance, contact_properties
+from fvla_drake.tasks.base import COMMON_FAILURES, Subtask, Task, TaskInstance, contact_properties
 from fvla_drake.tasks.clean_board import (FAILURE_EXCESS_FORCE, FAILURE_MARKERS_LEFT, SPONGE, SpongeConfig,
                                           WipeMonitor, add_dirt_markers, add_sponge, exclude_sponge_robot_collisions)
-from fvla_drake.tasks.expert import GuardedMove, MoveTo, ScriptedExpert, Step, SurfacePath
+from fvla_drake.tasks.expert import (GuardedMove, MoveTo, ScriptedExpert, Step, SurfacePath, arm_stiffness,
+                                     position_press_depth)
 
 
 @dataclass(frozen=True)
@@ -59,8 +60,7 @@ class CleanVaseConfig:
     radius_nominal: float = 0.055
     radius_spread: float = 0.010
     """Hidden: the radius is nominal +- this, m (about one pixel of the third-person views at
-    the vase, per side). With +-8 mm here and below and a 6-20 N window, a position-only wipe
-    at the nominal surface succeeded on 13 of seeds 0-19."""
+    the vase, per side; see docs/tasks.md for how it was chosen)."""
     foot_offset_spread: float = 0.010
     """Hidden: the true foot is the camera's estimate + this (uniform, in x and in y), m."""
     mass: float = 0.6
@@ -92,10 +92,8 @@ class CleanVaseConfig:
     marker_jitter: tuple[float, float] = (0.004, 0.03)
     """Uniform jitter of each marker: height (m), azimuth (rad)."""
     markers: DirtMarkerConfig = DirtMarkerConfig(force_window_N=(8.0, 17.0))
-    """The wipe window, 12 N -4/+5 N, as clean_board's. The hybrid demonstrator's force while
-    sliding round the vase stays within 10-15.5 N, turning vase included; a position-only wipe's
-    is about 12 N plus 1 N per mm of surface error. (With 7-18 N the position-only demonstrator
-    succeeded on 8 of seeds 0-19.)"""
+    """The wipe window, 12 N -4/+5 N, as clean_board's: a position-only wipe's force is about
+    12 N plus 1 N per mm of surface error (see docs/tasks.md for how it was chosen)."""
     success_fraction: float = 0.9
     excess_force_N: float = 35.0
     excess_time_s: float = 0.3
@@ -169,7 +167,7 @@ class CleanVase(Task):
     prompt = "wipe the dirt off the side of the vase with the sponge"
     subtasks = _subtasks(CFG)
     perturbations = ("vase_rotate",)
-    failure_classes = ("overload", "timeout", "invalid_command", FAILURE_MARKERS_LEFT, FAILURE_EXCESS_FORCE)
+    failure_classes = COMMON_FAILURES + (FAILURE_MARKERS_LEFT, FAILURE_EXCESS_FORCE)
     time_limit_s = 25.0
     gripper_opening = SPONGE.size[1]
 
@@ -357,7 +355,7 @@ class CleanVase(Task):
             # foot really is: wipes at the nominal radius about the estimated axis, pressed in by
             # the depth that gives the target force at the arm's stiffness, position control only.
             touch = self.tool_pose(X_vis, a0, h0, r_tcp)
-            depth = p["press_force"] / station.config.controller.kp_pose[2]
+            depth = position_press_depth(p["press_force"], arm_stiffness(station))
             path = self.wipe_path(p, X_vis, r_tcp - depth)
             plan = [approach,
                     Step(1, lambda o, m: SurfacePath([touch], force=0.0, speed=p["descend_speed"]),

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -24,6 +24,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
+from fvla_drake.assets.make_rizon4s_urdf import FINGER_SIZE, GRIPPER_BASE_SIZE, TCP_Z
 from fvla_drake.config import RATES, ControllerConfig
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
@@ -32,6 +33,49 @@ EXPERT_OFFSET_S = 1e-3
 """The expert and the policy run 1 ms after each camera sample, so they see that frame."""
 COMMAND_OFFSET_S = 2e-3
 """The interpolator and the supervisor read the action 1 ms after it is computed."""
+
+PAD_BELOW_TCP = GRIPPER_BASE_SIZE[2] + FINGER_SIZE[2] - TCP_Z
+"""m: the finger pads' lower ends lie this far below the TCP (the URDF's gripper base and finger
+lengths less the TCP offset: 1 cm, 0.010000000000000009 in floating point)."""
+PAD_BELOW_TCP_ROUNDED = 0.01
+"""The same 1 cm as the literal that press_bottle and assemble_gears plan with. It differs from
+PAD_BELOW_TCP in the last bits, so those tasks keep it: the same seed gives the same episodes,
+byte for byte, as before the constant was shared."""
+TOOL_DOWN_R = np.diag([-1.0, 1.0, -1.0])
+"""R_WE of a tool pointing straight down, fingers closing along W y (the home pose's rotation)."""
+
+
+def rz(theta: float) -> np.ndarray:
+    """The rotation by `theta` rad about z, as a 3 x 3 array (RotationMatrix.MakeZRotation's)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def tool_down_pose(p, yaw: float) -> np.ndarray:
+    """[p, q_WE]: the tool pointing down at p, turned by `yaw` about W z (yaw 0: TOOL_DOWN)."""
+    return np.concatenate([np.asarray(p, dtype=float), matrix_to_quat_wxyz(rz(yaw) @ TOOL_DOWN_R)])
+
+
+def arm_stiffness(station) -> float:
+    """The arm's pose stiffness along the tool axis, N/m (the controller's kp_pose z)."""
+    return station.config.controller.kp_pose[2]
+
+
+def position_press_depth(force_N: float, arm_stiffness_N_per_m: float, surface_stiffness_N_per_m: float | None = None) -> float:
+    """How far beyond the surface a position-only press sets its target to press with `force_N`:
+    the arm's impedance (and, when given, the surface's assumed stiffness) in series. This is
+    what the position-only demonstrators do with nominal values in place of the hidden ones."""
+    depth = force_N / arm_stiffness_N_per_m
+    if surface_stiffness_N_per_m is not None:
+        depth = force_N / surface_stiffness_N_per_m + depth
+    return depth
+
+
+def lifted(pose: np.ndarray, dz: float) -> np.ndarray:
+    """A copy of `pose` raised by dz along W z."""
+    out = np.array(pose, dtype=float)
+    out[2] += dz
+    return out
 
 
 @dataclass
@@ -215,8 +259,8 @@ class ForcePath(Primitive):
 
 @dataclass
 class Step:
-    """One step of a plan: a primitive bound to a subtask. `make` builds it when the step
-    starts (so it can use what earlier steps found); `on_done` may rewrite the rest of the plan."""
+    """One step of a plan: a primitive bound to a subtask. `make(obs, memory)` builds the
+    primitive when the step starts, so it can use what earlier steps found."""
 
     subtask: int
     make: Callable[[Obs, "ExpertMemory"], Primitive]
@@ -224,15 +268,49 @@ class Step:
 
 
 @dataclass
+class Phase:
+    """One state of a demonstrator's state machine: `steps`, run in order, then (unless the
+    phase is final) `decide(obs, memory)` picks the next phase from what they found. A plan
+    given as a list of steps is one final phase.
+
+    The decision takes no time of its own beyond one zero-length step of the phase's subtask:
+    it runs in the action step the phase's last step finished in (or, when that step opened a
+    new subtask, in the next one), holding the pose target, and the next phase's first step
+    starts at once if it continues the same subtask."""
+
+    name: str
+    steps: list[Step]
+    decide: Callable[[Obs, "ExpertMemory"], "Phase"] | None = None
+
+
+@dataclass
 class ExpertMemory:
-    plan: list
+    """The demonstrator's state (the ScriptedExpert's abstract state)."""
+
+    phase: Phase
     index: int = 0
+    """The step of `phase` to run next; len(phase.steps) is its decision."""
     primitive: Primitive | None = None
     target: np.ndarray | None = None
     subtask: int = 0
     done: bool = False
-    notes: dict = field(default_factory=dict)
+    gripper: float = 0.0
+    """The gripper opening last commanded, m."""
     subtask_goal: np.ndarray | None = None
+    found: Any = None
+    """What a task's demonstrator has found so far (its own typed record; None for a fixed plan)."""
+
+
+class _Decision(Primitive):
+    """The zero-length step that ends a phase: runs its `decide` and holds the pose target."""
+
+    def __init__(self, decide: Callable[[Obs, ExpertMemory], Phase], memory: ExpertMemory):
+        self.decide, self.memory = decide, memory
+
+    def step(self, obs, target, dt):
+        self.memory.phase = self.decide(obs, self.memory)
+        self.memory.index = -1                     # the loop's increment: the new phase's first step
+        return Command(target.copy()), True
 
 
 class ScriptedExpert(LeafSystem):
@@ -254,12 +332,15 @@ class ScriptedExpert(LeafSystem):
 
     Rate: an unrestricted periodic update at the action rate (10 Hz) with offset
     EXPERT_OFFSET_S, so it sees the camera frame of that instant; outputs are held between steps.
+
+    `plan` is a list of steps (a fixed plan) or the first `Phase` of a state machine; `found`
+    is the initial value of `ExpertMemory.found` (copied into each context).
     """
 
-    def __init__(self, plan: list[Step], subtasks, body_names: dict[str, int], initial_pose: np.ndarray,
-                 initial_gripper: float, rate_hz: float = RATES.frame_hz):
+    def __init__(self, plan: list[Step] | Phase, subtasks, body_names: dict[str, int], initial_pose: np.ndarray,
+                 initial_gripper: float, rate_hz: float = RATES.frame_hz, found: Any = None):
         super().__init__()
-        self._plan = plan
+        phase = plan if isinstance(plan, Phase) else Phase("plan", list(plan))
         self._subtasks = subtasks
         self._body_names = dict(body_names)
         self._dt = 1.0 / rate_hz
@@ -271,7 +352,7 @@ class ScriptedExpert(LeafSystem):
         out0 = np.concatenate([pose0, np.zeros(6), [initial_gripper], [0.0], pose0, [0.0, 1.0, 0.0], [0.0]])
         self._out = self.DeclareDiscreteState(out0)
         self._memory = self.DeclareAbstractState(AbstractValue.Make(
-            ExpertMemory(plan=list(plan), target=pose0.copy(), notes={"gripper": initial_gripper})))
+            ExpertMemory(phase=phase, target=pose0.copy(), gripper=initial_gripper, found=found)))
         self.DeclareVectorOutputPort("action", 14, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[:14]),
                                      {self.discrete_state_ticket(self._out)})
         self.DeclareVectorOutputPort("transition", 1, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[14:15]),
@@ -284,6 +365,18 @@ class ScriptedExpert(LeafSystem):
 
     def memory(self, context) -> ExpertMemory:
         return context.get_abstract_state(self._memory).get_value()
+
+    @staticmethod
+    def _next_step(mem: ExpertMemory) -> Step | None:
+        """The step to start next: the phase's, its decision (of the subtask running), or None
+        once a final phase is over."""
+        steps = mem.phase.steps
+        if mem.index < len(steps):
+            return steps[mem.index]
+        if mem.index == len(steps) and mem.phase.decide is not None:
+            decide = mem.phase.decide
+            return Step(mem.subtask, lambda o, m: _Decision(decide, m), f"{mem.phase.name}: decide")
+        return None
 
     def _observe(self, context) -> Obs:
         all_poses = self._poses.Eval(context)
@@ -300,12 +393,12 @@ class ScriptedExpert(LeafSystem):
         finished_hold = False
         while not mem.done:
             if mem.primitive is None:
-                if mem.index >= len(mem.plan):
+                step = self._next_step(mem)
+                if step is None:
                     mem.done = True
                     transition = 1.0 if mem.subtask < len(self._subtasks) else transition
                     mem.subtask = len(self._subtasks)
                     break
-                step = mem.plan[mem.index]
                 if step.subtask != mem.subtask:
                     transition = 1.0
                     mem.subtask = step.subtask
@@ -321,11 +414,12 @@ class ScriptedExpert(LeafSystem):
                 mem.index += 1
                 if transition:
                     break
-                # start the next primitive in the same action step only if it is the same subtask
-                if mem.index < len(mem.plan) and mem.plan[mem.index].subtask == mem.subtask:
+                # start the next step in the same action step only if it is the same subtask
+                following = self._next_step(mem)
+                if following is not None and following.subtask == mem.subtask:
                     mem.target = command.pose
                     if command.gripper is not None:
-                        mem.notes["gripper"] = command.gripper
+                        mem.gripper = command.gripper
                     continue
             break
         if command is None:
@@ -339,7 +433,7 @@ class ScriptedExpert(LeafSystem):
                 command.pose[:3] = command.pose[:3] + axis * float(axis @ (obs.p - command.pose[:3]))
         mem.target = command.pose
         if command.gripper is not None:
-            mem.notes["gripper"] = command.gripper
+            mem.gripper = command.gripper
         goal = mem.subtask_goal
         if goal is None and mem.primitive is not None and mem.primitive.goal is not None:
             goal = mem.primitive.goal
@@ -352,7 +446,7 @@ class ScriptedExpert(LeafSystem):
             dwell = 1.0 if (sub.dwell_s == 0 or finished_hold) else 0.0
         out[:7] = command.pose
         out[7:13] = command.wrench
-        out[13] = mem.notes["gripper"]
+        out[13] = mem.gripper
         out[14] = transition
         out[15:22] = np.asarray(goal, dtype=float)[:7]
         out[22:24] = sub.force_range_N
