@@ -17,7 +17,8 @@ from fvla_drake.systems.cameras import image_to_rgb
 from fvla_drake.tasks import get_task
 from fvla_drake.tasks.base import TOOL_DOWN
 from fvla_drake.tasks.expert import Obs
-from fvla_drake.tasks.retrieve_plate import (CFG, PlateSearchPlan, SandProbe, grasp_yaw_for_normal, tool_pose)
+from fvla_drake.tasks.retrieve_plate import (CFG, PlateSearchPlan, ProbeResult, SandProbe, grasp_yaw_for_normal,
+                                             tool_pose)
 from fvla_drake.tasks.runner import run_episode
 
 SEED = 4
@@ -290,7 +291,8 @@ def test_plate_geometry_from_touches():
     z_c = 0.16
     f_S = np.array([0.0, 0.0, -5.0])
     tau = np.cross([0.0, 0.03, z_c], f_S)
-    offset = plan.edge_offset({"wrench": np.concatenate([f_S, tau]), "excess": 5.0}, yaw=0.0)
+    result = ProbeResult(True, np.zeros(7), np.concatenate([f_S, tau]), along=5.0, excess=5.0, t=0.0)
+    offset = plan.edge_offset(result, yaw=0.0)
     np.testing.assert_allclose(offset, [0.0, 0.03], atol=1e-9)
 
 
