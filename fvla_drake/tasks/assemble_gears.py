@@ -32,7 +32,7 @@ from pydrake.multibody.tree import SpatialInertia
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from fvla_drake.tasks.base import COMMON_FAILURES, FAILURE_TIMEOUT, FAILURE_UNDECIDED, TOOL_DOWN, Subtask, Task, TaskInstance, contact_properties
 from fvla_drake.tasks.expert import PAD_BELOW_TCP_ROUNDED as PAD_BELOW_TCP
-from fvla_drake.tasks.expert import Command, Gripper, GuardedMove, MoveTo, Obs, PressHold, Primitive, ScriptedExpert, Step, lifted
+from fvla_drake.tasks.expert import Command, Gripper, GuardedMove, MoveTo, Obs, PressHold, Primitive, ScriptedExpert, Step, raised
 from fvla_drake.tasks.monitor import HoldTimer, TaskMonitor
 
 FAILURE_NOT_SEATED = "not_seated"
@@ -269,7 +269,7 @@ class AssembleGears(Task):
                 Step(3, over_shaft(0.0, tip - c.key_start_below_tip - 0.001), "key (nominal angle)"),
                 Step(4, over_shaft(0.0, seated - c.gear_thickness / 2 - 0.001), "to full depth"),
                 Step(4, lambda o, m: Gripper(c.grip_open_m, wait_s=1.0), "release"),
-                Step(4, lambda o, m: MoveTo(lifted(o.ee_pose, 0.06), speed=0.08, tol=0.005), "retract"),
+                Step(4, lambda o, m: MoveTo(raised(o.ee_pose, 0.06), speed=0.08, tol=0.005), "retract"),
             ]
         else:
             plan += [
@@ -277,7 +277,7 @@ class AssembleGears(Task):
                 Step(3, lambda o, m: KeySearch(lo, hi, offset, c.search_force_N, np.radians(c.search_speed_deg_s), (sx, sy)), "turn into line"),
                 Step(4, lambda o, m: PressHold(c.seat_force_N, hold_s=0.6, tolerance=1.5, timeout_s=6.0), "seat"),
                 Step(4, lambda o, m: Gripper(c.grip_open_m, wait_s=1.0, wrench=[0, 0, -2.0, 0, 0, 0]), "release"),
-                Step(4, lambda o, m: MoveTo(lifted(o.ee_pose, 0.06), speed=0.08, tol=0.005), "retract"),
+                Step(4, lambda o, m: MoveTo(raised(o.ee_pose, 0.06), speed=0.08, tol=0.005), "retract"),
             ]
         return ScriptedExpert(plan, self.subtasks, bodies, self.initial_tcp_pose(instance), self.gripper_opening)
 

@@ -71,7 +71,7 @@ def position_press_depth(force_N: float, arm_stiffness_N_per_m: float, surface_s
     return depth
 
 
-def lifted(pose: np.ndarray, dz: float) -> np.ndarray:
+def raised(pose: np.ndarray, dz: float) -> np.ndarray:
     """A copy of `pose` raised by dz along W z."""
     out = np.array(pose, dtype=float)
     out[2] += dz

@@ -26,7 +26,7 @@ from pydrake.systems.framework import LeafSystem
 from fvla_drake.assets.make_rizon4s_urdf import FINGER_SIZE
 from fvla_drake.tasks.base import COMMON_FAILURES, FAILURE_TIMEOUT, TOOL_DOWN, Subtask, Task, TaskInstance, contact_properties
 from fvla_drake.tasks.expert import PAD_BELOW_TCP_ROUNDED as PAD_BELOW_TCP
-from fvla_drake.tasks.expert import (GuardedMove, MoveTo, PressHold, ScriptedExpert, Step, arm_stiffness, lifted,
+from fvla_drake.tasks.expert import (GuardedMove, MoveTo, PressHold, ScriptedExpert, Step, arm_stiffness, raised,
                                      position_press_depth)
 from fvla_drake.tasks.monitor import HoldTimer, TaskMonitor
 
@@ -204,7 +204,7 @@ class PressBottle(Task):
         p, c = instance.params, self.cfg
         top = instance.extras["cap_top_rest"]
         above = np.concatenate([[p["x"], p["y"], top + PAD_BELOW_TCP + p["approach_clearance"]], TOOL_DOWN])
-        lift = lifted(above, c.lift_height)
+        lift = raised(above, c.lift_height)
         hold = c.hold_s + c.press_hold_extra_s
         approach = Step(0, lambda o, m: MoveTo(above, speed=c.approach_speed, tol=c.approach_tol, gripper=0.0,
                                                settle_s=c.approach_settle_s), "above the cap")
@@ -214,7 +214,7 @@ class PressBottle(Task):
             # give the target force on a bottle of nominal stiffness, under position control.
             touch = above.copy()
             touch[2] = top + PAD_BELOW_TCP
-            pressed = lifted(touch, -position_press_depth(p["press_force"], arm_stiffness(station),
+            pressed = raised(touch, -position_press_depth(p["press_force"], arm_stiffness(station),
                                                           self.nominal_stiffness()))
             plan = [approach,
                     Step(1, lambda o, m: MoveTo(touch, speed=p["descend_speed"], tol=c.position_tol), "to the cap"),

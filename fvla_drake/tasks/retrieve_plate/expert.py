@@ -29,7 +29,7 @@ import numpy as np
 
 from fvla_drake.assets.make_rizon4s_urdf import FINGER_SIZE, TCP_Z
 from fvla_drake.tasks.expert import (PAD_BELOW_TCP, TOOL_DOWN_R, Command, ExpertMemory, Gripper, MoveTo, Obs, Phase,
-                                     Primitive, Step, lifted, rz, tool_down_pose)
+                                     Primitive, Step, raised, rz, tool_down_pose)
 
 if TYPE_CHECKING:
     from fvla_drake.tasks.retrieve_plate.scene import RetrievePlate
@@ -314,7 +314,7 @@ class NominalGraspPlan(_PlanBase):
         z_grasp = self.grasp_height(z_top)
         over = self.above_edge(g, yaw, z_top)
         down = tool_pose([g[0], g[1], z_grasp], yaw)
-        pull = lifted(down, c.pull_height_m)
+        pull = raised(down, c.pull_height_m)
         t_out = c.open_loop_timeout_s
         return [
             self.approach(g, "above the box"),
