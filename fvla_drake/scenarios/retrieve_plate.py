@@ -1,4 +1,4 @@
-"""python -m fvla_drake.scenarios.retrieve_plate: one trial of retrieve_plate (see fvla_drake/tasks/retrieve_plate.py)."""
+"""python -m fvla_drake.scenarios.retrieve_plate: one trial of retrieve_plate (see fvla_drake/tasks/retrieve_plate/)."""
 
 import sys
 
