@@ -32,6 +32,8 @@ import shutil
 import sys
 import time
 from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 from fvla_drake.policy_runtime import load_policy_for_scenarios, read_execution, resolve_checkpoint
@@ -41,6 +43,7 @@ from fvla_drake.tasks import TASK_NAMES, get_task
 from fvla_drake.tasks.runner import run_episode
 from fvla_drake.utils.atomic import atomic_write_json, atomic_write_text
 from fvla_drake.utils.lock import LOCK_NAME, FolderLock, FolderLockedError
+from fvla_drake.utils.workers import children_ignore_sigint, stop_workers, worker_init
 
 __all__ = ["DEV_SEED_START", "EVAL_SEED_START", "TASK_COLUMNS", "main", "markdown_table", "summarize"]
 
@@ -48,10 +51,26 @@ TASK_COLUMNS = {"press_bottle": "Press bottle", "clean_vase": "Clean vase", "cle
                 "retrieve_plate": "Retri. plate", "assemble_gears": "Assem. gears"}
 
 WORKER_MAX_TRIALS = 25
-"""A worker process is replaced after this many trials: a station with cameras leaves ~28 MB
-behind per episode (fvla_drake.data.generate.WORKER_MAX_EPISODES says how it was measured)."""
+"""A pool of worker processes runs at most `workers * WORKER_MAX_TRIALS` trials, then a fresh pool
+takes the next ones: a station with cameras leaves memory behind per episode
+(docs/performance.md; fvla_drake.data.generate.WORKER_MAX_EPISODES)."""
+
+
+class TrialsInterrupted(RuntimeError):
+    """The trials stopped before they were all run (a worker died, or Ctrl-C): exit 1 or 130, the
+    finished trials are in episodes.jsonl and `--resume` runs the rest."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
 
 _WORKER_POLICY = None
+
+
+def _init_pool_worker(parent_pid: int, policy_name: str, execution: dict) -> None:
+    """A pool worker: dies with the parent, leaves Ctrl-C to it (utils.workers), loads the policy."""
+    worker_init(parent_pid)
+    _init_worker(policy_name, execution)
 
 
 def _init_worker(policy_name: str, execution: dict) -> None:
@@ -185,6 +204,50 @@ RESUME_KEYS_ADDED = ("tasks", "trials", "seed_start")
 """run.json keys added after its first version; an older run.json's trials are checked instead."""
 
 
+def _run_trials(jobs: list[tuple], workers: int, policy: str, execution: dict, record) -> None:
+    """Run the trials, `record` (in this process) taking each summary as it arrives.
+
+    With one worker they run here; otherwise in spawn process pools of fresh workers, a pool per
+    `workers * WORKER_MAX_TRIALS` trials. A worker that dies (killed, out of memory) stops the run
+    instead of leaving it waiting for a trial that never comes (what `multiprocessing.Pool` did);
+    Ctrl-C kills the workers and stops it too. Either raises TrialsInterrupted; the trials already
+    recorded stay recorded.
+    """
+    if workers == 1 or len(jobs) <= 1:
+        _init_worker(policy, execution)
+        try:
+            for job in jobs:
+                record(_run_trial(job))
+        except KeyboardInterrupt:
+            raise TrialsInterrupted("interrupted", 130) from None
+        return
+    ctx = mp.get_context("spawn")
+    n = min(workers, len(jobs))
+    wave = n * WORKER_MAX_TRIALS
+    for first in range(0, len(jobs), wave):
+        part = jobs[first:first + wave]
+        executor = ProcessPoolExecutor(max_workers=min(n, len(part)), mp_context=ctx, initializer=_init_pool_worker,
+                                       initargs=(os.getpid(), policy, execution))
+        try:
+            with children_ignore_sigint():
+                futures = {executor.submit(_run_trial, job): job for job in part}
+            for fut in as_completed(futures):
+                try:
+                    summary = fut.result()
+                except BrokenProcessPool as e:
+                    task, seed = futures[fut][:2]
+                    raise TrialsInterrupted(f"a worker process died while trials were running (killed, or out "
+                                            f"of memory?), e.g. {task} seed {seed}: {e}", 1) from None
+                record(summary)
+        except KeyboardInterrupt:
+            stop_workers(executor)
+            raise TrialsInterrupted("interrupted", 130) from None
+        except BaseException:
+            stop_workers(executor)
+            raise
+        executor.shutdown(wait=True, cancel_futures=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m fvla_drake.eval", description=__doc__.split("\n")[0])
     p.add_argument("--policy", required=True, help="checkpoint directory, shipped checkpoint name, or 'expert'")
@@ -296,24 +359,20 @@ def _run(args, tasks: list[str], seeds: range, execution: dict, settings: dict, 
     t0 = time.perf_counter()
     with open(log, "a") as f, tqdm(total=len(wanted), initial=len(wanted) - len(jobs), desc="trials",
                                    file=sys.stderr) as bar:
-        if args.workers == 1:
-            _init_worker(args.policy, execution)
-            results = map(_run_trial, jobs)
-            pool = None
-        else:
-            pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker,
-                                                initargs=(args.policy, execution),
-                                                maxtasksperchild=WORKER_MAX_TRIALS)
-            results = pool.imap_unordered(_run_trial, jobs)
-        for e in results:
+        def record(e: dict) -> None:
             done[(e["task"], e["seed"])] = e
             f.write(json.dumps(e) + "\n")
             f.flush()
             bar.update(1)
             bar.set_postfix_str(f"{e['task']} {'ok' if e['success'] else e['failure']}")
-        if pool is not None:
-            pool.close()
-            pool.join()
+
+        try:
+            _run_trials(jobs, args.workers, args.policy, execution, record)
+        except TrialsInterrupted as e:
+            bar.close()
+            print(f"error: {e}; the {len(done)} finished trials are in {log}: run the same command with "
+                  "--resume to run the rest", file=sys.stderr)
+            return e.exit_code
     episodes = [done[(t, s)] for t in tasks for s in seeds]       # exactly the requested trials
     if args.html_failures:
         _init_worker(args.policy, execution)

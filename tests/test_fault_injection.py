@@ -1,7 +1,7 @@
-"""Fault injection: kill `generate` and `train` at seeded random points, resume, and compare with an
+"""Fault injection: kill `generate`, `train` and `eval` at seeded random points, resume, and compare with an
 uninterrupted run; feed the readers corrupt files. Nothing may be lost, mixed or half-written.
 
-Faults (`GEN_FAULTS`, `TRAIN_FAULTS`): SIGKILL, SIGINT (once and, for generate, twice), SIGTERM,
+Faults (`GEN_FAULTS`, `TRAIN_FAULTS`, `EVAL_FAULTS`): SIGKILL, SIGINT (once and, for generate, twice), SIGTERM,
 to the main process and to a worker, at a point drawn from `random.Random(FAULT_SEED)` (after the k-th
 committed episode / logged row, plus a delay). After each: the process ends (no hang), the exit
 code and message are the documented ones, no worker outlives the main process or commits after it,
@@ -13,7 +13,8 @@ refused by the reader, `train` and `data.stats` with the file's name and no trac
 
 Cost: generation runs `tests/fault_generate.py`, the real CLI with the physics replaced by a
 synthetic recorder (0.3 s a trial), so a faulted run and its resume take a few seconds; training
-uses the tiny config on 3 synthetic episodes of 32 x 32 views. Eval's resume is not covered here.
+uses the tiny config on 3 synthetic episodes of 32 x 32 views; evaluation runs the real
+`fvla_drake.eval` with the scripted demonstrator, 1 s of simulated time a trial.
 """
 
 from __future__ import annotations
@@ -77,7 +78,12 @@ OTHER_BAD_INPUTS = 6
 """The bad-input tests besides BAD_FILES: data.stats on a corrupt and on a missing dataset, train on a
 corrupt dataset, generate --resume over a damaged episode, a second generate and a second train on a
 locked output folder."""
-FAULTS_TRIED = len(GEN_FAULTS) + len(TRAIN_FAULTS)
+EVAL_FAULTS = [
+    ("SIGKILL", "worker"),
+    ("SIGINT", "main"),
+    ("SIGKILL", "main"),
+]
+FAULTS_TRIED = len(GEN_FAULTS) + len(TRAIN_FAULTS) + len(EVAL_FAULTS)
 BAD_INPUTS_TRIED = len(BAD_FILES) + OTHER_BAD_INPUTS
 
 _rng = random.Random(FAULT_SEED)
@@ -85,6 +91,8 @@ GEN_POINTS = [(_rng.randrange(0, GEN_TOTAL - 1), _rng.uniform(0.0, 0.4)) for _ i
 """Per generation fault: (committed episodes to wait for, then seconds to wait)."""
 TRAIN_POINTS = [(1, _rng.uniform(0.0, 0.6)) for _ in TRAIN_FAULTS]
 """Per training fault: (loss.csv rows to wait for, then seconds to wait)."""
+EVAL_POINTS = [(_rng.randrange(1, 3), _rng.uniform(0.0, 1.0)) for _ in EVAL_FAULTS]
+"""Per evaluation fault: (logged trials to wait for, then seconds to wait)."""
 
 
 def env(**extra: str) -> dict[str, str]:
@@ -408,6 +416,81 @@ def test_train_refuses_a_corrupt_dataset(corrupt_copy, tmp_path, caplog):
     assert rc == 2 and str(path) in caplog.text and "SHA-256" in caplog.text
 
 
+# ====================================================================== evaluation
+EVAL_TRIALS = 5
+
+
+def eval_cmd(out: Path, *extra: str, workers: int = 2) -> list[str]:
+    """The scripted demonstrator on press_bottle, 1 s of simulated time a trial (real physics)."""
+    return [sys.executable, "-m", "fvla_drake.eval", "--policy", "expert", "--tasks", "press_bottle",
+            "--trials", str(EVAL_TRIALS), "--time-limit", "1.0", "--workers", str(workers), "--out", str(out),
+            *extra]
+
+
+def eval_trials(out: Path) -> list[str]:
+    """episodes.jsonl without wall-clock figures, in seed order."""
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines() if line.strip()]
+    return sorted(json.dumps({k: v for k, v in r.items() if k != "wall_time_s"}, sort_keys=True) for r in rows)
+
+
+def eval_rates(out: Path) -> dict:
+    s = json.loads((out / "summary.json").read_text())
+    return {k: s[k] for k in ("per_task", "average_success_rate", "overload_failures", "trials_per_task", "seed_start")}
+
+
+@pytest.fixture(scope="module")
+def eval_reference(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("fault_eval") / "ref"
+    proc = subprocess.run(eval_cmd(out, workers=1), env=env(), cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+@pytest.mark.parametrize("n", range(len(EVAL_FAULTS)), ids=[f"{s}-{w}" for s, w in EVAL_FAULTS])
+def test_eval_survives_a_fault_and_resumes_to_the_same_trials(n, eval_reference, tmp_path):
+    """A killed worker used to leave `multiprocessing.Pool` waiting forever for its trial."""
+    sig_name, whom = EVAL_FAULTS[n]
+    after, delay = EVAL_POINTS[n]
+    out = tmp_path / "eval"
+    log = out / "episodes.jsonl"
+    proc = subprocess.Popen(eval_cmd(out), env=env(), cwd=REPO, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen: set[int] = set()
+    try:
+        deadline = time.monotonic() + 300
+        while True:
+            workers = children(proc.pid, b"spawn_main")
+            seen.update(workers)
+            logged = len(log.read_text().splitlines()) if log.is_file() else 0
+            if logged >= after and workers:
+                break
+            assert proc.poll() is None, "the run ended before the fault point"
+            assert time.monotonic() < deadline, "the fault point was never reached"
+            time.sleep(0.02)
+        time.sleep(delay)
+        send(proc, sig_name, whom, workers)
+        rc, err = finish(proc, timeout=90)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    if rc != 0:       # the fault may land after the last trial, then the run simply ends
+        expected = {("SIGKILL", "main"): -signal.SIGKILL, ("SIGKILL", "worker"): 1, ("SIGINT", "main"): 130}
+        assert rc == expected[(sig_name, whom)], err[-2000:]
+        if rc > 0:
+            assert "--resume" in err and "Traceback" not in err, err[-2000:]
+    t0 = time.monotonic()
+    while any(alive(p) for p in seen) and time.monotonic() - t0 < 5:
+        time.sleep(0.05)
+    assert not any(alive(p) for p in seen), "a worker outlived the evaluation"
+    if rc != 0:
+        again = subprocess.run(eval_cmd(out, "--resume", workers=1), env=env(), cwd=REPO,
+                               capture_output=True, text=True, timeout=600)
+        assert again.returncode == 0, again.stderr[-3000:]
+    assert eval_trials(out) == eval_trials(eval_reference)
+    assert eval_rates(out) == eval_rates(eval_reference)
+
+
 def test_the_counts_the_readme_quotes():
-    assert (FAULTS_TRIED, BAD_INPUTS_TRIED) == (9, 14)
+    assert (FAULTS_TRIED, BAD_INPUTS_TRIED) == (12, 14)
     assert np.unique([p for p, _ in GEN_POINTS]).size > 1  # the faults land at different points

@@ -60,15 +60,12 @@ worker died), the committed episodes are kept, fix and rerun with `--resume`; 2 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import ctypes
 import json
 import math
 import multiprocessing
 import os
 import signal
 import sys
-import threading
 import time
 from concurrent.futures import CancelledError, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -98,6 +95,9 @@ from fvla_drake.policy.labels import (  # the s_hat_t labelling of recorded subt
     subtask_transition_label,
 )
 from fvla_drake.tasks import TASK_NAMES
+from fvla_drake.utils.workers import children_ignore_sigint as _children_ignore_sigint
+from fvla_drake.utils.workers import stop_workers as _stop_workers
+from fvla_drake.utils.workers import worker_init as _worker_init
 from fvla_drake.utils.lock import LOCK_NAME, FolderLock, FolderLockedError
 
 from fvla_drake.seeds import EVAL_SEED_START as EVALUATION_SEED_START  # re-exported
@@ -720,67 +720,6 @@ def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool,
     if error is not None:
         raise error
     return results
-
-
-PR_SET_PDEATHSIG = 1
-"""prctl(2) option: the signal a process gets when its parent dies (Linux)."""
-
-
-def _worker_init(parent_pid: int) -> None:
-    """A worker's first act: leave Ctrl-C to the parent, and die with it.
-
-    SIGINT is ignored (the parent stops the workers itself). On Linux `prctl(PR_SET_PDEATHSIG,
-    SIGKILL)` makes the kernel kill the worker when its parent dies, however it dies; a daemon
-    thread also polls the parent pid (other systems, and the window before prctl)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent_pid:
-        os._exit(1)
-    threading.Thread(target=_watch_parent, args=(parent_pid,), name="fvla-parent-watchdog", daemon=True).start()
-
-
-@contextlib.contextmanager
-def _children_ignore_sigint():
-    """SIGINT ignored while the pool spawns its workers (`submit` starts them): an ignored signal
-    is inherited across exec, so a worker ignores Ctrl-C from its first instruction, not only
-    once `_worker_init` runs. (The parent misses a Ctrl-C only during these few milliseconds.)"""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def _watch_parent(parent_pid: int, period_s: float = 0.5) -> None:
-    while os.getppid() == parent_pid:
-        time.sleep(period_s)
-    os._exit(1)
-
-
-def _stop_workers(executor: ProcessPoolExecutor) -> None:
-    """Kill a pool's workers and let it go (on Ctrl-C or an error in this process). A second Ctrl-C
-    during this is ignored: it is short, and an interrupted stop is what used to hang at exit."""
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if threading.current_thread() is threading.main_thread() else None
-    try:
-        procs = list((getattr(executor, "_processes", None) or {}).values())
-        for proc in procs:
-            with contextlib.suppress(Exception):
-                proc.kill()
-        executor.shutdown(wait=False, cancel_futures=True)
-        for proc in procs:
-            with contextlib.suppress(Exception):
-                proc.join(timeout=10)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
 
 
 def _run_wave(executor: ProcessPoolExecutor, fn: Callable[[EpisodeJob], dict[str, Any]], jobs: list[EpisodeJob],
