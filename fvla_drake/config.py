@@ -85,10 +85,8 @@ class PlantConfig:
     Chosen by measurement (results/physics_convergence/table.md, benchmarks/sim_speed.py):
     discrete at the controller's 1 kHz so that every torque sample meets one plant step (half
     the step changes no task's success and the mean contact force by < 1 %); point contact
-    with the `lagged` approximation: a first prototype saw SAP give a 76 N impact spike with
-    point contact where lagged gave 14 N, and the demonstrators with SAP see spikes to ~62 N
-    and lose clean_board (the convergence table), and
-    hydroelastic contact would need compliant meshes on every object for no accuracy we need at
+    with the `lagged` approximation (SAP gives impact spikes that lose clean_board: the
+    convergence table and docs/performance.md), and hydroelastic contact would need compliant meshes on every object for no accuracy we need at
     this resolution (and is not replayed in Meshcat HTML).
     """
 

@@ -211,12 +211,9 @@ class PolicyConfig:
     """What the s_t head reads. ``"pooled"``: the mean of the conditioning tokens (after the MoE).
     ``"pooled_and_tokens"``: that mean and, concatenated, the variant's proprioceptive tokens as the
     multimodal encoder outputs them before the MoE (E'_state, and the E_F bypass where E_cond has
-    it; pi0's state token for suffix-token variants). In a mean over ~140 tokens, mostly image
-    patches, the few that carry the wrench and the prompt clock are diluted, and the MoE's
-    normed, residual-free experts blur a force's magnitude: with "pooled" the head learned each
-    subtask's mean label and not the rise at its end (16 % of development subtask ends on time at
-    step 6000, vs 39 % for a head trained on that checkpoint's frozen pre-MoE tokens and 63 % for
-    an MLP on the raw force, pose and prompt clock; `python -m fvla_drake.calibrate`'s rule)."""
+    it; pi0's state token for suffix-token variants). The mean alone dilutes the few tokens that
+    carry the wrench and the prompt clock among ~140, mostly image patches (why the default reads
+    both: docs/policy.md, "Design choices")."""
 
     # --- normalisation (see normalize.py) -----------------------------------------------
     state_norm: Literal["identity", "zscore", "quantile"] = "zscore"
