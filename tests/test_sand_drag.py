@@ -192,13 +192,13 @@ def test_rejects_bad_configuration():
     plant, _ = AddMultibodyPlant(MultibodyPlantConfig(time_step=1e-3), builder)
     plant.AddRigidBody("box", SpatialInertia.SolidBoxWithMass(MASS, *SIZE))
     plant.Finalize()
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"at least one body"):
         SandDrag(plant, [], BED)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"size must be 3 positive extents"):
         SandDrag(plant, [SandBody("box", (0.1, 0.0, 0.1))], BED)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"footprint must be \(x_min < x_max"):
         SandDrag(plant, [BODY], dataclasses.replace(BED, footprint=(0.3, -0.3, -0.3, 0.3)))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"resistivity must be positive"):
         SandDrag(plant, [BODY], dataclasses.replace(BED, resistivity=-1.0))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"bearing_factor must be >= 1"):
         SandDrag(plant, [BODY], dataclasses.replace(BED, bearing_factor=0.5))
