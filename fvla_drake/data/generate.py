@@ -670,16 +670,13 @@ def _run_generation_locked(config: GenerationConfig, root: Path, workers: int, r
 
 
 WORKER_MAX_EPISODES = 25
-"""A worker process is replaced after this many episodes. Each episode builds a new station
-(plant, VTK renderer, cameras) and some of it outlives the episode: the first full run grew each
-worker to 12 GB RSS over ~420 episodes (~28 MB per episode, measured with ps; the machine has
-24 GB), so a long run would have been killed for memory. Episodes are pure functions of their
-seeds (tests/test_determinism.py, tests/test_data_generate.py), so recycling changes no byte.
-
-Recycling is by waves (`_run_pool`): a fresh pool for every `workers * WORKER_MAX_EPISODES`
-episodes, not `ProcessPoolExecutor(max_tasks_per_child=...)`, which on Python 3.11-3.13 stops
-scheduling once a worker reaches its limit while tasks are queued (CPython gh-115634): the whole
-generation hung after the first 50 episodes, with no worker left and no error."""
+"""A pool of workers runs at most `workers * WORKER_MAX_EPISODES` episodes, then a fresh pool takes
+the next ones: each episode builds a new station (plant, VTK renderer, cameras) and some of it
+outlives the episode (~28 MB, docs/performance.md "Worker memory"). Episodes are pure functions of
+their seeds (tests/test_determinism.py, tests/test_data_generate.py), so recycling changes no byte.
+Recycling is by waves (`_run_pool`), not `ProcessPoolExecutor(max_tasks_per_child=...)`, which on
+Python 3.11-3.13 stops scheduling once a worker reaches its limit while tasks are queued (CPython
+gh-115634)."""
 
 
 def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool,
