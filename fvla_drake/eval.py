@@ -249,7 +249,9 @@ def _run_trials(jobs: list[tuple], workers: int, policy: str, execution: dict, r
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m fvla_drake.eval", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m fvla_drake.eval", description=__doc__.split("\n")[0],
+                                epilog="example: fvla-eval --policy forcevla2 --tasks all --trials 20 "
+                                       "--out results/my_eval   (the shipped checkpoint on the evaluation seeds)")
     p.add_argument("--policy", required=True, help="checkpoint directory, shipped checkpoint name, or 'expert'")
     p.add_argument("--tasks", default="all", help="'all' or a comma-separated list")
     p.add_argument("--trials", type=int, default=20, help="trials per task (the paper's 20)")

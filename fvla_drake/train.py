@@ -717,6 +717,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train a policy variant on a LeRobot v3 dataset (AdamW, warm-up + cosine decay, "
                     "EMA, atomic checkpoints, --resume, DDP under torchrun). See docs/policy.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        epilog="example: fvla-train --config forcevla2 --data data/forcevla2_sim --out runs/forcevla2-30000 "
+               "--steps 30000 --batch-size 32   (add --resume to continue from runs/.../checkpoints/last)",
     )
     p.add_argument("--config", required=True, choices=sorted(VARIANTS), metavar="VARIANT",
                    help="policy variant (docs/policy.md's table), e.g. forcevla2, pi0, acp")

@@ -6,8 +6,10 @@ stub counts the trials it was asked to run, so that a refusal "before the trial"
 """
 
 import errno
+import importlib
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -171,3 +173,19 @@ def test_a_station_config_with_an_unknown_key_is_refused_before_the_trial(tmp_pa
     err = capsys.readouterr().err
     assert e.value.code == 2 and "unknown key 'kp_nul'" in err and str(yaml_file) in err
     assert trials.ran == 0
+
+
+def test_console_entry_points_are_declared_and_the_scenario_one_dispatches(capsys, monkeypatch):
+    import tomllib
+    from fvla_drake.scenarios import common
+    scripts = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts == {"fvla-generate": "fvla_drake.data.generate:main", "fvla-train": "fvla_drake.train:main",
+                       "fvla-eval": "fvla_drake.eval:main", "fvla-scenario": "fvla_drake.scenarios.common:scenario_cli"}
+    for target in scripts.values():
+        module, func = target.split(":")
+        assert callable(getattr(importlib.import_module(module), func))
+    seen = []
+    monkeypatch.setattr(common, "main", lambda task, argv: seen.append((task, argv)) or 0)
+    assert common.scenario_cli(["press_bottle", "--seed", "4"]) == 0 and seen == [("press_bottle", ["--seed", "4"])]
+    assert common.scenario_cli([]) == 2 and "fvla-scenario TASK" in capsys.readouterr().out
+

@@ -798,7 +798,9 @@ def _check_tasks_available(names: Sequence[str]) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m fvla_drake.data.generate",
-        description="Record demonstrations of the scripted demonstrators into a LeRobot v3 dataset.")
+        description="Record demonstrations of the scripted demonstrators into a LeRobot v3 dataset.",
+        epilog="example: fvla-generate --tasks all --episodes-per-task 200 --out data/forcevla2_sim --seed 0 "
+               "--workers 2   (the training set; add --resume to continue an interrupted run)")
     p.add_argument("--tasks", required=True,
                    help=f"'all' or comma-separated task names ({', '.join(TASK_NAMES)})")
     p.add_argument("--episodes-per-task", type=_positive_int, required=True, metavar="N",

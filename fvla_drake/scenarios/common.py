@@ -34,7 +34,9 @@ def build_parser(task_name: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=f"python -m fvla_drake.scenarios.{task_name}",
         description=f"Run one trial of {task_name}: '{task.prompt}'. Prints progress, writes a Meshcat "
-                    "HTML replay, and ends with one JSON line (the trial's summary).")
+                    "HTML replay, and ends with one JSON line (the trial's summary).",
+        epilog=f"example: fvla-scenario {task_name} --seed 3 --policy expert   (the same as "
+               f"python -m fvla_drake.scenarios.{task_name} --seed 3 --policy expert)")
     default = default_policy()
     p.add_argument("--policy", default=default,
                    help="'expert' (the scripted hybrid force-position demonstrator), "
@@ -150,3 +152,15 @@ def main(task_name: str, argv: list[str] | None = None) -> int:
         print(f"[{task_name}] error: {error}", file=sys.stderr)
     print(json.dumps(summary), flush=True)
     return 1 if errors else 0
+
+
+def scenario_cli(argv: list[str] | None = None) -> int:
+    """`fvla-scenario TASK [options]`: the console entry point for `python -m fvla_drake.scenarios.TASK`."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(f"usage: fvla-scenario TASK [options]\n\nRun one trial of a task (TASK: {', '.join(TASK_NAMES)}) "
+              "and write its Meshcat HTML replay; `fvla-scenario TASK --help` lists the options.\n\n"
+              "example: fvla-scenario assemble_gears --seed 3 --policy expert", file=sys.stdout)
+        return 0 if argv else 2
+    return main(argv[0], argv[1:])
+
