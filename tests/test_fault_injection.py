@@ -146,6 +146,34 @@ def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str]:
     return proc.returncode, err
 
 
+def fault_run(cmd: list[str], environ: dict[str, str], reached, delay: float, sig_name: str, whom: str,
+              reach_s: float, end_s: float) -> tuple[int, str, set[int]]:
+    """Start `cmd`, wait until `reached()` holds and a worker runs, wait `delay` s more, send the fault
+    (`send`) and wait for the end (`finish`). Returns the exit code, stderr and every worker pid seen."""
+    proc = subprocess.Popen(cmd, env=environ, cwd=REPO, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen: set[int] = set()
+    try:
+        deadline = time.monotonic() + reach_s
+        while True:
+            workers = children(proc.pid, b"spawn_main")
+            seen.update(workers)
+            if reached() and workers:
+                break
+            assert proc.poll() is None, "the run ended before the fault point"
+            assert time.monotonic() < deadline, "the fault point was never reached"
+            time.sleep(0.02)
+        time.sleep(delay)
+        seen.update(children(proc.pid, b"spawn_main"))
+        send(proc, sig_name, whom, workers)
+        rc, err = finish(proc, timeout=end_s)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return rc, err, seen
+
+
 # ====================================================================== generation
 def gen_cmd(out: Path, *extra: str, workers: int = 2) -> list[str]:
     return [sys.executable, str(REPO / "tests" / "fault_generate.py"), "--tasks", GEN_TASKS,
@@ -189,27 +217,8 @@ def test_generate_survives_a_fault_and_resumes_byte_identical(n, gen_reference, 
     sig_name, whom = GEN_FAULTS[n]
     after, delay = GEN_POINTS[n]
     out = tmp_path / "ds"
-    proc = subprocess.Popen(gen_cmd(out), env=env(FAULT_SIM_S="1.0"), cwd=REPO, start_new_session=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    seen: set[int] = set()
-    try:
-        deadline = time.monotonic() + 180
-        while True:
-            workers = children(proc.pid, b"spawn_main")
-            seen.update(workers)
-            if len(records(out)) >= after and workers:
-                break
-            assert proc.poll() is None, "the run ended before the fault point"
-            assert time.monotonic() < deadline, "the fault point was never reached"
-            time.sleep(0.02)
-        time.sleep(delay)
-        seen.update(children(proc.pid, b"spawn_main"))
-        send(proc, sig_name, whom, workers)
-        rc, err = finish(proc, timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    rc, err, seen = fault_run(gen_cmd(out), env(FAULT_SIM_S="1.0"), lambda: len(records(out)) >= after,
+                              delay, sig_name, whom, reach_s=180, end_s=60)
 
     expected = {("SIGKILL", "main"): -signal.SIGKILL, ("SIGTERM", "main"): -signal.SIGTERM,
                 ("SIGKILL", "worker"): 1, ("SIGINT", "worker"): 0}.get((sig_name, whom), 130)
@@ -453,27 +462,8 @@ def test_eval_survives_a_fault_and_resumes_to_the_same_trials(n, eval_reference,
     after, delay = EVAL_POINTS[n]
     out = tmp_path / "eval"
     log = out / "episodes.jsonl"
-    proc = subprocess.Popen(eval_cmd(out), env=env(), cwd=REPO, start_new_session=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    seen: set[int] = set()
-    try:
-        deadline = time.monotonic() + 300
-        while True:
-            workers = children(proc.pid, b"spawn_main")
-            seen.update(workers)
-            logged = len(log.read_text().splitlines()) if log.is_file() else 0
-            if logged >= after and workers:
-                break
-            assert proc.poll() is None, "the run ended before the fault point"
-            assert time.monotonic() < deadline, "the fault point was never reached"
-            time.sleep(0.02)
-        time.sleep(delay)
-        send(proc, sig_name, whom, workers)
-        rc, err = finish(proc, timeout=90)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    rc, err, seen = fault_run(eval_cmd(out), env(), lambda: log.is_file() and len(log.read_text().splitlines()) >= after,
+                              delay, sig_name, whom, reach_s=300, end_s=90)
     if rc != 0:       # the fault may land after the last trial, then the run simply ends
         expected = {("SIGKILL", "main"): -signal.SIGKILL, ("SIGKILL", "worker"): 1, ("SIGINT", "main"): 130}
         assert rc == expected[(sig_name, whom)], err[-2000:]

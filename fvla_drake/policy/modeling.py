@@ -533,17 +533,5 @@ def build_policy(
 
 def load_pretrained(directory: str | Path, variant: str | None = None,
                     map_location: str | torch.device = "cpu") -> ForceVLA2Policy:
-    """Load a checkpoint directory written by `save_pretrained` (`ForceVLA2Policy.from_pretrained`).
-
-    Args:
-        directory: the checkpoint directory.
-        variant: if given, the checkpoint must be of this variant.
-        map_location: device of the returned policy.
-
-    Returns:
-        The policy in eval mode, float32.
-
-    Raises:
-        CheckpointError: naming the file and the problem.
-    """
+    """`ForceVLA2Policy.from_pretrained` as a function (its Args, Returns and Raises)."""
     return ForceVLA2Policy.from_pretrained(directory, variant=variant, map_location=map_location)
