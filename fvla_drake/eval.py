@@ -36,6 +36,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
+from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.policy_runtime import load_policy_for_scenarios, read_execution, resolve_checkpoint
 from fvla_drake.seeds import DEV_SEED_START, EVAL_SEED_START  # re-exported
 from fvla_drake.systems.policy_system import PolicyExecutionConfig
@@ -186,7 +187,9 @@ def _check_resume(out: Path, settings: dict, episodes: list[dict], wanted: set[t
         except ValueError as e:
             raise EvalUsageError(f"--resume: {settings_path} is unreadable ({e}); start over with --overwrite "
                                  "or choose another --out") from None
-        # keys an older run.json lacks are checked through its trials below
+        # keys an older run.json lacks are checked through its trials below; one without a
+        # benchmark version was run on benchmark v1
+        old.setdefault("benchmark_version", 1)
         diff = [f"{k}: {old[k]!r} -> {v!r}" for k, v in settings.items()
                 if (k in old or k not in RESUME_KEYS_ADDED) and old.get(k) != v]
         if diff:
@@ -327,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
     # what the trials in OUT were run with: a resumed run must match it, or its table would mix two
     settings = {"policy": args.policy, "perturb": args.perturb, "execution": execution,
                 "time_limit": args.time_limit, "tasks": tasks, "trials": args.trials,
-                "seed_start": args.seed_start}
+                "seed_start": args.seed_start, "benchmark_version": BENCHMARK_VERSION}
     try:
         _check_output(args.out, args.resume, args.overwrite)
         with FolderLock(args.out, "fvla_drake.eval"):
@@ -384,7 +387,7 @@ def _run(args, tasks: list[str], seeds: range, execution: dict, settings: dict, 
                 _run_trial((e["task"], e["seed"], args.perturb, path, args.time_limit))
                 e["html"] = str(path)
     summary = summarize(episodes, tasks)
-    summary.update({"policy": args.policy, "perturb": args.perturb, "trials_per_task": args.trials,
+    summary.update({"benchmark_version": BENCHMARK_VERSION, "policy": args.policy, "perturb": args.perturb, "trials_per_task": args.trials,
                     "seed_start": args.seed_start, "execution": execution,
                     "wall_time_s": round(time.perf_counter() - t0, 1),    # of this invocation's trials
                     "trials_run_now": len(jobs),                            # the rest came from --resume
@@ -393,7 +396,7 @@ def _run(args, tasks: list[str], seeds: range, execution: dict, settings: dict, 
     table = markdown_table(name, summary, tasks)
     cmd = "python -m fvla_drake.eval " + " ".join(argv if argv is not None else sys.argv[1:])
     atomic_write_json(out / "summary.json", summary, indent=2)
-    atomic_write_text(out / "table.md", f"Command: `{cmd}`\n\n{table}\n")
+    atomic_write_text(out / "table.md", f"Benchmark v{BENCHMARK_VERSION}. Command: `{cmd}`\n\n{table}\n")
     print(table)
     print(json.dumps(summary))
     return 0

@@ -9,6 +9,7 @@ import json
 
 import pytest
 
+from fvla_drake.benchmark import BENCHMARK_VERSION
 import fvla_drake.eval as ev
 from fvla_drake.seeds import EVAL_SEED_START
 from fvla_drake.systems.policy_system import PolicyExecutionConfig
@@ -78,11 +79,24 @@ def test_resume_of_an_older_folder_checks_its_trials(tmp_path, trials, capsys):
     execution = {k: getattr(defaults, k) for k in ("replan_every", "temporal_ensemble", "transition_every_step",
                                                    "transition_threshold", "replan_on_prompt_change")}
     (out / "run.json").write_text(json.dumps({"policy": "expert", "perturb": None, "time_limit": None,
-                                              "execution": execution}))
+                                              "execution": execution, "benchmark_version": BENCHMARK_VERSION}))
     log = "".join(json.dumps(_record("press_bottle", s)) + "\n" for s in (EVAL_SEED_START + 5, EVAL_SEED_START + 6))
     (out / "episodes.jsonl").write_text(log)
     _refused(capsys, BASE + ["--trials", "2", "--out", str(out), "--resume"], "outside the requested")
     assert (out / "episodes.jsonl").read_text() == log and trials == []
+
+
+def test_a_run_of_another_benchmark_version_is_not_resumed(tmp_path, trials, capsys):
+    out = tmp_path / "eval"
+    assert ev.main(BASE + ["--trials", "1", "--out", str(out)]) == 0
+    settings = json.loads((out / "run.json").read_text())
+    assert settings["benchmark_version"] == BENCHMARK_VERSION
+    assert json.loads((out / "summary.json").read_text())["benchmark_version"] == BENCHMARK_VERSION
+    assert (out / "table.md").read_text().startswith(f"Benchmark v{BENCHMARK_VERSION}.")
+    del settings["benchmark_version"]                       # what a v1 evaluation wrote
+    (out / "run.json").write_text(json.dumps(settings))
+    err = _refused(capsys, BASE + ["--trials", "1", "--out", str(out), "--resume"], "other settings")
+    assert "benchmark_version: 1 -> 2" in err and len(trials) == 1
 
 
 def test_a_finished_folder_is_never_deleted_by_a_bad_or_missing_flag(tmp_path, trials, capsys):
