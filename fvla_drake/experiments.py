@@ -71,6 +71,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.data.generate import GENERATION_CONFIG_PATH, GENERATION_LOG_PATH
 from fvla_drake.eval import TASK_COLUMNS
 from fvla_drake.policy.configuration import VARIANTS, make_config, same_network_as
@@ -440,8 +441,9 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
     if main:
         head += " paper (real robot) Avg. |"
     lines = [head, "|---|" + "---|" * (len(tasks) + 1 + int(with_avg) + int(main))]
-    summary = {"experiment": exp.name, "paper": exp.paper, "steps": steps, "trials_per_task": trials,
-               "rows": {}}
+    version = benchmark_version_of(s for _, s in rows)
+    summary = {"experiment": exp.name, "paper": exp.paper, "benchmark_version": version, "steps": steps,
+               "trials_per_task": trials, "rows": {}}
     for ev, s in rows:
         cells = []
         for t in tasks:
@@ -458,7 +460,7 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
         summary["rows"][ev.row] = {"variant": ev.variant, "perturb": ev.perturb,
                                    "average_success_rate": avg, "per_task": s["per_task"],
                                    "overload_failures": s.get("overload_failures", 0)}
-    text = [f"# {exp.name} ({exp.paper}), simulation", "",
+    text = [f"# {exp.name} ({exp.paper}), simulation, benchmark v{version}", "",
             f"{steps} training steps per method, {trials} trials per task on held-out seeds from "
             f"{EVAL_SEED_START}. Success rates in %; overload = trials ended by the arm-overload "
             "guard.", ""] + lines
@@ -519,12 +521,23 @@ def failure_table(rows: list[tuple[Evaluation, dict]]) -> list[str]:
     return lines
 
 
+def benchmark_version_of(summaries) -> int:
+    """The benchmark version of an experiment's evaluations (an evaluation that records none ran
+    on v1); ValueError if they ran on different versions, which one table must never mix."""
+    versions = sorted({int(s.get("benchmark_version", 1)) for s in summaries})
+    if len(versions) > 1:
+        raise ValueError(f"the evaluations of one table ran on benchmark versions {versions}; rerun the older "
+                         "ones (their run folders must be replaced, not resumed)")
+    return versions[0] if versions else BENCHMARK_VERSION
+
+
 def readme_block(summary: dict, folder: str, name: str = "main_table") -> str:
     """The README's main table (of experiment `name`: the paper's budget or the common short
     one): our simulation success per task with the paper's real-robot number in parentheses, the
     averages side by side, and the overload failures."""
     tasks = list(TASK_COLUMNS)
-    lines = [f"Simulation: {summary['trials_per_task']} trials per task on held-out seeds, "
+    version = summary.get("benchmark_version", 1)
+    lines = [f"Simulation, benchmark v{version}: {summary['trials_per_task']} trials per task on held-out seeds, "
              f"{summary['steps']} training steps per method, written by "
              "`python -m fvla_drake.experiments report` from "
              f"[`{folder}`]({folder}/table.md). In parentheses: the paper's real-robot Table 1 "
