@@ -120,6 +120,55 @@ def test_every_moe_expert_learns_with_dense_gating():
         assert torch.any(p.grad != 0), name
 
 
+MOE_VARIANTS = [v for v in VARIANTS if tiny_config(v).cross_moe]
+ROUTER_GRADIENT_FRACTION = 0.03
+"""The router's gradient norm over the experts', from the task loss alone on a batch of 8: ~1e-5
+when a norm after the MoE cancels a top-1 weight (the "normed" output), 0.1-0.4 with eq. 6 as
+written (dense gating: 0.17-0.54)."""
+
+
+def _router_gradient_fraction(policy, batch) -> float:
+    policy(batch)[0].backward()
+    moe = policy.model.moe
+    gate = torch.cat([p.grad.flatten() for p in moe.gate.parameters()]).norm()
+    experts = torch.cat([p.grad.flatten() for p in moe.experts.parameters()]).norm()
+    return float(gate / experts)
+
+
+@pytest.mark.parametrize("gating", ["topk", "softmax"])
+@pytest.mark.parametrize("variant", MOE_VARIANTS)
+def test_the_task_loss_trains_the_router(variant, gating):
+    """With the balance term off, the router learns from the flow loss (eq. 6 as written)."""
+    policy, _ = make_policy(variant, moe_gating=gating, moe_aux_loss_weight=0.0)
+    batch = synthetic_batch(policy.config, 8, torch.Generator().manual_seed(0))
+    assert policy.config.moe_output == "weighted_sum"
+    assert _router_gradient_fraction(policy, batch) > ROUTER_GRADIENT_FRACTION
+
+
+def test_the_normed_moe_output_of_older_checkpoints_starves_the_top1_router():
+    policy, _ = make_policy("forcevla2", moe_output="normed", moe_aux_loss_weight=0.0)
+    batch = synthetic_batch(policy.config, 8, torch.Generator().manual_seed(0))
+    assert _router_gradient_fraction(policy, batch) < 1e-3
+
+
+def test_checkpoint_from_before_moe_output_loads_as_trained(tmp_path):
+    import json
+
+    from fvla_drake.policy import load_pretrained
+
+    policy, batch = make_policy("forcevla2", moe_output="normed")
+    policy.eval().save_pretrained(tmp_path / "old")
+    doc = json.loads((tmp_path / "old/config.json").read_text())
+    del doc["config"]["moe_output"]
+    (tmp_path / "old/config.json").write_text(json.dumps(doc))
+    old = load_pretrained(tmp_path / "old")
+    assert old.config.moe_output == "normed"
+    with torch.no_grad():
+        a = policy.predict_transition(batch)["transition"]
+        b = old.predict_transition(batch)["transition"]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
 def _perturbed(batch: dict, key: str) -> dict:
     out = dict(batch)
     if key == "force":

@@ -171,7 +171,14 @@ class PolicyConfig:
     ``"softmax"``: dense mixture of all three."""
     moe_top_k: int = 1
     """Experts per token for ``"topk"``. k = 1 keeps the softmax probability as the weight
-    (Switch Transformer) so that the gate still learns; k > 1 renormalises the selected ones."""
+    (Switch Transformer); k > 1 renormalises the selected ones. The gate learns from the task
+    loss only with ``moe_output="weighted_sum"``."""
+    moe_output: Literal["weighted_sum", "normed"] = "weighted_sum"
+    """What reaches the action expert from the MoE. ``"weighted_sum"``: eq. 6 as written,
+    sum_m w_m Expert_m(E_cond), then a linear projection, so the weights w scale what the
+    action expert attends to and the task loss trains the gate. ``"normed"`` (checkpoints
+    before this field): a LayerNorm before the projection, which cancels a top-1 token's single
+    weight, so the gate learns from the balance loss only."""
     moe_hidden_mult: float = 2.0
     """Hidden width of each expert MLP, in multiples of vlm_width ("lightweight MLP")."""
     moe_modality_prior: float = 1.0
@@ -326,6 +333,9 @@ class PolicyConfig:
     def validate(self) -> "PolicyConfig":
         """Raise ValueError on an inconsistent combination; return self."""
         errors: list[str] = []
+        for name, allowed in _literal_fields().items():
+            if getattr(self, name) not in allowed:
+                errors.append(f"{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
         if self.variant not in VARIANTS:
             errors.append(f"unknown variant {self.variant!r}; known: {sorted(VARIANTS)}")
         down = self.vision_stem_patch * 2 ** (len(self.vision_channels) - 1)
@@ -421,10 +431,18 @@ class PolicyConfig:
         return {name: getattr(self, name) for name in PATHWAY_FIELDS}
 
 
+def _literal_fields() -> dict[str, tuple]:
+    """{field: its allowed values} for every PolicyConfig field typed as a Literal."""
+    import typing
+    hints = typing.get_type_hints(PolicyConfig)
+    return {name: typing.get_args(t) for name, t in hints.items() if typing.get_origin(t) is Literal}
+
+
 ADDED_FIELDS: dict[str, Any] = {
     "prompt_time_input": False,
     "prompt_time_scales_s": (4.0, 20.0),
     "transition_head_input": "pooled",
+    "moe_output": "normed",
 }
 """Fields added after CONFIG_FORMAT_VERSION 1 was first written, with the value that an older
 config.json (which lacks them) was trained with."""

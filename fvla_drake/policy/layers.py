@@ -241,8 +241,10 @@ class CrossScaleMoE(nn.Module):
     ``prior`` on the matching pair (E -> visual, E'_state -> state, E_F -> force).
 
     Gating: ``"softmax"`` (dense: w = softmax(logits)); ``"topk"`` with k = 1 (w = softmax
-    probability of the arg-max expert, 0 elsewhere, as in the Switch Transformer, so the gate
-    keeps a gradient) or k > 1 (softmax over the k largest logits). Dense gating runs every
+    probability of the arg-max expert, 0 elsewhere, as in the Switch Transformer) or k > 1
+    (softmax over the k largest logits). The gate learns from the task loss only if what reads
+    E_MoE keeps its scale: a norm right after it cancels a top-1 token's single weight
+    (`PolicyConfig.moe_output`). Dense gating runs every
     expert on every token; top-k runs each expert only on the tokens that selected it.
     """
 

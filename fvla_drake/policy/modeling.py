@@ -138,7 +138,10 @@ class FlowMatchingVLA(nn.Module):
                 cfg.norm_eps,
                 cfg.norm_type,
             )
-        self.cond_proj = nn.Sequential(make_norm(d, cfg.norm_eps, cfg.norm_type), nn.Linear(d, w))
+        # eq. 6's weighted sum reaches the projection unnormalised, so its weights matter
+        out_norm = (nn.Identity() if cfg.cross_moe and cfg.moe_output == "weighted_sum"
+                    else make_norm(d, cfg.norm_eps, cfg.norm_type))
+        self.cond_proj = nn.Sequential(out_norm, nn.Linear(d, w))
         # ForceVLA's fusion
         if cfg.force_fusion == "limoe":
             self.limoe = ForceVLAFusion(
