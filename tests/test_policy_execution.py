@@ -21,7 +21,7 @@ from pydrake.systems.sensors import ImageRgba8U
 from fvla_drake.config import CHUNK_SIZE
 from fvla_drake.policy.labels import acp_command, chunk_to_absolute
 from fvla_drake.robot_model import quat_wxyz_to_matrix
-from fvla_drake.systems.policy_system import PolicyExecutionConfig, PolicySystem
+from fvla_drake.systems.policy_system import PolicyExecutionConfig, PolicySystem, acp_compliance_offset
 
 PROMPT = "press the bottle down and hold it"
 POSE0 = np.array([0.55, 0.0, 0.25, 0.0, 0.0, 1.0, 0.0])
@@ -38,7 +38,7 @@ class StubPolicy:
     """Inference n returns a chunk that depends on n and on the step i within it."""
 
     def __init__(self, variant="forcevla2"):
-        self.config = SimpleNamespace(variant=variant, predict_transition=variant != "acp", cross_moe=False,
+        self.config = SimpleNamespace(variant=variant, predict_transition=variant != "acp", cross_moe=False, acp_k_max=5000.0,
                                       uses_force_history=False)
         self.calls: list[np.ndarray] = []       # the state each inference saw
 
@@ -165,7 +165,8 @@ def test_acp_runs_the_admittance_outer_loop_over_the_predicted_virtual_target():
         c, i = commands[n], k - starts[n]
         stiff = max(1.0, float(c["stiffness"][i]))
         f_env_W = quat_wxyz_to_matrix(_pose(k)[3:]) @ WRENCH_S[:3]
-        goal = c["p_WE_virtual"][i] + f_env_W / stiff
+        k_max = policy.config.acp_k_max
+        goal = c["p_WE_virtual"][i] + acp_compliance_offset(f_env_W, c["p_WE_virtual"][i] - c["p_WE_ref"][i], stiff, k_max)
         beta = 0.5 * min(1.0, stiff / execution.acp_inner_stiffness)
         cmd = goal if cmd is None else cmd + beta * (goal - cmd)
         np.testing.assert_allclose(out[k, :3], cmd, atol=1e-6, rtol=0, err_msg=f"step {k}")
@@ -177,3 +178,17 @@ def test_acp_runs_the_admittance_outer_loop_over_the_predicted_virtual_target():
     assert np.abs(out[6, :3] - (commands[1]["p_WE_virtual"][1]
                                 + quat_wxyz_to_matrix(_pose(6)[3:]) @ WRENCH_S[:3]
                                 / commands[1]["stiffness"][1])).max() > 1e-4
+
+
+def test_acp_is_compliant_along_the_offset_direction_only():
+    k, k_max = 200.0, 5000.0
+    f = np.array([3.0, -4.0, -20.0])
+    down = np.array([0.0, 0.0, -0.02])                       # pressing: offset into the surface
+    np.testing.assert_allclose(acp_compliance_offset(f, down, k, k_max),
+                               [3.0 / k_max, -4.0 / k_max, -20.0 / k], rtol=1e-12)
+    tilted = np.array([1.0, 0.0, -1.0])                      # any direction: K = k dd^T + k_max (I - dd^T)
+    d = tilted / np.linalg.norm(tilted)
+    K = k * np.outer(d, d) + k_max * (np.eye(3) - np.outer(d, d))
+    np.testing.assert_allclose(acp_compliance_offset(f, tilted, k, k_max), np.linalg.solve(K, f), rtol=1e-12)
+    # free space (no offset): stiff in every direction
+    np.testing.assert_allclose(acp_compliance_offset(f, np.zeros(3), k, k_max), f / k_max, rtol=1e-12)

@@ -53,6 +53,21 @@ class PolicyExecutionConfig:
             raise ValueError(f"transition_threshold must be in (0, 1], got {self.transition_threshold}")
 
 
+def acp_compliance_offset(f_env_W: np.ndarray, offset_W: np.ndarray, k: float, k_max: float,
+                          min_offset_m: float = 1e-6) -> np.ndarray:
+    """ACP's compliant displacement C f_env, m, in W: compliant (stiffness k, N/m) along the
+    direction of the virtual-target offset `offset_W` only, stiff (k_max) across it, as ACP's
+    stiffness matrix K = k d d^T + k_max (I - d d^T). Without an offset (free space) the
+    direction is undefined and the compliance is 1 / k_max in every direction."""
+    f = np.asarray(f_env_W, dtype=float)
+    n = float(np.linalg.norm(offset_W))
+    if n < min_offset_m:
+        return f / k_max
+    d = np.asarray(offset_W, dtype=float) / n
+    f_along = d * float(d @ f)
+    return f_along / k + (f - f_along) / k_max
+
+
 class PolicySystem(LeafSystem):
     """Runs a ForceVLA2-family checkpoint at the action rate and outputs the hybrid action.
 
@@ -83,7 +98,9 @@ class PolicySystem(LeafSystem):
     force axes is the controller's: by the paper's rule, from the target wrench. Position-only
     variants predict no force, so every axis stays position-controlled. ACP's prediction
     (reference pose, virtual target, stiffness) is executed through an admittance outer loop,
-    x_cmd <- x_cmd + beta (x_virtual + f_env / k - x_cmd), over the position loop.
+    x_cmd <- x_cmd + beta (x_virtual + C f_env - x_cmd), over the position loop, with ACP's
+    compliance C: 1 / k along the predicted virtual-target offset (the sensed force's direction in
+    its labels), 1 / k_max across it (`acp_compliance_offset`).
     """
 
     def __init__(self, policy, task_prompt: str, initial_pose: np.ndarray, initial_gripper: float,
@@ -100,6 +117,7 @@ class PolicySystem(LeafSystem):
         self._prompt = str(task_prompt)
         self._variant = policy.config.variant
         self._acp = self._variant == "acp"
+        self._acp_k_max = float(policy.config.acp_k_max) if self._acp else 0.0
         self._heads_per_step = bool(policy.config.predict_transition or policy.config.cross_moe)
         """Whether the per-step head evaluation has anything to report (s_t or the gates)."""
         self._history = bool(getattr(policy.config, "uses_force_history", False)) or self._acp
@@ -210,8 +228,9 @@ class PolicySystem(LeafSystem):
             pose = np.asarray(self._ee.Eval(context), dtype=float)
             f_env_S = np.asarray(self._wrench.Eval(context), dtype=float)[:3]
             f_env_W = quat_wxyz_to_matrix(pose[3:]) @ f_env_S
+            p_ref = sum(wi * c["p_ref"][i] for wi, (i, c) in zip(w, entries))
             beta = 0.5 * min(1.0, stiff / self._exec.acp_inner_stiffness)
-            goal = p_v + f_env_W / stiff
+            goal = p_v + acp_compliance_offset(f_env_W, p_v - p_ref, stiff, self._acp_k_max)
             mem.acp_cmd = goal if mem.acp_cmd is None else mem.acp_cmd + beta * (goal - mem.acp_cmd)
             out[:3] = mem.acp_cmd
             out[3:7] = q
