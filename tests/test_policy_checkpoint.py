@@ -230,3 +230,22 @@ def test_weights_of_another_variant_fail_clearly(tmp_path):
     (a / WEIGHTS_FILE).write_bytes((b / WEIGHTS_FILE).read_bytes())
     with pytest.raises(CheckpointError, match=r"weights are of variant 'forcevla2' but config\.json says 'pi0'"):
         load_pretrained(a)
+
+
+@pytest.mark.parametrize("variant", ["pi0_f", "forcevla"])
+def test_a_checkpoint_with_the_former_zscored_wrench_loads_as_trained(tmp_path, variant):
+    """pi0_f and forcevla z-scored the wrench before every variant shared FORCE_SCALE."""
+    from fvla_drake.policy.configuration import make_config, variant_pathway
+
+    assert variant_pathway(variant)["force_norm"] == "scale" == variant_pathway("forcevla2")["force_norm"]
+    policy, _ = _policy(variant)
+    path = policy.save_pretrained(tmp_path / "old")
+    doc = json.loads((path / "config.json").read_text())
+    doc["config"]["force_norm"] = "zscore"
+    (path / "config.json").write_text(json.dumps(doc))
+    assert load_pretrained(path).config.force_norm == "zscore"
+    doc["config"]["force_norm"] = "quantile"                  # never in the table: refused
+    (path / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="force_norm='quantile'"):
+        load_pretrained(path)
+    assert make_config(variant).force_norm == "scale"

@@ -45,6 +45,7 @@ from safetensors.torch import save as safetensors_bytes
 
 from fvla_drake.policy.configuration import (
     ADDED_FIELDS,
+    FORMER_PATHWAYS,
     CONFIG_FORMAT_VERSION,
     VARIANTS,
     PolicyConfig,
@@ -181,7 +182,8 @@ def read_config(directory: str | Path, variant: str | None = None) -> PolicyConf
     expected = variant_pathway(name)
     # a pathway field added after the checkpoint was written holds what it was trained with
     older = set(ADDED_FIELDS) - set(doc["config"])
-    differ = {k: (v, expected[k]) for k, v in cfg.pathway().items() if v != expected[k] and k not in older}
+    differ = {k: (v, expected[k]) for k, v in cfg.pathway().items()
+              if v != expected[k] and k not in older and v not in FORMER_PATHWAYS.get((name, k), ())}
     if differ:
         detail = ", ".join(f"{k}={v[0]!r} (table: {v[1]!r})" for k, v in differ.items())
         raise CheckpointError(f"{path}: config contradicts the variant table for {name!r}: {detail}")

@@ -490,14 +490,14 @@ _ALL_VARIANTS: tuple[Variant, ...] = (
         "pi0_f",
         "Tab. 1",
         "pi0 with the wrench concatenated to the state vector; position-only actions",
-        dict(_POSITION_BASELINE, force_in_state_vector=True, force_norm="zscore"),
+        dict(_POSITION_BASELINE, force_in_state_vector=True),
     ),
     Variant(
         "forcevla",
         "Tab. 1",
         "pi0 w/ F + one force token fused after the VLM by a 4-expert top-1 MoE, added to the "
         "action expert outputs; position-only actions",
-        dict(_POSITION_BASELINE, force_in_state_vector=True, force_fusion="limoe", force_norm="zscore"),
+        dict(_POSITION_BASELINE, force_in_state_vector=True, force_fusion="limoe"),
     ),
     Variant(
         "acp",
@@ -561,6 +561,15 @@ _ALL_VARIANTS: tuple[Variant, ...] = (
 VARIANTS: dict[str, Variant] = {v.name: v for v in _ALL_VARIANTS}
 """The variant table: name -> Variant. The paper's tables: 1 = main results, 2 = FP/ME/CM
 ablation, 3 = MoE input modalities; appendix C = force injection point."""
+
+
+FORMER_PATHWAYS: dict[tuple[str, str], tuple[Any, ...]] = {
+    ("pi0_f", "force_norm"): ("zscore",),
+    ("forcevla", "force_norm"): ("zscore",),
+}
+"""(variant, pathway field): values the variant table held before, which a checkpoint trained
+then still carries and loads with. Every variant that reads the wrench now normalises it the
+same way (FORCE_SCALE), so the tables compare architectures, not scalings."""
 
 
 def variant_pathway(name: str) -> dict[str, Any]:
