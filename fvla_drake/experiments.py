@@ -484,6 +484,16 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
                 text.append(f"| {t} | {r['frames_free']} / {r['frames_in_contact']} | "
                             + " | ".join(f"{_f(r[f'{k}_free'])} → {_f(r[f'{k}_contact'])}"
                                          for k in ("visual", "state", "force")) + " |")
+            grouped = routing.get("all", {}).get("groups")
+            if grouped:
+                text += ["", "Per token group, all tasks (the paper's claim: the force expert's weight on the "
+                         "force and state tokens rises in contact; the visual expert dominates the visual "
+                         "tokens in free space):", "",
+                         "| tokens | visual expert free → contact | state expert free → contact | "
+                         "force expert free → contact |", "|---|---|---|---|"]
+                for grp, r in grouped.items():
+                    text.append(f"| {grp} | " + " | ".join(f"{_f(r.get(f'{k}_free'))} → {_f(r.get(f'{k}_contact'))}"
+                                                         for k in ("visual", "state", "force")) + " |")
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "table.md").write_text("\n".join(text) + "\n")
     (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -588,7 +598,8 @@ def _f(x) -> str:
 
 
 def routing_table(episodes_jsonl: Path) -> dict:
-    """Frame-weighted mean routing weights per task (and 'all') from evaluation episodes."""
+    """Frame-weighted mean routing weights per task (and 'all') from evaluation episodes; with
+    `groups` ({token group: {"<expert>_free", "<expert>_contact"}}) where the episodes logged them."""
     if not episodes_jsonl.is_file():
         return {}
     acc: dict[str, dict[str, float]] = {}
@@ -606,6 +617,14 @@ def routing_table(episodes_jsonl: Path) -> dict:
                     v = r.get(f"{k}_{where}")
                     if v is not None:
                         a[f"{k}_{where}_sum"] = a.get(f"{k}_{where}_sum", 0.0) + v * n
+            for grp, gr in (r.get("groups") or {}).items():
+                for where, n in (("free", r["frames_free"]), ("contact", r["frames_in_contact"])):
+                    for k in ("visual", "state", "force"):
+                        v = gr.get(f"{k}_{where}")
+                        if v is not None:
+                            key = f"{grp}/{k}_{where}"
+                            a[key + "_sum"] = a.get(key + "_sum", 0.0) + v * n
+                            a[key + "_n"] = a.get(key + "_n", 0) + n
             a["frames_free"] += r["frames_free"]
             a["frames_in_contact"] += r["frames_in_contact"]
     out = {}
@@ -617,6 +636,13 @@ def routing_table(episodes_jsonl: Path) -> dict:
             for where, n in (("free", a["frames_free"]), ("contact", a["frames_in_contact"])):
                 s = a.get(f"{k}_{where}_sum")
                 row[f"{k}_{where}"] = round(s / n, 4) if s is not None and n else None
+        groups = {}
+        for key in sorted(k[:-4] for k in a if k.endswith("_sum") and "/" in k):
+            grp, name = key.split("/")
+            n = a[key + "_n"]
+            groups.setdefault(grp, {})[name] = round(a[key + "_sum"] / n, 4) if n else None
+        if groups:
+            row["groups"] = {g: groups[g] for g in ("visual", "text", "state", "force") if g in groups}
         out[task] = row
     return out
 

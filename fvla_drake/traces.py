@@ -32,7 +32,7 @@ import numpy as np
 
 from fvla_drake.policy_runtime import load_policy_for_scenarios
 from fvla_drake.seeds import EVAL_SEED_START
-from fvla_drake.tasks.runner import CONTACT_FORCE_N, run_episode
+from fvla_drake.tasks.runner import CONTACT_FORCE_N, ROUTING_EXPERTS, ROUTING_GROUPS, run_episode
 from fvla_drake.utils.atomic import atomic_write_bytes
 
 TASKS = ("press_bottle", "clean_vase", "clean_board", "retrieve_plate", "assemble_gears")
@@ -77,7 +77,12 @@ def trace_trial(task: str, seed: int, policy) -> dict:
     if r.gates_trace is not None and len(r.gates_trace):
         g = np.asarray(r.gates_trace, np.float64)
         out["routing"] = {"t_s": np.round(g[:, 0], 4).tolist(),
-                          **{k: np.round(g[:, 2 + j], 5).tolist() for j, k in enumerate(("visual", "state", "force"))}}
+                          **{k: np.round(g[:, 2 + j], 5).tolist() for j, k in enumerate(ROUTING_EXPERTS)}}
+        if g.shape[1] >= 17:      # per token group: {group: {expert: [w per frame]}} (None: no such token)
+            out["routing"]["groups"] = {
+                grp: {e: [None if not np.isfinite(x) else round(float(x), 5) for x in g[:, 5 + 3 * i + j]]
+                      for j, e in enumerate(ROUTING_EXPERTS)}
+                for i, grp in enumerate(ROUTING_GROUPS)}
     return out
 
 
@@ -133,12 +138,21 @@ def plot_routing(data: dict, path: Path, contact_force_N: float) -> bool:
         contact = np.asarray(tr["force_N"]) > contact_force_N
         ax.fill_between(t, 0, 1, where=contact, color="0.85", step="mid", label=f"|f| > {contact_force_N:g} N")
         r = tr["routing"]
-        for k, c in (("visual", "C0"), ("state", "C2"), ("force", "C3")):
-            ax.plot(r["t_s"], r[k], color=c, lw=1.1, label=f"w_{k}")
+        groups = r.get("groups")
+        if groups:        # the paper's claim, token group by token group
+            lines = [("visual", "visual", "C0", "-"), ("force", "force", "C3", "-"), ("state", "force", "C3", "--"),
+                     ("state", "state", "C2", "-"), ("text", "visual", "C0", ":")]
+            for grp, expert, c, ls in lines:
+                w = [np.nan if x is None else x for x in groups[grp][expert]]
+                if np.isfinite(w).any():
+                    ax.plot(r["t_s"], w, color=c, ls=ls, lw=1.1, label=f"w_{expert} on {grp} tokens")
+        else:
+            for k, c in (("visual", "C0"), ("state", "C2"), ("force", "C3")):
+                ax.plot(r["t_s"], r[k], color=c, lw=1.1, label=f"w_{k}")
         ax.set_ylim(0, 1)
         ax.set_ylabel("routing weight")
         ax.set_title(f"{name}, {task}, seed {data['seed']}", fontsize=9)
-        ax.legend(fontsize=6, ncol=4, loc="upper left")
+        ax.legend(fontsize=6, ncol=3, loc="upper left")
     axes[-1, 0].set_xlabel("time (s)")
     fig.tight_layout()
     _save_png(fig, path)

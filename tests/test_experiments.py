@@ -5,6 +5,8 @@ evaluation summaries (with the routing weights) without inventing rows."""
 from __future__ import annotations
 
 import json
+
+import numpy as np
 from pathlib import Path
 
 import pytest
@@ -110,6 +112,38 @@ def test_report_tabulates_rows_and_routing(tmp_path):
     assert "| Method | overload | total |" in table and "| ForceVLA2 | 4 | 4 |" in table and "| π0 | 30 | 30 |" in table
     assert (tmp_path / "results/main_table/success.png").read_bytes()[:4] == b"\x89PNG"
     assert s.report(["injection"]) == {}  # nothing evaluated: no table
+
+
+def test_routing_per_token_group_from_a_trace():
+    from fvla_drake.tasks.runner import routing_summary
+
+    # t, |f|, w_V, w_S, w_F, then [visual, text, state, force tokens] x [V, S, F experts]
+    free = [0.1, 0.0, 0.6, 0.3, 0.1] + [0.9, 0.1, 0.0, 0.8, 0.2, 0.0, 0.0, 0.7, 0.3, 0.0, 0.0, 0.6]
+    touch = [0.2, 9.0, 0.5, 0.3, 0.2] + [0.8, 0.1, 0.1, 0.8, 0.2, 0.0, 0.0, 0.4, 0.6, 0.0, 0.0, 0.9]
+    old = routing_summary(np.array([free[:5], touch[:5]]))               # older traces: no groups
+    assert "groups" not in old and old["force_contact"] == 0.2
+    r = routing_summary(np.array([free, free, touch]))
+    assert r["frames_free"] == 2 and r["frames_in_contact"] == 1
+    assert r["groups"]["force"]["force_free"] == 0.6 and r["groups"]["force"]["force_contact"] == 0.9
+    assert r["groups"]["state"]["force_contact"] == 0.6 and r["groups"]["visual"]["visual_free"] == 0.9
+    nan_force = free[:14] + [np.nan] * 3                                 # a model without E_F
+    assert routing_summary(np.array([nan_force]))["groups"]["force"]["force_free"] is None
+
+
+def test_report_tabulates_routing_per_token_group(tmp_path):
+    s = sweep(tmp_path)
+    grp = {"visual_free": 0.9, "visual_contact": 0.7, "state_free": 0.1, "state_contact": 0.1,
+           "force_free": 0.0, "force_contact": 0.2}
+    r = {"frames_free": 10, "frames_in_contact": 30, "visual_free": 0.6, "state_free": 0.3, "force_free": 0.1,
+         "visual_contact": 0.2, "state_contact": 0.3, "force_contact": 0.5,
+         "groups": {"visual": grp, "force": {**grp, "force_free": 0.4, "force_contact": 0.8}}}
+    fake_summary(tmp_path / "results/main_table/eval/forcevla2", ["press_bottle"], 0.9,
+                 routing=[("press_bottle", r)])
+    fake_summary(tmp_path / "results/main_table/eval/pi0", ["press_bottle"], 0.25)
+    out = s.report(["main_table"])["main_table"]
+    assert out["routing"]["all"]["groups"]["force"]["force_contact"] == 0.8
+    table = (tmp_path / "results/main_table/table.md").read_text()
+    assert "| force | 0.900 → 0.700 | 0.100 → 0.100 | 0.400 → 0.800 |" in table
 
 
 def test_report_copies_each_evaluated_runs_configs_into_results(tmp_path):

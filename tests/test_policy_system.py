@@ -54,6 +54,18 @@ def test_replans_every_k_steps_and_outputs_finite_absolute_targets():
     assert 0.0 <= s <= 1.0
     gates = sys_.GetOutputPort("gates").Eval(ctx)
     assert np.all(np.isfinite(gates)) and np.all((gates >= 0) & (gates <= 1))   # top-1 routing: sum <= 1
+    groups = np.asarray(sys_.GetOutputPort("group_gates").Eval(ctx)).reshape(4, 3)   # tokens x experts
+    assert np.all(np.isfinite(groups)) and np.all((groups >= 0) & (groups <= 1))
+    # top-1: each group's token-mean weights sum to at most 1; the visual and text tokens of E
+    # make up `gates`' visual share with E'_state (2 tokens) and E_F (1)
+    assert np.all(groups.sum(1) <= 1 + 1e-6)
+
+
+def test_group_gates_are_nan_for_a_group_the_model_lacks():
+    sys_, ctx = _system("moe_vm")                   # E_cond = [E; E'_state]: no E_F token
+    ctx = _run(sys_, ctx, 0.15)
+    groups = np.asarray(sys_.GetOutputPort("group_gates").Eval(ctx)).reshape(4, 3)
+    assert np.all(np.isnan(groups[3])) and np.all(np.isfinite(groups[:3]))
 
 
 def test_same_seed_same_actions_and_another_seed_differs():

@@ -66,6 +66,9 @@ from fvla_drake.policy.tokenizer import WordTokenizer
 
 GATE_NAMES: tuple[str, ...] = COND_GROUPS
 """Names of the cross-scale MoE experts, in order: visual, state, force."""
+TOKEN_GROUPS: tuple[str, ...] = ("visual", "text", "state", "force")
+"""The conditioning's token groups that routing is reported for: the image tokens of E, its text
+tokens, E'_state, and the force tokens (the E_F bypass token, VLM force tokens)."""
 
 
 @dataclass
@@ -88,6 +91,9 @@ class Conditioning:
     """Load-balancing loss of the (cross-scale or ForceVLA) MoE."""
     limoe_load: Tensor | None = None
     """[experts] fraction of tokens routed to each ForceVLA expert."""
+    group_gates: Tensor | None = None
+    """[B, 4, 3] mean routing weight of each expert over the valid tokens of each TOKEN_GROUPS
+    group (NaN where a sample has no token of the group), None without CM."""
 
 
 class FlowMatchingVLA(nn.Module):
@@ -246,11 +252,12 @@ class FlowMatchingVLA(nn.Module):
             cond, cond_valid = E, valid
             groups = torch.zeros(E.shape[1], dtype=torch.long, device=E.device)
 
-        gates = aux = None
+        gates = aux = group_gates = None
         if cfg.cross_moe:
             cond, weights, aux = self.moe(cond, groups, cond_valid)
             vw = cond_valid.to(weights.dtype)[..., None]
             gates = (weights * vw).sum(1) / vw.sum(1).clamp_min(1.0)
+            group_gates = self._group_gates(weights, cond_valid, groups)
         cond = self.cond_proj(cond)
 
         state_token = self.state_in(inputs.state)[:, None, :] if cfg.state_encoding == "suffix_token" else None
@@ -270,7 +277,22 @@ class FlowMatchingVLA(nn.Module):
 
         cond_mask = None if bool(cond_valid.all()) else cond_valid[:, None, None, :]
         kv = [block.cross_attn.project_kv(cond) for block in self.expert]
-        return Conditioning(kv, cond_mask, state_token, fused_add, transition_logit, gates, aux, limoe_load)
+        return Conditioning(kv, cond_mask, state_token, fused_add, transition_logit, gates, aux, limoe_load,
+                            group_gates)
+
+    def _group_gates(self, weights: Tensor, valid: Tensor, groups: Tensor) -> Tensor:
+        """[B, 4, 3] routing weights averaged per TOKEN_GROUPS group (see Conditioning)."""
+        report = groups.clone()                         # cond groups: 0 E, 1 E'_state, 2 E_F
+        report[groups == 1], report[groups == 2] = 2, 3
+        in_e = torch.nonzero(groups == 0, as_tuple=True)[0]
+        n_img, n_txt = self.config.num_vision_tokens, self.config.max_text_tokens
+        report[in_e[n_img:n_img + n_txt]] = 1                   # E = [images; text; VLM force tokens]
+        report[in_e[n_img + n_txt:]] = 3
+        onehot = torch.nn.functional.one_hot(report, len(TOKEN_GROUPS)).to(weights.dtype)   # [N, 4]
+        mask = onehot[None] * valid.to(weights.dtype)[..., None]                           # [B, N, 4]
+        total = torch.einsum("bng,bne->bge", mask, weights)
+        count = mask.sum(1)[..., None]
+        return torch.where(count > 0, total / count.clamp_min(1.0), torch.full_like(total, float("nan")))
 
     # --- one flow step ------------------------------------------------------------------------
     def velocity(self, x_t: Tensor, t: Tensor, cond: Conditioning) -> Tensor:
@@ -431,8 +453,9 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
             dict with ``action`` [B, H, 14] in the contract's units, relative to the current
             state (dp, f in S, gripper; f = 0 for position-only variants); ``transition``
             [B] s_t in [0, 1] (zeros for variants without the head); ``gates`` dict
-            visual / state / force -> [B] mean routing weight over the tokens (NaN for
-            variants without the cross-scale MoE); for ACP also ``acp`` [B, H, 12] =
+            visual / state / force -> [B] mean routing weight over the tokens and
+            ``group_gates`` dict visual / text / state / force token group -> [B, 3] the same per
+            group (NaN for variants without the cross-scale MoE); for ACP also ``acp`` [B, H, 12] =
             [ref dp (7); virtual offset p_S (3, m); stiffness (N/m); gripper (m)].
         """
         cfg = self.config
@@ -469,8 +492,9 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
 
     @staticmethod
     def _heads(cond: Conditioning, bsz: int, device: torch.device) -> dict[str, Any]:
-        """``transition`` [B] (zeros without the head) and ``gates`` {name: [B]} (NaN without
-        the cross-scale MoE) from the conditioning."""
+        """``transition`` [B] (zeros without the head), ``gates`` {expert: [B]} and
+        ``group_gates`` {TOKEN_GROUPS group: [B, 3 experts]} (NaN without the cross-scale MoE)
+        from the conditioning."""
         out: dict[str, Any] = {}
         if cond.transition_logit is not None:
             out["transition"] = torch.sigmoid(cond.transition_logit)
@@ -478,8 +502,11 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
             out["transition"] = torch.zeros(bsz, device=device)
         if cond.gates is not None:
             out["gates"] = {name: cond.gates[:, i] for i, name in enumerate(GATE_NAMES)}
+            out["group_gates"] = {name: cond.group_gates[:, i] for i, name in enumerate(TOKEN_GROUPS)}
         else:
             out["gates"] = {name: torch.full((bsz,), float("nan"), device=device) for name in GATE_NAMES}
+            out["group_gates"] = {name: torch.full((bsz, len(GATE_NAMES)), float("nan"), device=device)
+                                  for name in TOKEN_GROUPS}
         return out
 
     # --- parameters and checkpoints ---------------------------------------------------------

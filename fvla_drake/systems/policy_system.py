@@ -84,6 +84,8 @@ class PolicySystem(LeafSystem):
     - action          (14: absolute [target pose (7), target contact wrench in S (6), gripper (1)])
     - transition      (1: the predicted s_t, to the supervisor)
     - gates           (3: mean routing weight of the visual, state and force experts; NaN if none)
+    - group_gates     (12: the same per token group, [visual, text, state, force tokens] x
+                       [visual, state, force experts] row-major; NaN for a group the model lacks)
     - done            (1: always 0: a learned policy has no "plan finished")
     @endsystem
 
@@ -129,15 +131,17 @@ class PolicySystem(LeafSystem):
         self._grip = self.DeclareVectorInputPort("gripper_opening", 1)
         self._prompt_port = self.DeclareAbstractInputPort("force_prompt", AbstractValue.Make(""))
         pose0 = np.asarray(initial_pose, dtype=float)
-        # [action (14), transition, gates (3)]
+        # [action (14), transition, gates (3), group gates (12)]
         self._out = self.DeclareDiscreteState(np.concatenate([pose0, np.zeros(6), [initial_gripper], [0.0],
-                                                              [np.nan] * 3]))
+                                                              [np.nan] * 15]))
         self._mem = self.DeclareAbstractState(AbstractValue.Make(_Memory(pose0.copy())))
         self.DeclareVectorOutputPort("action", 14, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[:14]),
                                      {self.discrete_state_ticket(self._out)})
         self.DeclareVectorOutputPort("transition", 1, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[14:15]),
                                      {self.discrete_state_ticket(self._out)})
         self.DeclareVectorOutputPort("gates", 3, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[15:18]),
+                                     {self.discrete_state_ticket(self._out)})
+        self.DeclareVectorOutputPort("group_gates", 12, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[18:30]),
                                      {self.discrete_state_ticket(self._out)})
         self.DeclareVectorOutputPort("done", 1, lambda c, o: o.SetFromVector([0.0]))
         self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, offset_s, self._update)
@@ -244,6 +248,7 @@ class PolicySystem(LeafSystem):
         out[13] = float(np.clip(out[13], 0.0, GRIPPER_MAX_OPENING_M))
         out[14] = mem.transition
         out[15:18] = mem.gates
+        out[18:30] = mem.group_gates
         if not np.all(np.isfinite(out[:14])):
             out[:14] = np.concatenate([mem.last_pose, np.zeros(6), [out[13] if math.isfinite(out[13]) else 0.0]])
         mem.last_pose = out[:7].copy()
@@ -266,12 +271,14 @@ class _Memory:
     """The current force prompt and the action step on which it started."""
     transition: float = 0.0
     gates: list = None
+    group_gates: list = None
     chunks: list = None
     history: list = None
     acp_cmd: np.ndarray | None = None
 
     def __post_init__(self):
         self.gates = [float("nan")] * 3 if self.gates is None else self.gates
+        self.group_gates = [float("nan")] * 12 if self.group_gates is None else self.group_gates
         self.chunks = [] if self.chunks is None else self.chunks
         self.history = [] if self.history is None else self.history
 
@@ -281,6 +288,9 @@ def _store_heads(mem: _Memory, pred: dict) -> None:
     mem.transition = float(pred["transition"][0])
     g = pred.get("gates") or {}
     mem.gates = [float(g[n][0]) if n in g else float("nan") for n in ("visual", "state", "force")]
+    gg = pred.get("group_gates") or {}
+    mem.group_gates = [float(gg[n][0][e]) if n in gg else float("nan")
+                       for n in ("visual", "text", "state", "force") for e in range(3)]
 
 
 def _mean_quat(quats, weights) -> np.ndarray:

@@ -51,7 +51,9 @@ class EpisodeResult:
     html: Path | None = None
     instance: TaskInstance | None = None
     gates_trace: np.ndarray | None = None
-    """Learned policies: rows (t, |contact force| N, w_visual, w_state, w_force) at 10 Hz."""
+    """Learned policies, at 10 Hz: rows (t, |contact force| N, w_visual, w_state, w_force, then the
+    12 group gates: for the visual, text, state and force tokens in turn, the weights of the
+    visual, state and force experts; NaN where the model has no such group)."""
 
 
 class FrameRecorder(LeafSystem):
@@ -284,8 +286,9 @@ def simulate_episode(sim: EpisodeSim, progress: Callable[[float, int, str], None
     limit = sim.time_limit_s
     monitor_ctx = monitor.GetMyContextFromRoot(context)
     agent_ctx = agent.GetMyContextFromRoot(context)
-    gates_trace = []          # (t, |contact force| N, w_visual, w_state, w_force) of learned policies
+    gates_trace = []          # learned policies' routing: see EpisodeResult.gates_trace
     has_gates = agent.HasOutputPort("gates")
+    has_groups = agent.HasOutputPort("group_gates")
     wall0 = time.perf_counter()
     t = 0.0
     step = 1.0 / RATES.frame_hz
@@ -300,7 +303,8 @@ def simulate_episode(sim: EpisodeSim, progress: Callable[[float, int, str], None
         if has_gates:
             g = agent.GetOutputPort("gates").Eval(agent_ctx)
             f = float(np.linalg.norm(st.GetOutputPort("contact_wrench").Eval(station_ctx)[:3]))
-            gates_trace.append((t, f, *map(float, g)))
+            gg = agent.GetOutputPort("group_gates").Eval(agent_ctx) if has_groups else np.full(12, np.nan)
+            gates_trace.append((t, f, *map(float, g), *map(float, gg)))
         if on_step is not None:
             on_step(t, {"context": context, "station": station, "station_system": st, "agent": agent,
                         "monitor": monitor, "supervisor": supervisor, "action_noise": sim.action_noise})
@@ -334,7 +338,7 @@ def simulate_episode(sim: EpisodeSim, progress: Callable[[float, int, str], None
         "subtasks_total": len(task.subtasks),
         "details": outcome.details,
     }
-    if gates_trace and np.all(np.isfinite(np.array(gates_trace)[:, 2:])):
+    if gates_trace and np.all(np.isfinite(np.array(gates_trace)[:, 2:5])):
         summary["details"]["routing"] = routing_summary(np.array(gates_trace))
     html_path = sim.write_html() if write_html else None
     return EpisodeResult(summary=summary, frames=sim.recorder.frames if sim.recorder else None,
@@ -372,13 +376,30 @@ CONTACT_FORCE_N = 2.0
 """A frame counts as 'in contact' for the routing analysis when |contact force| exceeds this."""
 
 
+ROUTING_EXPERTS = ("visual", "state", "force")
+ROUTING_GROUPS = ("visual", "text", "state", "force")
+"""The rows of `EpisodeResult.gates_trace`' group gates (token groups) and their columns (experts)."""
+
+
 def routing_summary(trace: np.ndarray) -> dict:
     """Mean routing weight of each expert in free space and in contact (the paper's claim: routing
-    shifts from vision in free space to force in contact). trace rows: t, |f|, w_V, w_S, w_F."""
+    shifts from vision in free space to force in contact), over all tokens and, under `groups`,
+    per token group ({group: {"<expert>_free", "<expert>_contact"}}; None where the group has no
+    token or no frame). trace: `EpisodeResult.gates_trace` (older 5-column rows: no groups)."""
     contact = trace[:, 1] > CONTACT_FORCE_N
     out = {"frames_in_contact": int(contact.sum()), "frames_free": int((~contact).sum())}
-    for j, name in enumerate(("visual", "state", "force")):
-        col = trace[:, 2 + j]
-        out[f"{name}_free"] = round(float(col[~contact].mean()), 4) if (~contact).any() else None
-        out[f"{name}_contact"] = round(float(col[contact].mean()), 4) if contact.any() else None
+
+    def mean(col, rows):
+        vals = col[rows]
+        vals = vals[np.isfinite(vals)]
+        return round(float(vals.mean()), 4) if vals.size else None
+
+    for j, name in enumerate(ROUTING_EXPERTS):
+        out[f"{name}_free"] = mean(trace[:, 2 + j], ~contact)
+        out[f"{name}_contact"] = mean(trace[:, 2 + j], contact)
+    if trace.shape[1] >= 5 + 12:
+        out["groups"] = {g: {f"{e}_{where}": mean(trace[:, 5 + 3 * i + j], rows)
+                             for j, e in enumerate(ROUTING_EXPERTS)
+                             for where, rows in (("free", ~contact), ("contact", contact))}
+                         for i, g in enumerate(ROUTING_GROUPS)}
     return out
