@@ -145,6 +145,24 @@ def test_the_task_loss_trains_the_router(variant, gating):
     assert _router_gradient_fraction(policy, batch) > ROUTER_GRADIENT_FRACTION
 
 
+def test_the_phase_gate_lets_every_token_see_the_wrench():
+    policy, batch = make_policy("forcevla2", moe_phase_gate=True)
+    with torch.no_grad():
+        for p in policy.model.moe.phase_gate.parameters():      # zero-initialised: open it
+            p.normal_(0.0, 1.0)
+    policy.eval()
+    pushed = dict(batch, **{"observation.force": batch["observation.force"] + 40.0})
+    with torch.no_grad():
+        a = policy.predict_transition(batch)["group_gates"]["visual"]
+        b = policy.predict_transition(pushed)["group_gates"]["visual"]
+    assert not torch.allclose(a, b)           # the image tokens' routing moves with the force
+    plain, _ = make_policy("forcevla2")
+    with torch.no_grad():
+        a = plain.eval().predict_transition(batch)["group_gates"]["visual"]
+        b = plain.predict_transition(pushed)["group_gates"]["visual"]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)   # without it they cannot see it
+
+
 def test_the_normed_moe_output_of_older_checkpoints_starves_the_top1_router():
     policy, _ = make_policy("forcevla2", moe_output="normed", moe_aux_loss_weight=0.0)
     batch = synthetic_batch(policy.config, 8, torch.Generator().manual_seed(0))

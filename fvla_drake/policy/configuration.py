@@ -181,6 +181,10 @@ class PolicyConfig:
     weight, so the gate learns from the balance loss only."""
     moe_hidden_mult: float = 2.0
     """Hidden width of each expert MLP, in multiples of vlm_width ("lightweight MLP")."""
+    moe_phase_gate: bool = False
+    """Let the gate of every token also read the sample's phase (the mean of its proprioceptive
+    tokens: wrench, pose, prompt clock): the paper's MoE "determines the dominant modality at
+    each phase"; False: each token's gate reads that token only."""
     moe_modality_prior: float = 1.0
     """Initial gate-logit bonus of the expert that matches a token's group (E -> visual,
     E'_state -> state, E_F -> force); learnable. It is what makes the three experts
@@ -443,6 +447,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "prompt_time_scales_s": (4.0, 20.0),
     "transition_head_input": "pooled",
     "moe_output": "normed",
+    "moe_phase_gate": False,
 }
 """Fields added after CONFIG_FORMAT_VERSION 1 was first written, with the value that an older
 config.json (which lacks them) was trained with."""

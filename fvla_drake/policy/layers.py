@@ -239,6 +239,9 @@ class CrossScaleMoE(nn.Module):
     Three expert MLPs (visual, state, force) and a token-wise gate on the normed tokens.
     The gate logits get a learnable prior per (token group, expert), initialised to
     ``prior`` on the matching pair (E -> visual, E'_state -> state, E_F -> force).
+    With ``phase_gate`` every token's logits also get a linear term of the sample's phase, the
+    mean of its normed proprioceptive tokens (E'_state, E_F: the wrench, the pose and the prompt
+    clock), zero-initialised: a gate that can see free space vs contact for every token.
 
     Gating: ``"softmax"`` (dense: w = softmax(logits)); ``"topk"`` with k = 1 (w = softmax
     probability of the arg-max expert, 0 elsewhere, as in the Switch Transformer) or k > 1
@@ -250,7 +253,8 @@ class CrossScaleMoE(nn.Module):
 
     num_experts = 3
 
-    def __init__(self, dim: int, hidden: int, gating: str, top_k: int, prior: float, eps: float, norm: str):
+    def __init__(self, dim: int, hidden: int, gating: str, top_k: int, prior: float, eps: float, norm: str,
+                 phase_gate: bool = False):
         super().__init__()
         self.gating = gating
         self.top_k = top_k
@@ -258,6 +262,10 @@ class CrossScaleMoE(nn.Module):
         self.experts = nn.ModuleList([MLP(dim, hidden, dim) for _ in range(self.num_experts)])
         self.gate = nn.Linear(dim, self.num_experts)
         self.group_prior = nn.Parameter(prior * torch.eye(self.num_experts))
+        # the phase: a sample's proprioceptive tokens (E'_state, E_F: force, pose, prompt clock)
+        self.phase_gate = nn.Linear(dim, self.num_experts, bias=False) if phase_gate else None
+        if self.phase_gate is not None:
+            nn.init.zeros_(self.phase_gate.weight)      # starts as the token-only gate
 
     def forward(self, x: Tensor, groups: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """
@@ -271,6 +279,10 @@ class CrossScaleMoE(nn.Module):
         """
         h = self.norm(x)
         logits = self.gate(h) + self.group_prior[groups][None]
+        if self.phase_gate is not None:
+            w = (valid & (groups > 0)[None]).to(h.dtype)[..., None]             # [B, N, 1]
+            phase = (h * w).sum(1) / w.sum(1).clamp_min(1.0)                     # [B, D]
+            logits = logits + self.phase_gate(phase)[:, None, :]
         probs = logits.softmax(dim=-1)
         if self.gating == "softmax":
             weights = probs

@@ -143,6 +143,7 @@ class FlowMatchingVLA(nn.Module):
                 cfg.moe_modality_prior,
                 cfg.norm_eps,
                 cfg.norm_type,
+                phase_gate=cfg.moe_phase_gate,
             )
         # eq. 6's weighted sum reaches the projection unnormalised, so its weights matter
         out_norm = (nn.Identity() if cfg.cross_moe and cfg.moe_output == "weighted_sum"
