@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
+
+import numpy as np
 
 T = TypeVar("T")
 
@@ -135,8 +138,9 @@ class CameraConfig:
     clipping_far: float = 5.0
 
 
-def default_cameras() -> list[CameraConfig]:
-    """Two static third-person D455 views and one wrist D435 view, as in the paper."""
+def v1_cameras() -> list[CameraConfig]:
+    """Benchmark v1's cameras (every task): two static third-person D455 views and one wrist
+    D435 view, 96 x 96. A checkpoint that does not record its cameras was trained on these."""
     return [
         # Third-person views on either side of the workspace (x 0.45-0.75 m, y -0.25-0.15 m).
         CameraConfig(name="left", fov_y_deg=65.0, X_PC_xyz=(0.62, 0.45, 0.42), look_at=(0.58, -0.05, 0.06)),
@@ -145,6 +149,79 @@ def default_cameras() -> list[CameraConfig]:
         CameraConfig(name="wrist", fov_y_deg=42.0, parent="gripper_base",
                      X_PC_xyz=(0.075, 0.0, 0.03), look_at=(0.0, 0.0, 0.30), up=(1.0, 0.0, 0.0)),
     ]
+
+
+V1_CAMERAS = tuple(v1_cameras())
+"""v1_cameras(), frozen (copy with `dataclasses.replace` before changing one)."""
+
+LEFT_BEARING = (0.04, 0.50, 0.36)
+"""Where the left camera stands, seen from the point it looks at (v1's direction)."""
+RIGHT_BEARING = (0.44, -0.33, 0.36)
+"""The same for the right camera."""
+
+TASK_FRAMING: dict[str, tuple[tuple[float, float, float], float, float]] = {
+    "press_bottle": ((0.56, -0.05, 0.08), 0.26, 0.45),
+    "clean_vase": ((0.695, -0.01, 0.19), 0.24, 0.50),
+    "clean_board": ((0.56, -0.05, 0.06), 0.34, 0.50),
+    "retrieve_plate": ((0.56, -0.05, 0.07), 0.26, 0.45),
+    "assemble_gears": ((0.55, -0.07, 0.02), 0.21, 0.40),
+}
+"""Benchmark v2's framing per task: (the point both static cameras look at, m; the width of
+the field they see there, m; their distance from it, m). Each covers the task's randomisation
+range of its targets (docs/tasks.md, "Cameras"), as a real setup points its cameras at the
+task's work area."""
+
+
+WRIST_FOV_DEG = 36.0
+"""Benchmark v2's wrist view (v1: 42 deg): at the start pose, the gear and the shaft's plate
+fill about a quarter of it."""
+
+
+def framed_cameras(center, field_m: float, distance_m: float, size_px: int = 96) -> list[CameraConfig]:
+    """Static left/right cameras looking at `center` from v1's bearings at `distance_m`, with the
+    vertical field of view that spans `field_m` there, and the wrist camera (v1's, WRIST_FOV_DEG)."""
+    if not (field_m > 0 and distance_m > 0):
+        raise ValueError(f"framing: field and distance must be positive, got {field_m}, {distance_m}")
+    fov = math.degrees(2 * math.atan(field_m / 2 / distance_m))
+    c = np.asarray(center, dtype=float)
+    cams = []
+    for name, bearing in (("left", LEFT_BEARING), ("right", RIGHT_BEARING)):
+        d = np.asarray(bearing) / np.linalg.norm(bearing)
+        p = tuple(float(round(x, 4)) for x in c + distance_m * d)
+        cams.append(CameraConfig(name=name, width=size_px, height=size_px, fov_y_deg=round(fov, 2), X_PC_xyz=p,
+                                 look_at=tuple(float(x) for x in c)))
+    wrist = dataclasses.replace(V1_CAMERAS[2], width=size_px, height=size_px, fov_y_deg=WRIST_FOV_DEG)
+    return cams + [wrist]
+
+
+def task_cameras(task: str) -> list[CameraConfig]:
+    """Benchmark v2's cameras for `task` (TASK_FRAMING)."""
+    if task not in TASK_FRAMING:
+        raise ValueError(f"no camera framing for task '{task}'; known: {', '.join(TASK_FRAMING)}")
+    return framed_cameras(*TASK_FRAMING[task])
+
+
+def default_cameras() -> list[CameraConfig]:
+    """The station's cameras when no task chooses: benchmark v1's (`v1_cameras`). An episode of
+    a task gets `task_cameras(task)` (the runner)."""
+    return v1_cameras()
+
+
+def cameras_from_dicts(records, source: str) -> list[CameraConfig]:
+    """CameraConfigs from `dataclasses.asdict` records (a dataset's or checkpoint's `fvla_cameras`).
+
+    Raises:
+        ValueError: naming `source`, for a record that is not a CameraConfig.
+    """
+    fields = {f.name for f in dataclasses.fields(CameraConfig)}
+    out = []
+    for r in records:
+        if not isinstance(r, dict) or "name" not in r or set(r) - fields:
+            raise ValueError(f"{source}: a camera record must be a CameraConfig's fields "
+                             f"({sorted(fields)}), got {r!r}")
+        r = {k: (tuple(v) if isinstance(v, list) else v) for k, v in r.items()}
+        out.append(CameraConfig(**r))
+    return out
 
 
 @dataclass

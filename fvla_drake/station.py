@@ -37,7 +37,7 @@ from pydrake.systems.primitives import ConstantVectorSource, MatrixGain, Multipl
 from fvla_drake.assets.make_rizon4s_urdf import URDF_PATH
 from fvla_drake.config import GRIPPER_MAX_OPENING_M, StationConfig
 from fvla_drake.robot_model import ARM_JOINTS, FINGER_JOINTS, NUM_ARM_JOINTS, RizonModel
-from fvla_drake.systems.cameras import add_rgb_cameras
+from fvla_drake.systems.cameras import VISUAL_GAP_M, add_rgb_cameras
 from fvla_drake.systems.ee_pose import EndEffectorPoseSensor
 from fvla_drake.systems.ft_sensor import ForceTorqueSensor
 from fvla_drake.systems.gripper import GripperDriver
@@ -113,7 +113,10 @@ def add_table(plant: MultibodyPlant, config: StationConfig) -> None:
     X_WT = RigidTransform([config.table_center_xy[0], config.table_center_xy[1], -sz / 2])
     world = plant.world_body()
     plant.RegisterCollisionGeometry(world, X_WT, Box(sx, sy, sz), "table", TABLE_FRICTION)
-    plant.RegisterVisualGeometry(world, X_WT, Box(sx, sy, sz), "table_visual", [0.55, 0.42, 0.30, 1.0])
+    # The visual top is VISUAL_GAP_M below the collision top: no face of an object standing on
+    # the table is coplanar with it in the images.
+    X_WTv = RigidTransform([config.table_center_xy[0], config.table_center_xy[1], -sz / 2 - VISUAL_GAP_M])
+    plant.RegisterVisualGeometry(world, X_WTv, Box(sx, sy, sz), "table_visual", [0.55, 0.42, 0.30, 1.0])
 
 
 def build_station(config: StationConfig | None = None,
@@ -224,8 +227,6 @@ def build_station(config: StationConfig | None = None,
     builder.Connect(zero.get_output_port(), mux.get_input_port(1))
     builder.Connect(mux.get_output_port(), plant.get_actuation_input_port(robot))
 
-    cameras = add_rgb_cameras(builder, scene_graph, plant, list(config.cameras))
-
     visualizer = None
     if config.meshcat or meshcat is not None:
         meshcat = meshcat or Meshcat()
@@ -237,10 +238,13 @@ def build_station(config: StationConfig | None = None,
         ContactVisualizer.AddToBuilder(builder, plant, meshcat, cparams)
 
     station = Station(plant=plant, scene_graph=scene_graph, config=config, robot=robot, model=model,
-                      controller=controller, ft_sensor=ft, camera_names=tuple(cameras), meshcat=meshcat,
+                      controller=controller, ft_sensor=ft, camera_names=tuple(c.name for c in config.cameras), meshcat=meshcat,
                       visualizer=visualizer, builder=builder)
     if add_systems is not None:
         add_systems(builder, station)
+    # After the task's systems: the cameras' SceneGraph copies every perception geometry
+    # registered by now (the dirt markers included).
+    cameras = add_rgb_cameras(builder, scene_graph, plant, list(config.cameras))
 
     builder.ExportInput(controller.GetInputPort("target_pose"), "target_pose")
     builder.ExportInput(controller.GetInputPort("target_wrench"), "target_wrench")

@@ -45,6 +45,9 @@ class DirtMarkerConfig:
     lift_m: float = 0.0008
     """The patch's centre stands this far off the surface (no z-fighting; on a curved surface a
     flat patch's rim sinks by r^2 / 2R, 0.4 mm for R = 5 cm)."""
+    lift_step_m: float = 1e-5
+    """Marker i stands a further i * lift_step_m off the surface: two overlapping markers are
+    never coplanar (an exact depth tie is drawn in the renderer's order). Images only."""
     rgba: tuple[float, float, float, float] = (0.33, 0.22, 0.09, 1.0)
     """Dirt brown."""
     render_label: int = 30001
@@ -111,8 +114,8 @@ class DirtMarkers(LeafSystem):
 
         # Each patch's pose on the body: its disc axis (z) along the surface normal.
         self._X_BM = []
-        for p, nrm in zip(p_BM, n_BM):
-            self._X_BM.append(RigidTransform(_rotation_with_z(nrm), p + config.lift_m * nrm))
+        for i, (p, nrm) in enumerate(zip(p_BM, n_BM)):
+            self._X_BM.append(RigidTransform(_rotation_with_z(nrm), p + (config.lift_m + i * config.lift_step_m) * nrm))
 
         # SceneGraph: a source of our own, one frame + one disc per marker.
         self.source_id = scene_graph.RegisterSource(name)

@@ -30,6 +30,7 @@ from pydrake.multibody.plant import CoulombFriction
 from pydrake.multibody.tree import SpatialInertia
 
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from fvla_drake.systems.cameras import VISUAL_GAP_M
 from fvla_drake.tasks.base import COMMON_FAILURES, FAILURE_TIMEOUT, FAILURE_UNDECIDED, TOOL_DOWN, Subtask, Task, TaskInstance, contact_properties
 from fvla_drake.tasks.expert import PAD_BELOW_TCP_ROUNDED as PAD_BELOW_TCP
 from fvla_drake.tasks.expert import Command, Gripper, GuardedMove, MoveTo, Obs, PressHold, Primitive, ScriptedExpert, Step, raised
@@ -141,7 +142,9 @@ class AssembleGears(Task):
         h = c.shaft_height
         X_WS = RigidTransform([sx, sy, pz + h / 2])
         shaft_id = plant.RegisterCollisionGeometry(world, X_WS, Cylinder(c.shaft_radius, h), "shaft", friction)
-        plant.RegisterVisualGeometry(world, X_WS, Cylinder(c.shaft_radius, h), "shaft_visual", [0.75, 0.75, 0.78, 1])
+        gap = VISUAL_GAP_M                                  # visual only: the shaft stands off the plate
+        plant.RegisterVisualGeometry(world, RigidTransform([sx, sy, pz + gap + (h - gap) / 2]), Cylinder(c.shaft_radius, h - gap),
+                                     "shaft_visual", [0.75, 0.75, 0.78, 1])
         key_h = h - c.key_start_below_tip
         radial = c.key_protrusion + 0.0005
         r_key = c.shaft_radius + c.key_protrusion - radial / 2
@@ -149,7 +152,8 @@ class AssembleGears(Task):
         X_WK = RigidTransform(RotationMatrix.MakeZRotation(ka), [sx + r_key * math.cos(ka), sy + r_key * math.sin(ka), pz + key_h / 2])
         key_id = plant.RegisterCollisionGeometry(world, X_WK, Box(radial, c.key_width, key_h), "shaft_key", friction)
         instance.extras["shaft_ids"] = [shaft_id, key_id]
-        plant.RegisterVisualGeometry(world, X_WK, Box(radial, c.key_width, key_h), "shaft_key_visual", [0.7, 0.7, 0.72, 1])
+        X_WKv = RigidTransform(X_WK.rotation(), X_WK.translation() + [0.0, 0.0, gap])      # off the shaft's bottom too
+        plant.RegisterVisualGeometry(world, X_WKv, Box(radial, c.key_width, key_h - 2 * gap), "shaft_key_visual", [0.7, 0.7, 0.72, 1])
         # The neighbour gear, fixed, at meshing distance.
         d = c.gear_outer_radius * math.cos(math.pi / c.n_sides) + c.neighbour_radius + 0.003
         a = p["neighbour_dir"]
@@ -191,7 +195,7 @@ class AssembleGears(Task):
     def _gear_visual(self, plant, body, X_BG: RigidTransform, radius: float, teeth: int, rgba, name: str) -> None:
         t = self.cfg.gear_thickness
         plant.RegisterVisualGeometry(body, X_BG, Cylinder(radius, t * 0.95), f"{name}_disc", rgba)
-        tooth = Box(0.004, 0.004, t * 0.95)
+        tooth = Box(0.004, 0.004, t * 0.95 - 2 * VISUAL_GAP_M)         # faces off the disc's
         for k in range(teeth):
             a = 2 * math.pi * k / teeth
             X = X_BG @ RigidTransform(RotationMatrix.MakeZRotation(a), [(radius + 0.0015) * math.cos(a), (radius + 0.0015) * math.sin(a), 0])

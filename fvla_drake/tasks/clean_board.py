@@ -35,6 +35,7 @@ from pydrake.multibody.plant import CoulombFriction
 from pydrake.multibody.tree import SpatialInertia, UnitInertia
 
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from fvla_drake.systems.cameras import VISUAL_GAP_M
 from fvla_drake.systems.dirt_markers import DirtMarkerConfig, DirtMarkers
 from fvla_drake.tasks.base import COMMON_FAILURES, FAILURE_TIMEOUT, TOOL_DOWN, Subtask, Task, contact_properties
 from fvla_drake.tasks.expert import (GuardedMove, MoveTo, ScriptedExpert, Step, SurfacePath, arm_stiffness,
@@ -90,7 +91,8 @@ def add_sponge(plant, sponge: SpongeConfig = SPONGE):
     model = plant.AddModelInstance("sponge")
     sx, sy, sz = sponge.size
     body = plant.AddRigidBody("sponge", model, SpatialInertia(sponge.mass, np.zeros(3), UnitInertia.SolidBox(sx, sy, sz)))
-    plant.RegisterVisualGeometry(body, RigidTransform(), Box(sx, sy, sz), "sponge_visual", list(sponge.rgba))
+    # Visual only: VISUAL_GAP_M inside its collision extent, off the gripper faces it touches.
+    plant.RegisterVisualGeometry(body, RigidTransform(), Box(sx - 2 * VISUAL_GAP_M, sy - 2 * VISUAL_GAP_M, sz - 2 * VISUAL_GAP_M), "sponge_visual", list(sponge.rgba))
     props = contact_properties(CoulombFriction(*sponge.friction), stiffness=sponge.stiffness_N_per_m,
                                dissipation=sponge.dissipation_s_per_m)
     r = sponge.sphere_radius
@@ -346,7 +348,8 @@ class CleanBoard(Task):
         plant.RegisterVisualGeometry(board, X_top, Box(sx, sy, sz), "board_visual", list(c.board_rgba))
         stand_h = p["top_height"] - sz
         X_stand = RigidTransform([0.0, 0.0, -sz - stand_h / 2])
-        plant.RegisterVisualGeometry(board, X_stand, Box(sx - 2 * c.stand_inset, sy - 2 * c.stand_inset, stand_h),
+        # Visual only: VISUAL_GAP_M between the stand and the board above it and the table below.
+        plant.RegisterVisualGeometry(board, X_stand, Box(sx - 2 * c.stand_inset, sy - 2 * c.stand_inset, stand_h - 2 * VISUAL_GAP_M),
                                      "board_stand_visual", list(c.stand_rgba))
         plant.WeldFrames(plant.world_frame(), board.body_frame(), self.X_WB(p))
         add_sponge(plant, self.sponge)

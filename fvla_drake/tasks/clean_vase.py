@@ -44,6 +44,7 @@ from pydrake.multibody.tree import FixedOffsetFrame, PdControllerGains, Revolute
 from pydrake.systems.framework import LeafSystem
 
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from fvla_drake.systems.cameras import VISUAL_GAP_M
 from fvla_drake.systems.dirt_markers import DirtMarkerConfig
 from fvla_drake.tasks.base import COMMON_FAILURES, Subtask, Task, TaskInstance, contact_properties
 from fvla_drake.tasks.clean_board import (FAILURE_EXCESS_FORCE, FAILURE_MARKERS_LEFT, SPONGE, SpongeConfig,
@@ -278,10 +279,11 @@ class CleanVase(Task):
                                         contact_properties(CoulombFriction(*c.friction)))
         plant.RegisterVisualGeometry(vase, RigidTransform([0, 0, H / 2]), Cylinder(R, H), "vase_visual", list(c.rgba))
         rn = R * c.neck_radius_ratio
-        plant.RegisterVisualGeometry(vase, RigidTransform([0, 0, H + c.neck_height / 2]), Cylinder(rn, c.neck_height),
-                                     "vase_neck_visual", list(c.rgba))
-        plant.RegisterVisualGeometry(vase, RigidTransform([0, 0, H + c.neck_height + c.lip_height / 2]),
-                                     Cylinder(R * c.lip_radius_ratio, c.lip_height), "vase_lip_visual", list(c.rgba))
+        gap = VISUAL_GAP_M                       # neck and lip stand off the faces below them
+        plant.RegisterVisualGeometry(vase, RigidTransform([0, 0, H + gap + (c.neck_height - gap) / 2]),
+                                     Cylinder(rn, c.neck_height - gap), "vase_neck_visual", list(c.rgba))
+        plant.RegisterVisualGeometry(vase, RigidTransform([0, 0, H + c.neck_height + gap + (c.lip_height - gap) / 2]),
+                                     Cylinder(R * c.lip_radius_ratio, c.lip_height - gap), "vase_lip_visual", list(c.rgba))
         # The rocker: frame F at the true foot, y horizontal and perpendicular to robot -> vase.
         X_WV = self.X_WV(p)
         X_WF = RigidTransform(RotationMatrix.MakeZRotation(self.facing_yaw(p["x"], p["y"])), X_WV.translation())

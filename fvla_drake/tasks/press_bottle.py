@@ -24,6 +24,7 @@ from pydrake.geometry import CollisionFilterDeclaration, Cylinder, GeometrySet
 from pydrake.systems.framework import LeafSystem
 
 from fvla_drake.assets.make_rizon4s_urdf import FINGER_SIZE
+from fvla_drake.systems.cameras import VISUAL_GAP_M
 from fvla_drake.tasks.base import COMMON_FAILURES, FAILURE_TIMEOUT, TOOL_DOWN, Subtask, Task, TaskInstance, contact_properties
 from fvla_drake.tasks.expert import PAD_BELOW_TCP_ROUNDED as PAD_BELOW_TCP
 from fvla_drake.tasks.expert import (GuardedMove, MoveTo, PressHold, ScriptedExpert, Step, arm_stiffness, raised,
@@ -166,7 +167,9 @@ class PressBottle(Task):
         plant.RegisterVisualGeometry(stand, X_body, Cylinder(c.body_radius, h), "bottle_body_visual", list(c.body_rgba))
         X_cap = RigidTransform([0, 0, -c.cap_height / 2])      # cap frame at its top face
         plant.RegisterCollisionGeometry(cap, X_cap, Cylinder(c.cap_radius, c.cap_height), "bottle_cap", friction)
-        plant.RegisterVisualGeometry(cap, X_cap, Cylinder(c.cap_radius, c.cap_height), "bottle_cap_visual", list(c.cap_rgba))
+        # Visual only: the cap's bottom face stands VISUAL_GAP_M off the body's top face.
+        plant.RegisterVisualGeometry(cap, RigidTransform([0, 0, -(c.cap_height - VISUAL_GAP_M) / 2]),
+                                     Cylinder(c.cap_radius, c.cap_height - VISUAL_GAP_M), "bottle_cap_visual", list(c.cap_rgba))
         site = plant.AddFrame(FixedOffsetFrame("bottle_site", plant.world_frame(),
                                                RigidTransform([p["x"], p["y"], 0.0]), model))
         stand_joint = plant.AddJoint(PrismaticJoint("bottle_stand", site, stand.body_frame(), [0, 0, 1],

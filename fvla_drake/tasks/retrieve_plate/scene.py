@@ -11,6 +11,7 @@ from pydrake.multibody.plant import CoulombFriction
 from pydrake.multibody.tree import SpatialInertia
 
 from fvla_drake.assets.make_rizon4s_urdf import FINGER_SIZE, GRIPPER_BASE_SIZE
+from fvla_drake.systems.cameras import VISUAL_GAP_M
 from fvla_drake.systems.sand_drag import SandBed, SandBody, SandDrag
 from fvla_drake.tasks.base import COMMON_FAILURES, TOOL_DOWN, Subtask, Task
 from fvla_drake.tasks.expert import ScriptedExpert, rz
@@ -110,13 +111,24 @@ class RetrievePlate(Task):
             "sand_box_wall_py": ((sx, w, wall_h), (0.0, sy / 2 + w / 2, ft + wall_h / 2)),
             "sand_box_wall_ny": ((sx, w, wall_h), (0.0, -sy / 2 - w / 2, ft + wall_h / 2)),
         }
+        # The images see the box with VISUAL_GAP_M between faces that touch (walls on the floor,
+        # the y walls' ends on the x walls, the sand on the floor and against the walls).
+        g = VISUAL_GAP_M
+        visual = {
+            "sand_box_floor": ((sx + 2 * w, sy + 2 * w, ft - g), (0.0, 0.0, g + (ft - g) / 2)),
+            "sand_box_wall_px": ((w, sy + 2 * w, wall_h - g), (sx / 2 + w / 2, 0.0, ft + g + (wall_h - g) / 2)),
+            "sand_box_wall_nx": ((w, sy + 2 * w, wall_h - g), (-sx / 2 - w / 2, 0.0, ft + g + (wall_h - g) / 2)),
+            "sand_box_wall_py": ((sx - 2 * g, w, wall_h - g), (0.0, sy / 2 + w / 2, ft + g + (wall_h - g) / 2)),
+            "sand_box_wall_ny": ((sx - 2 * g, w, wall_h - g), (0.0, -sy / 2 - w / 2, ft + g + (wall_h - g) / 2)),
+        }
         for name, (size, xyz) in parts.items():
             X = X_WBox @ RigidTransform(list(xyz))
             plant.RegisterCollisionGeometry(world, X, Box(*size), name, friction)
-            plant.RegisterVisualGeometry(world, X, Box(*size), f"{name}_visual", list(c.box_rgba))
+            vsize, vxyz = visual[name]
+            plant.RegisterVisualGeometry(world, X_WBox @ RigidTransform(list(vxyz)), Box(*vsize), f"{name}_visual", list(c.box_rgba))
         # The sand: visual only (illustration and perception roles), no collision.
-        X_sand = X_WBox @ RigidTransform([0.0, 0.0, ft + c.sand_depth / 2])
-        plant.RegisterVisualGeometry(world, X_sand, Box(sx, sy, c.sand_depth), "sand_visual", list(c.sand_rgba))
+        X_sand = X_WBox @ RigidTransform([0.0, 0.0, ft + g + (c.sand_depth - g) / 2])
+        plant.RegisterVisualGeometry(world, X_sand, Box(sx - 2 * g, sy - 2 * g, c.sand_depth - g), "sand_visual", list(c.sand_rgba))
 
         size = self.plate_size(p)
         mass = c.plate_density * size[0] * size[1] * size[2]
