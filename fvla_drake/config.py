@@ -207,6 +207,12 @@ def default_cameras() -> list[CameraConfig]:
     return v1_cameras()
 
 
+def camera_record() -> dict[str, list[dict]]:
+    """What a dataset records as `fvla_cameras` (info.json): per task, the `dataclasses.asdict` of
+    each of its cameras (`task_cameras`), as the generator renders them."""
+    return {task: [dataclasses.asdict(c) for c in task_cameras(task)] for task in TASK_FRAMING}
+
+
 def cameras_from_dicts(records, source: str) -> list[CameraConfig]:
     """CameraConfigs from `dataclasses.asdict` records (a dataset's or checkpoint's `fvla_cameras`).
 

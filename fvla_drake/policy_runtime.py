@@ -28,6 +28,18 @@ class LoadedPolicy:
     def variant(self) -> str:
         return self.policy.config.variant
 
+    def cameras(self, task: str) -> list:
+        """The cameras this policy was trained with for `task`: its config's record of the
+        dataset's `fvla_cameras`, or benchmark v1's cameras for a checkpoint without one."""
+        from fvla_drake.config import cameras_from_dicts, v1_cameras
+        record = getattr(self.policy.config, "cameras", None)
+        if record is None:
+            return v1_cameras()
+        if task not in record:
+            raise ValueError(f"checkpoint {self.path}: its camera record has no task '{task}' "
+                             f"(recorded: {', '.join(sorted(record))})")
+        return cameras_from_dicts(record[task], f"checkpoint {self.path}, cameras of '{task}'")
+
     def make_system(self, task, station) -> PolicySystem:
         pose0 = station.model.ee_pose(np.asarray(station.config.initial_q))
         return PolicySystem(self.policy, task.prompt, pose0, station.config.initial_gripper_opening,

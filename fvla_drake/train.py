@@ -628,6 +628,9 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, command: list
     if not (cfg.data / "meta" / "info.json").is_file():
         raise TrainingError(f"--data {cfg.data}: not a dataset (no meta/info.json)")
     wanted = cfg.policy_config()
+    # The policy records the cameras its data was recorded with (None: v1's, see PolicyConfig.cameras).
+    cameras = json.loads((cfg.data / "meta" / "info.json").read_text()).get("fvla_cameras")
+    wanted = dataclasses.replace(wanted, cameras=cameras)
     fingerprint = dataset_fingerprint(cfg.data)
     step_dir, state = _resume_point(cfg, wanted, fingerprint)
     if info.is_main:

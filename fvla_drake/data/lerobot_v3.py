@@ -63,6 +63,7 @@ from fvla_drake.config import (
     FORCE_DIM,
     RATES,
     STATE_DIM,
+    camera_record,
 )
 from fvla_drake.data.episode import Episode
 from fvla_drake.data.video import VideoConfig, encode_video, video_info
@@ -765,6 +766,7 @@ class LeRobotV3Writer:
             "data_path": DATA_PATH,
             "video_path": VIDEO_PATH,
             "features": spec.features(),
+            "fvla_cameras": camera_record(),
         }
         atomic_write_bytes(self.root / INFO_PATH, _json_bytes(info))
         self._write_checksums(checksums)

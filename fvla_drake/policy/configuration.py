@@ -101,6 +101,10 @@ class PolicyConfig:
 
     # --- the data contract (fvla_drake/config.py, docs/conventions.md) -------------------
     camera_names: tuple[str, ...] = CAMERA_NAMES
+    cameras: dict[str, list[dict[str, Any]]] | None = None
+    """The cameras of the dataset trained on (its info.json's `fvla_cameras`: per task, the
+    `dataclasses.asdict` of each CameraConfig); None: benchmark v1's (`fvla_drake.config.v1_cameras`).
+    The closed loop runs the station with these cameras (`policy_runtime.LoadedPolicy.cameras`)."""
     image_size: int = 96
     """Square input resolution, px (conventions.md: the policy's resolution). Other sizes are
     resized bilinearly by the processor."""
@@ -422,6 +426,7 @@ class PolicyConfig:
 
 
 ADDED_FIELDS: dict[str, Any] = {
+    "cameras": None,
     "prompt_time_input": False,
     "prompt_time_scales_s": (4.0, 20.0),
     "transition_head_input": "pooled",

@@ -26,7 +26,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
-from fvla_drake.config import HOME_Q, RATES, ActionNoiseConfig, ControllerConfig, StationConfig
+from fvla_drake.config import HOME_Q, RATES, ActionNoiseConfig, ControllerConfig, StationConfig, task_cameras
 from fvla_drake.robot_model import RizonModel, inverse_kinematics
 from fvla_drake.station import Station, build_station
 from fvla_drake.systems.action_noise import ActionNoise
@@ -162,7 +162,8 @@ def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", pe
             `record` always do).
         html: record a Meshcat replay, written by `simulate_episode` (or `EpisodeSim.write_html`).
         record: keep one dataset frame per action step (`EpisodeResult.frames`).
-        station_config: the station scenario to start from (default `StationConfig()`).
+        station_config: the station scenario to start from (default `StationConfig()` with the
+            task's cameras, `task_cameras`, or a learned policy's own, `policy.cameras(task)`).
         time_limit_s: the trial's limit of simulated time (default: the task's).
         action_noise: with sigma > 0, an `ActionNoise` between the agent and the set-point
             interpolator (DART-style demonstrations): the arm executes the perturbed command, the
@@ -180,8 +181,13 @@ def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", pe
     task = get_task(task_name)
     instance = task.sample(seed, perturb)
     q0 = initial_configuration(task, instance)
-    base = station_config or StationConfig()
     learned = not isinstance(policy, str)
+    if station_config is not None:
+        base = station_config
+    elif learned and hasattr(policy, "cameras"):
+        base = StationConfig(cameras=policy.cameras(task_name))      # what the policy was trained with
+    else:
+        base = StationConfig(cameras=task_cameras(task_name))
     config = dataclasses.replace(
         base, cameras=(base.cameras if (cameras or record or learned) else []), initial_q=tuple(q0),
         initial_gripper_opening=task.gripper_opening, meshcat=html is not None,
