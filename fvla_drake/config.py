@@ -159,15 +159,17 @@ LEFT_BEARING = (0.04, 0.50, 0.36)
 RIGHT_BEARING = (0.44, -0.33, 0.36)
 """The same for the right camera."""
 
-TASK_FRAMING: dict[str, tuple[tuple[float, float, float], float, float]] = {
+TASK_FRAMING: dict[str, tuple] = {
     "press_bottle": ((0.56, -0.05, 0.08), 0.26, 0.45),
-    "clean_vase": ((0.695, -0.01, 0.19), 0.24, 0.50),
+    # The dirt band faces the robot: both cameras on the robot's side of the vase.
+    "clean_vase": ((0.695, -0.01, 0.19), 0.24, 0.50, ((-0.25, 0.5, 0.3), (-0.25, -0.5, 0.3))),
     "clean_board": ((0.56, -0.05, 0.06), 0.34, 0.50),
     "retrieve_plate": ((0.56, -0.05, 0.07), 0.26, 0.45),
-    "assemble_gears": ((0.55, -0.07, 0.02), 0.21, 0.40),
+    "assemble_gears": ((0.53, -0.09, 0.02), 0.17, 0.38),
 }
 """Benchmark v2's framing per task: (the point both static cameras look at, m; the width of
-the field they see there, m; their distance from it, m). Each covers the task's randomisation
+the field they see there, m; their distance from it, m[; the left and right cameras' bearings,
+default LEFT_BEARING, RIGHT_BEARING]). Each covers the task's randomisation
 range of its targets (docs/tasks.md, "Cameras"), as a real setup points its cameras at the
 task's work area."""
 
@@ -177,15 +179,17 @@ WRIST_FOV_DEG = 36.0
 fill about a quarter of it."""
 
 
-def framed_cameras(center, field_m: float, distance_m: float, size_px: int = 96) -> list[CameraConfig]:
-    """Static left/right cameras looking at `center` from v1's bearings at `distance_m`, with the
-    vertical field of view that spans `field_m` there, and the wrist camera (v1's, WRIST_FOV_DEG)."""
+def framed_cameras(center, field_m: float, distance_m: float, bearings=(LEFT_BEARING, RIGHT_BEARING),
+                   size_px: int = 96) -> list[CameraConfig]:
+    """Static left/right cameras looking at `center` from `bearings` (default v1's directions) at
+    `distance_m`, with the vertical field of view that spans `field_m` there, and the wrist camera
+    (v1's, WRIST_FOV_DEG)."""
     if not (field_m > 0 and distance_m > 0):
         raise ValueError(f"framing: field and distance must be positive, got {field_m}, {distance_m}")
     fov = math.degrees(2 * math.atan(field_m / 2 / distance_m))
     c = np.asarray(center, dtype=float)
     cams = []
-    for name, bearing in (("left", LEFT_BEARING), ("right", RIGHT_BEARING)):
+    for name, bearing in zip(("left", "right"), bearings):
         d = np.asarray(bearing) / np.linalg.norm(bearing)
         p = tuple(float(round(x, 4)) for x in c + distance_m * d)
         cams.append(CameraConfig(name=name, width=size_px, height=size_px, fov_y_deg=round(fov, 2), X_PC_xyz=p,

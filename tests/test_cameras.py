@@ -89,3 +89,57 @@ def test_duplicate_camera_names_are_rejected():
     cams[1].name = "left"
     with pytest.raises(ValueError, match="unique"):
         build_station(StationConfig(cameras=cams))
+
+
+# --- benchmark v2's cameras and the record a dataset and a checkpoint keep of them ----------
+
+def test_every_task_has_its_own_framing_at_the_dataset_resolution():
+    from fvla_drake.config import task_cameras, v1_cameras
+    from fvla_drake.tasks import TASK_NAMES
+    v1 = v1_cameras()
+    for task in TASK_NAMES:
+        cams = task_cameras(task)
+        assert [c.name for c in cams] == [c.name for c in v1]
+        assert {(c.width, c.height) for c in cams} == {(96, 96)}
+        assert cams[0] != v1[0] and cams[1] != v1[1], task
+    with pytest.raises(ValueError, match="no camera framing for task"):
+        task_cameras("no_such_task")
+
+
+def test_the_camera_record_round_trips_through_json():
+    import json
+
+    from fvla_drake.config import camera_record, cameras_from_dicts, task_cameras
+    record = json.loads(json.dumps(camera_record()))
+    assert cameras_from_dicts(record["assemble_gears"], "test") == task_cameras("assemble_gears")
+    with pytest.raises(ValueError, match="a camera record must be"):
+        cameras_from_dicts([{"name": "left", "zoom": 2}], "test")
+
+
+def test_a_loaded_policy_runs_with_the_cameras_it_was_trained_with(tmp_path):
+    import types
+
+    from fvla_drake.config import camera_record, task_cameras, v1_cameras
+    from fvla_drake.policy_runtime import LoadedPolicy
+
+    def loaded(record):
+        return LoadedPolicy(name="x", path=tmp_path, policy=types.SimpleNamespace(config=types.SimpleNamespace(cameras=record)))
+
+    assert loaded(None).cameras("press_bottle") == v1_cameras()            # a v1 checkpoint
+    assert loaded(camera_record()).cameras("press_bottle") == task_cameras("press_bottle")
+    with pytest.raises(ValueError, match="has no task 'press_bottle'"):
+        loaded({"clean_vase": camera_record()["clean_vase"]}).cameras("press_bottle")
+
+
+def test_the_cameras_render_from_their_own_scene_graph():
+    """The plant's SceneGraph has no renderer (its poses move at every physics step); the
+    cameras' SceneGraph is posed only through RenderPoses."""
+    from fvla_drake.systems.cameras import RENDER_SCENE_GRAPH, RENDERER_NAME
+    station = build_station(StationConfig())
+    assert not station.scene_graph.HasRenderer(RENDERER_NAME)
+    render = station.diagram.GetSubsystemByName(RENDER_SCENE_GRAPH)
+    assert render.HasRenderer(RENDERER_NAME)
+    for name in station.camera_names:
+        sensor = station.diagram.GetSubsystemByName(f"camera_{name}")
+        src = station.diagram.connection_map()[(sensor, sensor.query_object_input_port().get_index())]
+        assert src[0] is render
