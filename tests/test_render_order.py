@@ -2,12 +2,14 @@
 coplanar (the visual gaps), and a frame rendered from geometries registered in another order is
 the same bytes."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from pydrake.geometry import Box, Cylinder, Role
 
 import fvla_drake.systems.cameras as cameras
-from fvla_drake.config import StationConfig
+from fvla_drake.config import StationConfig, task_cameras
 from fvla_drake.tasks import TASK_NAMES
 from fvla_drake.tasks.runner import make_episode_sim
 
@@ -92,9 +94,14 @@ def test_no_two_perception_faces_are_coplanar(task):
         assert pairs == [], f"{task} seed {seed}: coplanar perception faces"
 
 
+SIZE_PX = 384
+"""The test renders the task's cameras at 4x their resolution: a tie covers more pixels."""
+
+
 def _first_frames(task, seed, reversed_copy, monkeypatch):
     monkeypatch.setattr(cameras, "REVERSED_COPY", reversed_copy)
-    sim = make_episode_sim(task, seed, cameras=True)
+    cams = [dataclasses.replace(c, width=SIZE_PX, height=SIZE_PX) for c in task_cameras(task)]
+    sim = make_episode_sim(task, seed, cameras=True, station_config=StationConfig(cameras=cams))
     ctx = sim.simulator.get_context()
     out = {}
     for name in sim.station.camera_names:
