@@ -164,7 +164,7 @@ TASK_FRAMING: dict[str, tuple] = {
     # The dirt band faces the robot: both cameras on the robot's side of the vase.
     "clean_vase": ((0.695, -0.01, 0.19), 0.24, 0.50, ((-0.25, 0.5, 0.3), (-0.25, -0.5, 0.3))),
     "clean_board": ((0.56, -0.05, 0.06), 0.34, 0.50),
-    "retrieve_plate": ((0.56, -0.05, 0.07), 0.26, 0.45),
+    "retrieve_plate": ((0.56, -0.05, 0.06), 0.40, 0.50),
     "assemble_gears": ((0.53, -0.09, 0.02), 0.17, 0.38),
 }
 """Benchmark v2's framing per task: (the point both static cameras look at, m; the width of
