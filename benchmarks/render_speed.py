@@ -7,7 +7,9 @@ optionally a recorded episode's wall time against another checkout (the v1 code)
 - model: one ForceVLA2 training step at batch 32 (forward, backward, AdamW) with `image_size`
   set to each size (the policy's own resolution; the processor resizes the stored images).
 - episodes (with `--compare PATH`): `run_episode(task, seed, record=True)` of every task, each in
-  its own process, alternating PATH's code and this checkout's, seconds of wall time.
+  its own process, alternating PATH's code and this checkout's: seconds of the process's CPU time
+  (`time.process_time()`, every thread; on a shared machine wall time follows the load), wall
+  time beside it.
 
 Prints a summary, then JSON on the last line (with the CPU's name).
 
@@ -94,14 +96,17 @@ def train_step_s(size: int, repeats: int) -> float:
 
 
 EPISODE = ("import time; from fvla_drake.tasks.runner import run_episode; t0 = time.perf_counter(); "
-           "run_episode({task!r}, {seed}, record=True); print(time.perf_counter() - t0)")
+           "c0 = time.process_time(); run_episode({task!r}, {seed}, record=True); "
+           "print(time.process_time() - c0, time.perf_counter() - t0)")
 
 
-def episode_s(code: Path, task: str, seed: int) -> float:
+def episode_s(code: Path, task: str, seed: int) -> tuple[float, float]:
+    """(CPU s, wall s) of one recorded episode run with `code` on PYTHONPATH."""
     env = {**os.environ, "PYTHONPATH": str(code), "OMP_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-c", EPISODE.format(task=task, seed=seed)], env=env, check=True,
                          capture_output=True, text=True).stdout
-    return float(out.strip().splitlines()[-1])
+    cpu, wall = out.strip().splitlines()[-1].split()
+    return float(cpu), float(wall)
 
 
 def main(argv=None) -> dict:
@@ -127,13 +132,15 @@ def main(argv=None) -> dict:
         here = Path(__file__).resolve().parents[1]
         rows = {}
         for task in TASK_NAMES:
-            a, b = episode_s(args.compare, task, args.seed), episode_s(here, task, args.seed)
-            rows[task] = {"compare_s": round(a, 2), "this_s": round(b, 2)}
-            print(f"{task}: {args.compare} {a:.1f} s, this checkout {b:.1f} s", flush=True)
-        total_a = sum(r["compare_s"] for r in rows.values())
-        total_b = sum(r["this_s"] for r in rows.values())
+            (a, aw), (b, bw) = episode_s(args.compare, task, args.seed), episode_s(here, task, args.seed)
+            rows[task] = {"compare_cpu_s": round(a, 2), "this_cpu_s": round(b, 2),
+                          "compare_wall_s": round(aw, 2), "this_wall_s": round(bw, 2)}
+            print(f"{task}: {args.compare} {a:.1f} s CPU ({aw:.1f} wall), this checkout {b:.1f} s CPU ({bw:.1f} wall)",
+                  flush=True)
+        total_a = sum(r["compare_cpu_s"] for r in rows.values())
+        total_b = sum(r["this_cpu_s"] for r in rows.values())
         result["episodes"] = {"seed": args.seed, "compare": str(args.compare), "per_task": rows,
-                              "total_compare_s": round(total_a, 2), "total_this_s": round(total_b, 2),
+                              "total_compare_cpu_s": round(total_a, 2), "total_this_cpu_s": round(total_b, 2),
                               "change": round(total_b / total_a - 1, 3)}
     print(json.dumps(result))
     return result
