@@ -42,7 +42,6 @@ def cpu_name() -> str:
 def render_ms(task: str, size: int, frames: int) -> float:
     import dataclasses
 
-
     from fvla_drake.config import StationConfig, task_cameras
     from fvla_drake.tasks.runner import make_episode_sim
     cams = [dataclasses.replace(c, width=size, height=size) for c in task_cameras(task)]
