@@ -85,7 +85,7 @@ def test_markers_are_a_scene_graph_source_with_illustration_and_perception_roles
     poses = markers.GetOutputPort("geometry_pose").Eval(markers.GetMyContextFromRoot(sim.get_context()))
     for i, fid in enumerate(markers.frame_ids):
         X = poses.value(fid)
-        np.testing.assert_allclose(X.translation(), P_WM[i] + [0, 0, CFG.lift_m], atol=1e-12)
+        np.testing.assert_allclose(X.translation(), P_WM[i] + [0, 0, CFG.lift_m + i * CFG.lift_step_m], atol=1e-12)
         np.testing.assert_allclose(X.rotation().matrix()[:, 2], [0, 0, 1], atol=1e-12)
 
 
@@ -123,7 +123,7 @@ def test_wiped_markers_vanish_from_the_camera_and_the_scene_graph_poses():
     poses = markers.GetOutputPort("geometry_pose").Eval(ctx)
     for i, fid in enumerate(markers.frame_ids):
         z = poses.value(fid).translation()[2]
-        assert (z < -5.0) if UNDER[i] else z == pytest.approx(BOARD_TOP + CFG.lift_m)
+        assert (z < -5.0) if UNDER[i] else z == pytest.approx(BOARD_TOP + CFG.lift_m + i * CFG.lift_step_m)
     plant.SetFreeBodyPose(plant_ctx, wiper, away)
     plant.SetFreeBodySpatialVelocity(plant_ctx, wiper, SpatialVelocity(np.zeros(6)))
     sim.AdvanceTo(0.31)                                      # camera sample at 0.3 s
