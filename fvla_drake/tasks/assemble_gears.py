@@ -198,8 +198,12 @@ class AssembleGears(Task):
             plant.RegisterVisualGeometry(body, X, tooth, f"{name}_tooth_{k}", rgba)
 
     def add_systems(self, builder, parts, instance):
+        self.apply_collision_filters(parts.plant, parts.scene_graph, parts.robot, instance)
+
+    def apply_collision_filters(self, plant, scene_graph, robot, instance):
+        """The gear's outer disc never meets the shaft or its key (only the bore does)."""
         from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
-        parts.scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeBetween(
+        scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeBetween(
             GeometrySet(instance.extras["gear_disc_ids"]), GeometrySet(instance.extras["shaft_ids"])))
 
     # --- judging ----------------------------------------------------------------------------

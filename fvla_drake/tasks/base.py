@@ -101,12 +101,34 @@ class Task(abc.ABC):
     """Initial finger opening, m."""
 
     # --- the trial ----------------------------------------------------------------------
+    max_draws: ClassVar[int] = 100
+    """`sample` gives up after this many draws that all start with an object inside another."""
+
     def sample(self, seed: int, perturbation: str | None = None) -> TaskInstance:
+        """The seed's instance: `draw` from the seed's own generator, redrawn from the same
+        generator (the next draw of the stream) while the instance starts with an object inside
+        another (`fvla_drake.tasks.scene_check`: a signed-distance query on the plant as
+        `add_objects` builds it). A seed whose first draw is free gives that draw.
+
+        Raises:
+            ValueError: an unknown perturbation, or `max_draws` draws in a row that all penetrate
+                (the message names the task, the seed and the last draw's deepest pair).
+        """
         if perturbation is not None and perturbation not in self.perturbations:
             raise ValueError(f"task '{self.name}' has no perturbation '{perturbation}'; "
                              f"it has: {', '.join(self.perturbations) or 'none'}")
+        from fvla_drake.tasks.scene_check import penetration_check
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), _stable_hash(self.name)]))
-        return TaskInstance(seed=int(seed), params=self.draw(rng), perturbation=perturbation)
+        check = penetration_check(self)
+        found = []
+        for _ in range(self.max_draws):
+            instance = TaskInstance(seed=int(seed), params=self.draw(rng), perturbation=perturbation)
+            found = check.penetrations(instance)
+            if not found:
+                return instance
+        raise ValueError(f"task '{self.name}' seed {int(seed)}: every one of {self.max_draws} draws starts with an "
+                         f"object inside another (the last: {found[0]}); widen the task's ranges or move its "
+                         "objects apart in its config")
 
     @abc.abstractmethod
     def draw(self, rng: np.random.Generator) -> dict[str, Any]:
@@ -121,7 +143,13 @@ class Task(abc.ABC):
         """Adds the task's models to the plant before it is finalised."""
 
     def add_systems(self, builder, parts, instance: TaskInstance) -> None:
-        """Adds task-side systems (markers, drag, perturbation drivers) to the station."""
+        """Adds task-side systems (markers, drag, perturbation drivers) to the station. A task
+        with collision filters applies them here with `apply_collision_filters`."""
+
+    def apply_collision_filters(self, plant, scene_graph, robot, instance: TaskInstance) -> None:
+        """Excludes the collision pairs the task never lets touch (default: none), on a finalised
+        plant built with `add_objects(instance)`. The station (`add_systems`) and the initial
+        penetration check (fvla_drake/tasks/scene_check.py) both apply them."""
 
     def set_initial_state(self, plant, plant_context, instance: TaskInstance) -> None:
         """Sets the objects' initial positions in a plant context (default: nothing)."""

@@ -352,10 +352,14 @@ class CleanBoard(Task):
         add_sponge(plant, self.sponge)
 
     def add_systems(self, builder, parts, instance):
-        exclude_sponge_robot_collisions(parts.plant, parts.scene_graph, parts.robot)
+        self.apply_collision_filters(parts.plant, parts.scene_graph, parts.robot, instance)
         p_BM = self.marker_positions(instance.params)
         n_BM = np.tile([0.0, 0.0, 1.0], (len(p_BM), 1))
         add_dirt_markers(builder, parts, parts.plant.GetBodyByName("board"), p_BM, n_BM, self.cfg.markers, self.sponge)
+
+    def apply_collision_filters(self, plant, scene_graph, robot, instance):
+        """The sponge never collides with the hand that holds it."""
+        exclude_sponge_robot_collisions(plant, scene_graph, robot)
 
     def make_monitor(self, station, instance):
         c = self.cfg

@@ -295,17 +295,21 @@ class CleanVase(Task):
 
     def add_systems(self, builder, parts, instance):
         plant = parts.plant
-        exclude_sponge_robot_collisions(plant, parts.scene_graph, parts.robot)
-        # The vase stands in the table on its rocker (its tilted foot's rim dips into the top).
-        vase = GeometrySet(plant.GetCollisionGeometriesForBody(plant.GetBodyByName("vase")))
-        world = GeometrySet(plant.GetCollisionGeometriesForBody(plant.world_body()))
-        parts.scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeBetween(vase, world))
+        self.apply_collision_filters(plant, parts.scene_graph, parts.robot, instance)
         p_VM, n_VM = self.marker_geometry(instance.params)
         markers = add_dirt_markers(builder, parts, plant.GetBodyByName("vase"), p_VM, n_VM, self.cfg.markers, self.sponge)
         rocker = builder.AddNamedSystem("vase_rocker_driver", VaseRocker(self.cfg, instance))
         builder.Connect(markers.GetOutputPort("wipe_force"), rocker.get_input_port())
         builder.Connect(rocker.get_output_port(), plant.get_desired_state_input_port(plant.GetModelInstanceByName("vase")))
         parts.extras["vase_rocker"] = rocker
+
+    def apply_collision_filters(self, plant, scene_graph, robot, instance):
+        """The sponge never collides with the hand; the vase stands in the table on its rocker
+        (its tilted foot's rim dips into the top)."""
+        exclude_sponge_robot_collisions(plant, scene_graph, robot)
+        vase = GeometrySet(plant.GetCollisionGeometriesForBody(plant.GetBodyByName("vase")))
+        world = GeometrySet(plant.GetCollisionGeometriesForBody(plant.world_body()))
+        scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeBetween(vase, world))
 
     def make_monitor(self, station, instance):
         c = self.cfg

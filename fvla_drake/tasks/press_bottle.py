@@ -184,14 +184,17 @@ class PressBottle(Task):
     def add_systems(self, builder, parts, instance):
         plant = parts.plant
         model = plant.GetModelInstanceByName("bottle")
-        # The stand is held (and dropped) by its drive, through the table top: no table contact.
-        stand = GeometrySet(plant.GetCollisionGeometriesForBody(plant.GetBodyByName("bottle_body")))
-        world = GeometrySet(plant.GetCollisionGeometriesForBody(plant.world_body()))
-        parts.scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeBetween(stand, world))
+        self.apply_collision_filters(plant, parts.scene_graph, parts.robot, instance)
         driver = builder.AddNamedSystem("bottle_stand_driver", StandDriver(plant, self.cfg, instance))
         builder.Connect(plant.get_body_poses_output_port(), driver.get_input_port())
         builder.Connect(driver.get_output_port(), plant.get_desired_state_input_port(model))
         parts.extras["stand_driver"] = driver
+
+    def apply_collision_filters(self, plant, scene_graph, robot, instance):
+        """The stand is held (and dropped) by its drive, through the table top: no table contact."""
+        stand = GeometrySet(plant.GetCollisionGeometriesForBody(plant.GetBodyByName("bottle_body")))
+        world = GeometrySet(plant.GetCollisionGeometriesForBody(plant.world_body()))
+        scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeBetween(stand, world))
 
     def make_monitor(self, station, instance):
         return PressBottleMonitor(station.plant, self.cfg, instance)
