@@ -205,21 +205,45 @@ class ActionNoiseConfig:
     "DART: Noise Injection for Robust Imitation Learning"): the dataset records the clean
     command and the perturbed state, so the demonstrations show the correction back from a
     slightly wrong place, the states a learned policy reaches by its own errors. Off (sigma 0)
-    in the reference dataset; `ActionNoise` (fvla_drake/systems/action_noise.py) applies it."""
+    in the reference dataset; `ActionNoise` (fvla_drake/systems/action_noise.py) applies it.
+
+    Two time structures (`mode`):
+    - "held" (default): a constant horizontal offset, drawn when a free-space transfer starts
+      (and again at `hold_rate_hz` while one runs without an offset), held for a drawn duration,
+      then released at once: the arm, `sigma_m`-ish off its target for most of a second, is
+      brought back by the demonstrator's own command. Released too, immediately, when the
+      transfer ends (a descent, a guarded move, a grasp or any force axis), so contacts and
+      grasps run on the clean command. Frames during a hold read "the arm is 12 mm off, the
+      action says where it should be".
+    - "ou": an Ornstein-Uhlenbeck offset of stationary std `sigma_m` and correlation time
+      `tau_s` during transfers, decaying with `decay_tau_s` otherwise (v1's noise).
+    """
 
     sigma_m: float = 0.0
-    """Stationary standard deviation of the horizontal offset, m, per axis (0: off)."""
+    """Scale of the horizontal offset, m (0: off). "ou": the stationary standard deviation per
+    axis; "held": the offset's norm is drawn uniformly in `hold_norm_range` times this."""
+    mode: str = "held"
+    """"held" or "ou" (see the class docstring)."""
     tau_s: float = 0.6
-    """Correlation time of the offset while it is active, s (an Ornstein-Uhlenbeck process)."""
+    """"ou": correlation time of the offset while it is active, s."""
     decay_tau_s: float = 0.15
-    """Time constant with which the offset decays while inactive, s: the demonstrator's holds,
-    grasps and contacts run on the clean command within a few tenths of a second."""
+    """"ou": time constant with which the offset decays while inactive, s: the demonstrator's
+    holds, grasps and contacts run on the clean command within a few tenths of a second."""
     min_speed_m_s: float = 0.05
     """The offset is active only while the commanded position moves horizontally at least this
     fast: transfers between places. Vertical descents onto an object, the guarded approaches
-    (0.02 m/s) and holds run on the decaying offset, so grasps and contacts stay clean."""
+    (0.02 m/s) and holds run without it ("held": released; "ou": decaying), so grasps and
+    contacts stay clean."""
     max_offset_m: float = 0.03
     """Bound on the offset's norm, m."""
+    hold_norm_range: tuple[float, float] = (0.5, 1.5)
+    """"held": the offset's norm, uniform in this times `sigma_m` (12 mm: 6-18 mm), its
+    direction uniform."""
+    hold_duration_range_s: tuple[float, float] = (0.4, 1.2)
+    """"held": how long an offset is held, uniform, s (a transfer lasts 1-3 s)."""
+    hold_rate_hz: float = 0.5
+    """"held": while a transfer runs with no offset (after a release), a new hold starts with
+    this rate (per second); every transfer starts with one."""
     seed: int = 0
     """Seeds the noise: step k draws from Generator([seed, k])."""
 

@@ -50,7 +50,8 @@ def moving(t, speed=0.1, **kw):
     return action([x, 0.0, 0.2], **kw)
 
 
-CFG = ActionNoiseConfig(sigma_m=0.01, seed=3)
+CFG = ActionNoiseConfig(sigma_m=0.01, seed=3, mode="ou")
+HELD = ActionNoiseConfig(sigma_m=0.012, seed=3)
 
 
 def test_a_free_space_transfer_is_offset_horizontally_only():
@@ -64,16 +65,17 @@ def test_a_free_space_transfer_is_offset_horizontally_only():
 def test_the_noise_is_a_function_of_its_seed():
     a, _ = run(moving, CFG, duration=5.0)
     b, _ = run(moving, CFG, duration=5.0)
-    c, _ = run(moving, ActionNoiseConfig(sigma_m=0.01, seed=4), duration=5.0)
+    c, _ = run(moving, ActionNoiseConfig(sigma_m=0.01, seed=4, mode="ou"), duration=5.0)
     assert np.array_equal(a, b) and not np.allclose(a, c)
 
 
+@pytest.mark.parametrize("config", [CFG, HELD], ids=["ou", "held"])
 @pytest.mark.parametrize("case", ["holding_still", "force_controlled", "descending"])
-def test_holds_contacts_and_descents_run_on_the_clean_command(case):
+def test_holds_contacts_and_descents_run_on_the_clean_command(case, config):
     fn = {"holding_still": lambda t: action([0.5, 0.0, 0.2]),
           "force_controlled": lambda t: moving(t, force_z=-10.0),
           "descending": lambda t: action([0.5, 0.0, 0.3 - 0.05 * t])}[case]
-    out, inp = run(fn, CFG, duration=4.0)
+    out, inp = run(fn, config, duration=4.0)
     assert np.allclose(out, inp)
 
 
@@ -85,9 +87,48 @@ def test_the_offset_decays_once_the_transfer_stops():
     assert offset[-1] < 2e-4                                     # and back on the clean command 1 s after
 
 
-def test_a_gripper_change_stops_the_noise():
-    out, inp = run(lambda t: moving(t, gripper=0.078 if int(t * 10) % 2 else 0.0), CFG, duration=4.0)
+@pytest.mark.parametrize("config", [CFG, HELD], ids=["ou", "held"])
+def test_a_gripper_change_stops_the_noise(config):
+    out, inp = run(lambda t: moving(t, gripper=0.078 if int(t * 10) % 2 else 0.0), config, duration=4.0)
     assert np.allclose(out, inp)
+
+
+def test_a_held_offset_is_constant_then_released_to_the_clean_command():
+    out, inp = run(moving, HELD, duration=20.0)
+    offset = out[:, :2] - inp[:, :2]
+    norm = np.linalg.norm(offset, axis=1)
+    assert np.all(out[:, 2:] == inp[:, 2:])
+    lo, hi = HELD.hold_norm_range
+    on = norm > 0
+    assert on[1] or on[2]                                        # a transfer starts with a hold
+    assert np.all((norm[on] >= lo * HELD.sigma_m - 1e-12) & (norm[on] <= hi * HELD.sigma_m + 1e-12))
+    # piecewise constant: each run of non-zero samples holds one value, for at most the longest hold
+    runs, start = [], None
+    for k in range(len(norm) + 1):
+        if k < len(norm) and on[k] and start is None:
+            start = k
+        elif (k == len(norm) or not on[k] or np.any(offset[k] != offset[start])) and start is not None:
+            runs.append((start, k))
+            start = k if k < len(norm) and on[k] else None
+    assert len(runs) >= 3 and 0.3 < on.mean() < 0.9
+    for a, b in runs:
+        assert np.all(offset[a:b] == offset[a])
+        assert (b - a) * 0.1 <= HELD.hold_duration_range_s[1] + 0.1 + 1e-9
+
+
+def test_a_held_offset_is_released_at_once_when_the_transfer_stops():
+    stop = 1.0                                                   # inside the first hold (>= 0.4 s)
+    out, inp = run(lambda t: moving(min(t, stop)), HELD, duration=3.0)
+    norm = np.linalg.norm(out[:, :2] - inp[:, :2], axis=1)
+    assert norm[: int(stop / 0.1) - 2].max() > 0.005
+    assert np.all(norm[int(stop / 0.1) + 1:] == 0.0)
+
+
+def test_held_noise_is_a_function_of_its_seed():
+    a, _ = run(moving, HELD, duration=6.0)
+    b, _ = run(moving, HELD, duration=6.0)
+    c, _ = run(moving, ActionNoiseConfig(sigma_m=0.012, seed=4), duration=6.0)
+    assert np.array_equal(a, b) and not np.allclose(a, c)
 
 
 def test_bad_settings_are_named():
@@ -97,3 +138,7 @@ def test_bad_settings_are_named():
         ActionNoise(ActionNoiseConfig(sigma_m=0.01, tau_s=0.0))
     with pytest.raises(ValueError, match="seed"):
         ActionNoise(ActionNoiseConfig(sigma_m=0.01, seed=-1))
+    with pytest.raises(ValueError, match="mode must be one of held, ou"):
+        ActionNoise(ActionNoiseConfig(sigma_m=0.01, mode="white"))
+    with pytest.raises(ValueError, match="hold_duration_range_s"):
+        ActionNoise(ActionNoiseConfig(sigma_m=0.01, hold_duration_range_s=(0.0, 1.0)))

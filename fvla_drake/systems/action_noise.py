@@ -10,8 +10,11 @@ from pydrake.systems.framework import LeafSystem
 from fvla_drake.config import RATES, ActionNoiseConfig, ControllerConfig
 
 
+NOISE_MODES = ("held", "ou")
+
+
 class ActionNoise(LeafSystem):
-    """Adds a smooth random horizontal offset to the pose target of an absolute hybrid action.
+    """Adds a random horizontal offset to the pose target of an absolute hybrid action.
 
     @system
     name: ActionNoise
@@ -25,12 +28,17 @@ class ActionNoise(LeafSystem):
 
     Rate: the offset is a discrete state updated at the action rate (10 Hz) at `offset_s`
     (between the demonstrator's step and the interpolator's sample); the output is the input
-    plus the held offset (direct feedthrough). While the action is a free-space move (no force
-    axis: every |target force| below the controller's axis threshold; the commanded position
-    moving horizontally at least `min_speed_m_s`; the gripper command unchanged) the offset follows an
-    Ornstein-Uhlenbeck process of stationary std `sigma_m` and correlation time `tau_s`;
-    otherwise it decays with `decay_tau_s`. Its norm is clipped to `max_offset_m`. Step k's
-    normal draw comes from numpy Generator([seed, k]), so a trial is a function of its seed.
+    plus the held offset (direct feedthrough). The offset is active while the action is a
+    free-space transfer (no force axis: every |target force| below the controller's axis
+    threshold; the commanded position moving horizontally at least `min_speed_m_s`; the gripper
+    command unchanged). Mode "held": a transfer's first active step draws an offset (norm uniform
+    in `hold_norm_range` x `sigma_m`, direction uniform) and a hold time; the offset stays
+    constant until that time has passed or the transfer ends, then is released to zero at once;
+    while a transfer runs with none, a new one starts with probability `hold_rate_hz` x dt per
+    step. Mode "ou": an Ornstein-Uhlenbeck process of stationary std `sigma_m` and correlation
+    time `tau_s` while active, decaying with `decay_tau_s` otherwise. The norm is clipped to
+    `max_offset_m`. Step k's draws come from numpy Generator([seed, k]), so a trial is a function
+    of its seed.
 
     The recorder of a demonstration reads the demonstrator's clean action, not this output:
     the dataset's action labels are the expert's command, its states the perturbed motion.
@@ -39,16 +47,14 @@ class ActionNoise(LeafSystem):
     def __init__(self, config: ActionNoiseConfig, rate_hz: float = RATES.frame_hz, offset_s: float = 1.5e-3,
                  force_threshold_N: float = ControllerConfig().force_axis_threshold_N):
         super().__init__()
-        if not (config.sigma_m >= 0 and config.tau_s > 0 and config.decay_tau_s > 0 and config.max_offset_m >= 0
-                and config.seed >= 0):
-            raise ValueError(f"ActionNoise: sigma_m, max_offset_m and seed must be >= 0 and the time constants > 0, "
-                             f"got {config}")
+        check_config(config)
         self._cfg = config
         self._dt = 1.0 / rate_hz
         self._force_threshold = float(force_threshold_N)
         self._in = self.DeclareVectorInputPort("action", 14)
-        # [offset x, offset y, previous commanded p (3), previous gripper, have previous]
-        self._state = self.DeclareDiscreteState(np.zeros(7))
+        # [offset x, offset y, previous commanded p (3), previous gripper, have previous,
+        #  hold time left (s), active at the previous step]
+        self._state = self.DeclareDiscreteState(np.zeros(9))
         self.DeclareVectorOutputPort("action", 14, self._output)
         self.DeclareVectorOutputPort("offset", 2, lambda c, o: o.SetFromVector(c.get_discrete_state(self._state).get_value()[:2]),
                                      {self.discrete_state_ticket(self._state)})
@@ -70,13 +76,17 @@ class ActionNoise(LeafSystem):
         x = context.get_discrete_state(self._state).get_value().copy()
         action = np.asarray(self._in.Eval(context), dtype=float)
         delta = x[:2]
-        if x[6] > 0 and c.sigma_m > 0 and self.active(action, x[2:5], x[5]):
-            a = math.exp(-self._dt / c.tau_s)
-            k = int(round(context.get_time() / self._dt))
-            draw = np.random.default_rng([int(c.seed), k]).standard_normal(2)
-            delta = a * delta + c.sigma_m * math.sqrt(1.0 - a * a) * draw
+        active = bool(x[6] > 0 and c.sigma_m > 0 and self.active(action, x[2:5], x[5]))
+        k = int(round(context.get_time() / self._dt))
+        if c.mode == "ou":
+            if active:
+                a = math.exp(-self._dt / c.tau_s)
+                draw = np.random.default_rng([int(c.seed), k]).standard_normal(2)
+                delta = a * delta + c.sigma_m * math.sqrt(1.0 - a * a) * draw
+            else:
+                delta = math.exp(-self._dt / c.decay_tau_s) * delta
         else:
-            delta = math.exp(-self._dt / c.decay_tau_s) * delta
+            delta, x[7] = self._held(delta, float(x[7]), active, bool(x[8] > 0), k)
         norm = float(np.linalg.norm(delta))
         if norm > c.max_offset_m:
             delta = delta * (c.max_offset_m / norm)
@@ -84,4 +94,38 @@ class ActionNoise(LeafSystem):
         x[2:5] = action[:3]
         x[5] = action[13]
         x[6] = 1.0
+        x[8] = 1.0 if active else 0.0
         state.get_mutable_vector(self._state).set_value(x)
+
+    def _held(self, delta: np.ndarray, left_s: float, active: bool, was_active: bool, k: int):
+        """One step of the held offset: (offset, hold time left)."""
+        c = self._cfg
+        if not active:
+            return np.zeros(2), 0.0                       # the transfer ended: released at once
+        if left_s > 0:
+            left_s -= self._dt
+            return (delta, left_s) if left_s > 1e-9 else (np.zeros(2), 0.0)
+        rng = np.random.default_rng([int(c.seed), k, 1])
+        u = rng.random(4)
+        if was_active and u[0] >= c.hold_rate_hz * self._dt:
+            return np.zeros(2), 0.0                       # no new hold this step
+        lo, hi = c.hold_norm_range
+        norm = c.sigma_m * (lo + (hi - lo) * u[1])
+        angle = 2.0 * math.pi * u[2]
+        d0, d1 = c.hold_duration_range_s
+        return norm * np.array([math.cos(angle), math.sin(angle)]), d0 + (d1 - d0) * u[3]
+
+
+def check_config(config: ActionNoiseConfig) -> None:
+    """Raises ValueError naming the bad field of an ActionNoiseConfig."""
+    c = config
+    if c.mode not in NOISE_MODES:
+        raise ValueError(f"ActionNoise: mode must be one of {', '.join(NOISE_MODES)}, got '{c.mode}'")
+    if not (c.sigma_m >= 0 and c.tau_s > 0 and c.decay_tau_s > 0 and c.max_offset_m >= 0 and c.seed >= 0):
+        raise ValueError(f"ActionNoise: sigma_m, max_offset_m and seed must be >= 0 and the time constants > 0, "
+                         f"got {c}")
+    lo, hi = c.hold_norm_range
+    d0, d1 = c.hold_duration_range_s
+    if not (0 <= lo <= hi and 0 < d0 <= d1 and c.hold_rate_hz >= 0):
+        raise ValueError(f"ActionNoise: hold_norm_range must be 0 <= lo <= hi, hold_duration_range_s 0 < lo <= hi "
+                         f"and hold_rate_hz >= 0, got {c.hold_norm_range}, {c.hold_duration_range_s}, {c.hold_rate_hz}")
