@@ -142,3 +142,43 @@ def test_bad_settings_are_named():
         ActionNoise(ActionNoiseConfig(sigma_m=0.01, mode="white"))
     with pytest.raises(ValueError, match="hold_duration_range_s"):
         ActionNoise(ActionNoiseConfig(sigma_m=0.01, hold_duration_range_s=(0.0, 1.0)))
+
+
+# --- the share of corrective episodes (fvla_drake.data.generate) ------------------------------
+def test_the_corrective_choice_is_a_function_of_the_seed_with_the_share_asked():
+    from fvla_drake.data.generate import is_corrective
+    seeds = range(500_000, 502_000)
+    picks = [is_corrective(s, 0.5) for s in seeds]
+    assert picks == [is_corrective(s, 0.5) for s in seeds]
+    assert 0.45 < np.mean(picks) < 0.55
+    assert not any(is_corrective(s, 0.0) for s in seeds) and all(is_corrective(s, 1.0) for s in seeds)
+
+
+def test_an_episode_job_perturbs_only_its_share_and_says_so():
+    from fvla_drake.data.generate import EpisodeJob, GenerationConfig, _noise_metadata, is_corrective
+    job = EpisodeJob("/tmp/x", "assemble_gears", 4, 0, 2, 500_000, 5, 0.012, 0.5)
+    for seed in range(500_000, 500_020):
+        noise, meta = job.noise_for(seed), _noise_metadata(job, seed)
+        assert (noise is not None) == is_corrective(seed, 0.5) == bool(meta["corrective"])
+        assert meta["action_noise_m"] == (0.012 if noise is not None else 0.0)
+        if noise is not None:
+            assert noise.sigma_m == 0.012 and noise.seed == seed and noise.mode == "held"
+    clean = EpisodeJob("/tmp/x", "assemble_gears", 4, 0, 2, 0, 5)
+    assert clean.noise_for(3) is None and _noise_metadata(clean, 3) == {}
+    everyone = EpisodeJob("/tmp/x", "assemble_gears", 4, 0, 2, 0, 5, 0.01)
+    assert everyone.noise_for(3) is not None and _noise_metadata(everyone, 3) == {"action_noise_m": 0.01}
+    assert "corrective_share" not in GenerationConfig(("press_bottle",), 2, 0).to_json()
+    assert GenerationConfig(("press_bottle",), 2, 0, 0.012, 0.5).to_json()["corrective_share"] == 0.5
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--corrective-share", "0.5"], "--corrective-share needs --action-noise"),
+    (["--action-noise", "0.01", "--corrective-share", "1.5"], r"--corrective-share must be a number in \[0, 1\]"),
+])
+def test_a_bad_corrective_share_is_named(argv, message, tmp_path, capsys):
+    from fvla_drake.data.generate import main
+    with pytest.raises(SystemExit) as exc:
+        main(["--tasks", "press_bottle", "--episodes-per-task", "1", "--out", str(tmp_path / "d"), *argv])
+    assert exc.value.code == 2
+    import re
+    assert re.search(message, capsys.readouterr().err)

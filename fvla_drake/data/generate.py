@@ -1,7 +1,8 @@
 """Record the dataset from the scripted demonstrators, in parallel, resumably (issue 5).
 
     python -m fvla_drake.data.generate --tasks all|name[,name] --episodes-per-task N --out DIR
-        [--seed S] [--workers K] [--resume] [--max-tries T] [--action-noise SIGMA_M] [--no-progress]
+        [--seed S] [--workers K] [--resume] [--max-tries T] [--action-noise SIGMA_M]
+        [--corrective-share F] [--no-progress]
 
 Each episode is one trial of a task's scripted hybrid force-position demonstrator
 (`fvla_drake.tasks.runner.run_episode(task, seed, policy="expert", record=True)`), converted to
@@ -25,7 +26,11 @@ smooth random horizontal offset during free-space transfers, the episode records
 command and the perturbed state, so its delta actions show the way back. The noise of a trial
 is seeded by the trial's seed; the setting is part of `.fvla/generate.json` and of each
 episode's metadata. Demonstrations that fail under the noise are retried on the next seed, as
-any failure is.
+any failure is. Its time structure is `ActionNoiseConfig`'s default mode ("held": an offset
+held for most of a second, then released, so the clean command brings the arm back).
+`--corrective-share F` perturbs only that share of the episodes: each trial's seed decides
+(`is_corrective(seed, F)`), and every episode's metadata then says `corrective` (1/0) and its
+`action_noise_m` (0 for a clean one), so analysis can split them.
 
 Parallelism. A pool of K worker processes ("spawn" start method: pydrake and fork do not mix)
 each simulate, convert and stage whole episodes under pre-assigned episode indices
@@ -406,6 +411,17 @@ class EpisodeJob:
     max_tries: int
     action_noise_m: float = 0.0
     """DART-style noise on the executed motion (ActionNoiseConfig.sigma_m, m; 0: off)."""
+    corrective_share: float | None = None
+    """With noise on: the share of perturbed episodes, each trial's seed deciding (None: all,
+    and the metadata as before the option existed)."""
+
+    def noise_for(self, seed: int) -> ActionNoiseConfig | None:
+        """The noise of the trial on `seed` (None: a clean trial)."""
+        if self.action_noise_m <= 0:
+            return None
+        if self.corrective_share is not None and not is_corrective(seed, self.corrective_share):
+            return None
+        return ActionNoiseConfig(sigma_m=self.action_noise_m, seed=seed)
 
     @property
     def episode_index(self) -> int:
@@ -414,6 +430,16 @@ class EpisodeJob:
     @property
     def seeds(self) -> list[int]:
         return candidate_seeds(self.base_seed, self.episode_in_task, self.episodes_per_task, self.max_tries)
+
+
+CORRECTIVE_STREAM = 0x5EED_C0DE
+"""Mixed into a seed for the corrective-or-clean choice (a stream of its own: no task draws it)."""
+
+
+def is_corrective(seed: int, share: float) -> bool:
+    """Whether the trial on `seed` is perturbed when a `share` of the episodes is: a uniform
+    number drawn from (seed, CORRECTIVE_STREAM) below `share`."""
+    return bool(np.random.default_rng([int(seed), CORRECTIVE_STREAM]).random() < share)
 
 
 def entry_path(root: Path, episode_index: int) -> Path:
@@ -452,7 +478,7 @@ def generate_episode(job: EpisodeJob) -> dict[str, Any]:
     sim_wall = 0.0
     result = None
     for seed in job.seeds:
-        noise = ActionNoiseConfig(sigma_m=job.action_noise_m, seed=seed) if job.action_noise_m > 0 else None
+        noise = job.noise_for(seed)
         r = run_episode(job.task_name, seed, policy=POLICY, record=True, action_noise=noise)
         sim_wall += float(r.summary.get("wall_time_s", 0.0))
         attempts.append(_trial_summary(r.summary))
@@ -471,7 +497,7 @@ def generate_episode(job: EpisodeJob) -> dict[str, Any]:
         "episode_in_task": int(job.episode_in_task),
         "tried_seeds": ",".join(map(str, tried_seeds)),
         "tries": len(tried_seeds),
-        **({"action_noise_m": float(job.action_noise_m)} if job.action_noise_m > 0 else {}),
+        **_noise_metadata(job, seed),
         **_scalar_metadata(attempts[-1]),
     }
     try:
@@ -495,6 +521,18 @@ def generate_episode(job: EpisodeJob) -> dict[str, Any]:
     return {"episode_index": index, "skipped": False, "task": job.task_name, "seed": seed,
             "tries": len(tried_seeds), "frames": episode.length, "sim_wall_s": sim_wall,
             "wall_s": time.perf_counter() - wall0, "staged": staged, "entry": entry}
+
+
+def _noise_metadata(job: EpisodeJob, seed: int) -> dict[str, Any]:
+    """The episode's noise keys: none for a clean dataset; `action_noise_m` for one perturbed
+    throughout; with a corrective share, `corrective` (1/0) and `action_noise_m` (0 when clean)
+    on every episode."""
+    if job.action_noise_m <= 0:
+        return {}
+    if job.corrective_share is None:
+        return {"action_noise_m": float(job.action_noise_m)}
+    noise = job.noise_for(seed)
+    return {"corrective": int(noise is not None), "action_noise_m": float(noise.sigma_m) if noise else 0.0}
 
 
 def commit_episode(writer: LeRobotV3Writer, result: dict[str, Any]) -> None:
@@ -522,10 +560,15 @@ class GenerationConfig:
     action_noise_m: float = 0.0
     """DART-style noise on the demonstrator's executed free-space motion, m (0: the reference
     dataset's clean demonstrations; fvla_drake.config.ActionNoiseConfig)."""
+    corrective_share: float | None = None
+    """With noise on, the share of perturbed episodes (EpisodeJob.corrective_share; None: all)."""
 
     def to_json(self) -> dict[str, Any]:
-        # the noise key only when on: the reference dataset's generate.json stays as it was
-        noise = {"action_noise_m": self.action_noise_m} if self.action_noise_m > 0 else {}
+        # the noise keys only when on: the reference dataset's generate.json stays as it was
+        noise = ({"action_noise_m": self.action_noise_m, "action_noise_mode": ActionNoiseConfig().mode}
+                 if self.action_noise_m > 0 else {})
+        if self.corrective_share is not None:
+            noise["corrective_share"] = self.corrective_share
         return {"format": CONFIG_FORMAT, "tasks": list(self.tasks),
                 "episodes_per_task": self.episodes_per_task, "seed": self.seed, "policy": POLICY, **noise}
 
@@ -635,7 +678,8 @@ def _run_generation_locked(config: GenerationConfig, root: Path, workers: int, r
             print(f"warning: episode {index}: {problem}; generating it again", file=sys.stderr)
             writer.uncommit(index)
             done.discard(index)
-    jobs = [EpisodeJob(str(root), name, pos, k, config.episodes_per_task, config.seed, max_tries, config.action_noise_m)
+    jobs = [EpisodeJob(str(root), name, pos, k, config.episodes_per_task, config.seed, max_tries, config.action_noise_m,
+                       config.corrective_share)
             for pos, name in enumerate(config.tasks) for k in range(config.episodes_per_task)]
     pending = [j for j in jobs if j.episode_index not in done]
     results: list[dict[str, Any]] = []
@@ -817,6 +861,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA_M",
                    help="DART-style noise on the executed free-space motion, m (ActionNoiseConfig.sigma_m; "
                         "default 0: clean demonstrations)")
+    p.add_argument("--corrective-share", type=float, default=None, metavar="F",
+                   help="with --action-noise: perturb only this share of the episodes (0..1), each trial's seed "
+                        "deciding; every episode's metadata says whether it was (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -829,8 +876,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         tasks = parse_tasks(args.tasks)
         if not (args.action_noise >= 0 and math.isfinite(args.action_noise)):
             raise GenerationUsageError(f"--action-noise must be a finite number >= 0 (m), got {args.action_noise}")
+        share = args.corrective_share
+        if share is not None and not (0.0 <= share <= 1.0):
+            raise GenerationUsageError(f"--corrective-share must be a number in [0, 1], got {share}")
+        if share is not None and args.action_noise <= 0:
+            raise GenerationUsageError("--corrective-share needs --action-noise SIGMA_M > 0 (the noise of the "
+                                       "perturbed episodes)")
         config = GenerationConfig(tasks=tasks, episodes_per_task=args.episodes_per_task, seed=args.seed,
-                                  action_noise_m=args.action_noise)
+                                  action_noise_m=args.action_noise, corrective_share=share)
         check_seed_range(config.seed, config.episodes_per_task, args.max_tries)
         _check_tasks_available(tasks)
         summary = run_generation(config, args.out, workers=args.workers, resume=args.resume,
