@@ -211,9 +211,10 @@ class ActionNoiseConfig:
     - "held" (default): a constant horizontal offset, drawn when a free-space transfer starts
       (and again at `hold_rate_hz` while one runs without an offset), held for a drawn duration,
       then released at once: the arm, `sigma_m`-ish off its target for most of a second, is
-      brought back by the demonstrator's own command. Released too, immediately, when the
-      transfer ends (a descent, a guarded move, a grasp or any force axis), so contacts and
-      grasps run on the clean command. Frames during a hold read "the arm is 12 mm off, the
+      brought back by the demonstrator's own command. A fast descent holds one for at most
+      `descent_hold_max_s`. Released too, immediately, when the move ends (a stop, a slow
+      guarded move, a gripper command or any force axis), so contacts and grasps run on the
+      clean command. Frames during a hold read "the arm is 12 mm off, the
       action says where it should be".
     - "ou": an Ornstein-Uhlenbeck offset of stationary std `sigma_m` and correlation time
       `tau_s` during transfers, decaying with `decay_tau_s` otherwise (v1's noise).
@@ -241,6 +242,11 @@ class ActionNoiseConfig:
     direction uniform."""
     hold_duration_range_s: tuple[float, float] = (0.4, 1.2)
     """"held": how long an offset is held, uniform, s (a transfer lasts 1-3 s)."""
+    descent_hold_max_s: float = 0.4
+    """"held": a fast vertical free-space move (a descent onto a grasp, a lift; 3-D speed at least
+    `min_speed_m_s`) holds an offset too, for at most this long, s: the arm starts the descent
+    off its target and is brought back with the rest of the descent to go (assemble_gears:
+    0.6 s of a 1 s descent) before the fingers reach the rim."""
     hold_rate_hz: float = 0.5
     """"held": while a transfer runs with no offset (after a release), a new hold starts with
     this rate (per second); every transfer starts with one."""

@@ -72,9 +72,11 @@ def test_the_noise_is_a_function_of_its_seed():
 @pytest.mark.parametrize("config", [CFG, HELD], ids=["ou", "held"])
 @pytest.mark.parametrize("case", ["holding_still", "force_controlled", "descending"])
 def test_holds_contacts_and_descents_run_on_the_clean_command(case, config):
+    # "descending": v1's noise leaves every vertical move clean; the held one the slow (guarded) ones
+    speed = 0.05 if config.mode == "ou" else 0.03
     fn = {"holding_still": lambda t: action([0.5, 0.0, 0.2]),
           "force_controlled": lambda t: moving(t, force_z=-10.0),
-          "descending": lambda t: action([0.5, 0.0, 0.3 - 0.05 * t])}[case]
+          "descending": lambda t: action([0.5, 0.0, 0.3 - speed * t])}[case]
     out, inp = run(fn, config, duration=4.0)
     assert np.allclose(out, inp)
 
@@ -182,3 +184,12 @@ def test_a_bad_corrective_share_is_named(argv, message, tmp_path, capsys):
     assert exc.value.code == 2
     import re
     assert re.search(message, capsys.readouterr().err)
+
+
+def test_a_fast_descent_holds_an_offset_briefly_then_runs_clean():
+    out, inp = run(lambda t: action([0.5, 0.0, 0.3 - 0.06 * t]), HELD, duration=4.0)
+    norm = np.linalg.norm(out[:, :2] - inp[:, :2], axis=1)
+    on = np.flatnonzero(norm > 0)
+    assert len(on) > 0 and on[0] <= 2                             # the descent starts off its target
+    assert len(on) * 0.1 <= HELD.descent_hold_max_s + 0.1 + 1e-9  # each hold at most descent_hold_max_s
+    assert np.all(out[:, 2:] == inp[:, 2:])

@@ -31,11 +31,13 @@ class ActionNoise(LeafSystem):
     plus the held offset (direct feedthrough). The offset is active while the action is a
     free-space transfer (no force axis: every |target force| below the controller's axis
     threshold; the commanded position moving horizontally at least `min_speed_m_s`; the gripper
-    command unchanged). Mode "held": a transfer's first active step draws an offset (norm uniform
-    in `hold_norm_range` x `sigma_m`, direction uniform) and a hold time; the offset stays
-    constant until that time has passed or the transfer ends, then is released to zero at once;
-    while a transfer runs with none, a new one starts with probability `hold_rate_hz` x dt per
-    step. Mode "ou": an Ornstein-Uhlenbeck process of stationary std `sigma_m` and correlation
+    command unchanged). Mode "held" also counts a fast vertical move (a descent or a lift at
+    `min_speed_m_s` or more, 3-D; the guarded approaches are slower) as a move, whose holds last
+    at most `descent_hold_max_s`: a move's first step draws an offset (norm uniform in
+    `hold_norm_range` x `sigma_m`, direction uniform) and a hold time; the offset stays constant
+    until that time has passed or the move ends, then is released to zero at once; while a
+    transfer runs with none, a new one starts with probability `hold_rate_hz` x dt per step (a
+    descent gets only the one at its start). Mode "ou": an Ornstein-Uhlenbeck process of stationary std `sigma_m` and correlation
     time `tau_s` while active, decaying with `decay_tau_s` otherwise. The norm is clipped to
     `max_offset_m`. Step k's draws come from numpy Generator([seed, k]), so a trial is a function
     of its seed.
@@ -66,10 +68,17 @@ class ActionNoise(LeafSystem):
         out.SetFromVector(action)
 
     def active(self, action: np.ndarray, previous_p: np.ndarray, previous_gripper: float) -> bool:
-        """Whether `action` is a free-space move (see the class docstring)."""
+        """Whether `action` is a free-space transfer (see the class docstring)."""
         speed = float(np.linalg.norm(action[:2] - previous_p[:2])) / self._dt
-        return bool(np.all(np.abs(action[7:10]) <= self._force_threshold) and speed >= self._cfg.min_speed_m_s
-                    and abs(action[13] - previous_gripper) < 1e-6)
+        return bool(self._free(action, previous_gripper) and speed >= self._cfg.min_speed_m_s)
+
+    def descending(self, action: np.ndarray, previous_p: np.ndarray, previous_gripper: float) -> bool:
+        """Whether `action` is a fast vertical free-space move ("held": see the class docstring)."""
+        speed = float(np.linalg.norm(action[:3] - previous_p)) / self._dt
+        return bool(self._free(action, previous_gripper) and speed >= self._cfg.min_speed_m_s)
+
+    def _free(self, action: np.ndarray, previous_gripper: float) -> bool:
+        return bool(np.all(np.abs(action[7:10]) <= self._force_threshold) and abs(action[13] - previous_gripper) < 1e-6)
 
     def _update(self, context, state) -> None:
         c = self._cfg
@@ -86,7 +95,9 @@ class ActionNoise(LeafSystem):
             else:
                 delta = math.exp(-self._dt / c.decay_tau_s) * delta
         else:
-            delta, x[7] = self._held(delta, float(x[7]), active, bool(x[8] > 0), k)
+            moving = bool(x[6] > 0 and c.sigma_m > 0 and self.descending(action, x[2:5], x[5]))
+            delta, x[7] = self._held(delta, float(x[7]), active, moving, bool(x[8] > 0), k)
+            active = moving
         norm = float(np.linalg.norm(delta))
         if norm > c.max_offset_m:
             delta = delta * (c.max_offset_m / norm)
@@ -97,23 +108,29 @@ class ActionNoise(LeafSystem):
         x[8] = 1.0 if active else 0.0
         state.get_mutable_vector(self._state).set_value(x)
 
-    def _held(self, delta: np.ndarray, left_s: float, active: bool, was_active: bool, k: int):
-        """One step of the held offset: (offset, hold time left)."""
+    def _held(self, delta: np.ndarray, left_s: float, transfer: bool, moving: bool, was_moving: bool, k: int):
+        """One step of the held offset: (offset, hold time left). `transfer`: a horizontal
+        free-space transfer; `moving`: any fast free-space move (a transfer, a descent, a lift)."""
         c = self._cfg
-        if not active:
-            return np.zeros(2), 0.0                       # the transfer ended: released at once
+        if not moving:
+            return np.zeros(2), 0.0                       # the move ended: released at once
+        if not transfer:
+            left_s = min(left_s, c.descent_hold_max_s)    # a descent: its hold ends early
         if left_s > 0:
             left_s -= self._dt
             return (delta, left_s) if left_s > 1e-9 else (np.zeros(2), 0.0)
         rng = np.random.default_rng([int(c.seed), k, 1])
         u = rng.random(4)
-        if was_active and u[0] >= c.hold_rate_hz * self._dt:
-            return np.zeros(2), 0.0                       # no new hold this step
+        if was_moving and (not transfer or u[0] >= c.hold_rate_hz * self._dt):
+            return np.zeros(2), 0.0                       # no new hold this step (a descent: only at its start)
         lo, hi = c.hold_norm_range
         norm = c.sigma_m * (lo + (hi - lo) * u[1])
         angle = 2.0 * math.pi * u[2]
         d0, d1 = c.hold_duration_range_s
-        return norm * np.array([math.cos(angle), math.sin(angle)]), d0 + (d1 - d0) * u[3]
+        duration = d0 + (d1 - d0) * u[3]
+        if not transfer:
+            duration = min(duration, c.descent_hold_max_s)
+        return norm * np.array([math.cos(angle), math.sin(angle)]), duration
 
 
 def check_config(config: ActionNoiseConfig) -> None:
