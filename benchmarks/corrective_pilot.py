@@ -12,7 +12,8 @@ loop from DEV_SEED_START. Stages, each resumable (`--resume` skips what OUT alre
    seed=seed), the generator's noise) on `--noise-seeds` development data seeds per task, without
    cameras. Per trial: success, failure, and from the 10 Hz steps the noise's largest offset and
    the largest horizontal |commanded (clean) position - measured TCP position| while an offset was
-   held (mm): the correction the recorded frames hold. The first `--clean-seeds` of them without
+   held, and while the command stood still horizontally (descents, settles: a clean trial's
+   tracking lag is ~0 there), mm: the correction the recorded frames hold. The first `--clean-seeds` of them without
    noise give the tracking lag alone. OUT/noise_check.jsonl.
 2. `data`: `fvla_drake.data.generate` twice on the same seeds and budget (`--episodes-per-task`
    per task from DEV_DATA_SEED_START): OUT/data_clean (no noise) and OUT/data_corrective
@@ -63,18 +64,25 @@ def noise_trial(task: str, seed: int, sigma: float) -> dict:
         p = np.asarray(st.GetOutputPort("ee_pose").Eval(st.GetMyContextFromRoot(ctx)))[:3]
         off = (np.asarray(noise.GetOutputPort("offset").Eval(noise.GetMyContextFromRoot(ctx)))
                if noise is not None else np.zeros(2))
-        rows.append((float(np.linalg.norm(action[:2] - p[:2])), float(np.linalg.norm(off))))
+        rows.append((float(np.linalg.norm(action[:2] - p[:2])), float(np.linalg.norm(off)), action[:2].copy()))
 
     noise = ActionNoiseConfig(sigma_m=sigma, seed=seed) if sigma > 0 else None
     r = run_episode(task, seed, policy="expert", on_step=on_step, action_noise=noise)
-    err = np.array([e for e, _ in rows])
-    off = np.array([o for _, o in rows])
+    err = np.array([e for e, _, _ in rows])
+    off = np.array([o for _, o, _ in rows])
+    cmd = np.array([c for _, _, c in rows]).reshape(-1, 2)
     held = off > 0
+    # the commanded position (nearly) still horizontally: descents, settles, holds, where a
+    # clean trial's tracking lag is ~0 and an error is the arm being off its target
+    speed = np.r_[np.inf, np.linalg.norm(np.diff(cmd, axis=0), axis=1) / 0.1]
+    still = speed < 0.01
     return {"task": task, "seed": seed, "sigma_m": sigma, "success": bool(r.summary["success"]),
             "failure": r.summary["failure"], "steps": len(rows), "steps_held": int(held.sum()),
             "max_offset_mm": round(float(off.max()) * 1e3, 2) if len(off) else 0.0,
             "max_error_held_mm": round(float(err[held].max()) * 1e3, 2) if held.any() else None,
             "max_error_mm": round(float(err.max()) * 1e3, 2) if len(err) else 0.0,
+            "max_error_still_mm": round(float(err[still].max()) * 1e3, 2) if still.any() else None,
+            "steps_still_off_5mm": int((err[still] > 0.005).sum()),
             "wall_s": r.summary["wall_time_s"]}
 
 
@@ -99,7 +107,8 @@ def stage_noise(args, out: Path) -> dict:
                     f.write(json.dumps(row) + "\n")
                 log(f"noise {task} seed {seed} sigma {sigma}: success {row['success']} ({row['failure']}), "
                     f"max offset {row['max_offset_mm']} mm, max |action - state| while held {row['max_error_held_mm']} mm, "
-                    f"overall {row['max_error_mm']} mm, {row['wall_s']} s")
+                    f"overall {row['max_error_mm']} mm, with the command still {row['max_error_still_mm']} mm "
+                    f"({row['steps_still_off_5mm']} steps > 5 mm), {row['wall_s']} s")
     summary = {}
     for task in tasks:
         noisy = [done[(task, s, args.sigma)] for s in seeds if (task, s, args.sigma) in done]
@@ -110,7 +119,13 @@ def stage_noise(args, out: Path) -> dict:
                          "perturbed_trials": len(held),
                          "median_max_error_held_mm": round(float(np.median(held)), 2) if held else None,
                          "median_max_error_clean_mm": (round(float(np.median([r["max_error_mm"] for r in clean])), 2)
-                                                       if clean else None)}
+                                                       if clean else None),
+                         "median_max_error_still_mm": (round(float(np.median([r["max_error_still_mm"] for r in noisy])), 2)
+                                                       if noisy else None),
+                         "median_max_error_still_clean_mm": (round(float(np.median([r["max_error_still_mm"] for r in clean])), 2)
+                                                             if clean else None),
+                         "steps_still_off_5mm": sum(r["steps_still_off_5mm"] for r in noisy),
+                         "steps_still_off_5mm_clean": sum(r["steps_still_off_5mm"] for r in clean)}
     return summary
 
 

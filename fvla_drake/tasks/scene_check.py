@@ -110,9 +110,9 @@ class InitialPenetrationCheck:
 
     def __init__(self, task, reference_instance, tolerance_m: float = PENETRATION_TOLERANCE_M):
         from fvla_drake.assets.make_rizon4s_urdf import URDF_PATH
-        from fvla_drake.config import HOME_Q, StationConfig
+        from fvla_drake.config import GRIPPER_MAX_OPENING_M, HOME_Q, StationConfig
         from fvla_drake.robot_model import RizonModel
-        from fvla_drake.station import ROBOT_INSTANCE, add_table, make_plant_config
+        from fvla_drake.station import add_table, make_plant_config
 
         self.task = task
         self.tolerance_m = float(tolerance_m)
@@ -140,9 +140,6 @@ class InitialPenetrationCheck:
         self._source = plant.get_source_id()
         inspector = scene_graph.model_inspector()
         self._task_geometries = set(inspector.GetAllGeometryIds(Role.kProximity)) - before
-        robot_bodies = {int(b) for b in plant.GetBodyIndices(robot)}
-        self._robot_geometries = {g for g in inspector.GetAllGeometryIds(Role.kProximity)
-                                  if int(plant.GetBodyFromFrameId(inspector.GetFrameId(g)).index()) in robot_bodies}
         # the held scene's geometry, by (body name, geometry name): id, body, current X_FG and shape
         self._geometry = {}
         for g in self._task_geometries:
@@ -156,7 +153,7 @@ class InitialPenetrationCheck:
         others = sorted(set(inspector.GetAllGeometryIds(Role.kProximity)), key=lambda g: g.get_value())
         self._filtered = {frozenset((a, b)) for a in checked for b in others
                           if a != b and inspector.CollisionFiltered(a, b)}
-        self._finger_q = np.full(2, task.gripper_opening / 2)
+        self._finger_q = np.full(2, np.clip(task.gripper_opening, 0.0, GRIPPER_MAX_OPENING_M) / 2)   # as build_station
         self._arm_q = [plant.GetJointByName(j, robot).position_start() for j in _arm_joints()]
         self._finger_q_idx = [plant.GetJointByName(j, robot).position_start() for j in _finger_joints()]
 
