@@ -3,7 +3,7 @@
     python benchmarks/corrective_pilot.py --out results/corrective_pilot/run [--resume]
         [--episodes-per-task 20] [--sigma 0.012] [--share 0.5] [--train-steps 3000]
         [--noise-seeds 10] [--clean-seeds 3] [--grasp-trials 10] [--probe-episodes 6] [--workers 2] [--tiny]
-        [--stages noise,data,train,eval]
+        [--stages noise,data,frames,train,eval]
 
 Development seeds only (fvla_drake/seeds.py): demonstrations from DEV_DATA_SEED_START, the closed
 loop from DEV_SEED_START. Stages, each resumable (`--resume` skips what OUT already holds):
@@ -19,6 +19,9 @@ loop from DEV_SEED_START. Stages, each resumable (`--resume` skips what OUT alre
    per task from DEV_DATA_SEED_START): OUT/data_clean (no noise) and OUT/data_corrective
    (`--action-noise SIGMA --corrective-share SHARE`). A third, OUT/data_probe, from the seeds
    after both (`--probe-episodes` per task, clean), is the probe set of the image-swap check.
+   `frames`: from both datasets' recorded frames, per episode, the largest horizontal |action
+   dp| (clean target minus measured TCP) over the approach and the frames more than 5 mm off,
+   by the episode's `corrective` flag (OUT/frames.json).
 3. `train`: `fvla_drake.train --config forcevla2` on each dataset, the same steps, batch and
    seed (OUT/train_clean, OUT/train_corrective).
 4. `eval`: for each checkpoint, `benchmarks/grasp_check.py` (`--grasp-trials` trials from
@@ -215,6 +218,52 @@ def stage_eval(args, out: Path) -> dict:
     return results
 
 
+def frame_corrections(folder: Path) -> dict:
+    """From a dataset's recorded frames: per episode, the largest horizontal |action dp| (the
+    clean target minus the measured TCP, mm) over the approach (the frames before the task's first
+    target event: the gear's grasp, the first contact), and how many approach frames are more than
+    5 mm off, split by the episode's `corrective` flag."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from visual_grounding import EVENTS
+
+    from fvla_drake.data.reader import LeRobotV3Dataset
+    from fvla_drake.tasks.runner import CONTACT_FORCE_N
+    ds = LeRobotV3Dataset(folder, chunk_size=30, verify=False)
+    d = ds.data
+    rows = []
+    for ep in ds.episodes:
+        lo, n = ep.from_index, ep.length
+        action = np.asarray(d["action"][lo:lo + n])
+        event = n
+        if ep.task_name in EVENTS:
+            if EVENTS[ep.task_name] == "grasp":
+                grip = action[:, 13]
+                hits = np.flatnonzero(grip < 0.5 * grip[0]) if grip[0] > 0 else np.array([], int)
+            else:
+                force = np.asarray(d["observation.force"][lo:lo + n])[:, :3]
+                hits = np.flatnonzero(np.linalg.norm(force, axis=1) > CONTACT_FORCE_N)
+            event = int(hits[0]) if hits.size else n
+        dp = np.linalg.norm(action[:event, :2], axis=1) * 1e3
+        rows.append({"task": ep.task_name, "episode": ep.episode_index if hasattr(ep, "episode_index") else None,
+                     "corrective": ep.metadata.get("corrective", int(ep.metadata.get("action_noise_m", 0) > 0)),
+                     "approach_frames": int(event), "max_dp_xy_mm": round(float(dp.max()), 2) if dp.size else None,
+                     "frames_off_5mm": int((dp > 5).sum())})
+    return {"episodes": rows}
+
+
+def stage_frames(out: Path) -> dict:
+    res = {}
+    for arm in ("clean", "corrective"):
+        folder = out / f"data_{arm}"
+        if (folder / "meta" / "fvla_checksums.json").exists():
+            res[arm] = frame_corrections(folder)
+            for row in res[arm]["episodes"]:
+                log(f"frames {arm} {row['task']} corrective={row['corrective']}: max |dp_xy| over the approach "
+                    f"{row['max_dp_xy_mm']} mm, {row['frames_off_5mm']} of {row['approach_frames']} frames > 5 mm")
+    (out / "frames.json").write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
 def arm_figures(res: dict) -> dict:
     """The figures compared: lifts, grasp error, the swap slope and error per lead."""
     g, v = res["grasp"], res["grounding"]
@@ -229,7 +278,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--resume", action="store_true", help="continue the run in OUT")
-    p.add_argument("--stages", default="noise,data,train,eval")
+    p.add_argument("--stages", default="noise,data,frames,train,eval")
     p.add_argument("--tasks", default=",".join(TASK_ORDER))
     p.add_argument("--episodes-per-task", type=int, default=20)
     p.add_argument("--probe-episodes", type=int, default=6)
@@ -249,7 +298,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     args.tasks = tuple(t for t in args.tasks.split(","))
     stages = args.stages.split(",")
-    bad = [s for s in stages if s not in ("noise", "data", "train", "eval")] + [t for t in args.tasks if t not in TASK_ORDER]
+    bad = [s for s in stages if s not in ("noise", "data", "frames", "train", "eval")] + [t for t in args.tasks if t not in TASK_ORDER]
     if bad or not (args.sigma > 0 and 0 <= args.share <= 1 and args.episodes_per_task >= 1):
         p.error(f"unknown stage/task {bad}" if bad else "--sigma must be > 0, --share in [0, 1], --episodes-per-task >= 1")
     out = args.out
@@ -268,6 +317,8 @@ def main(argv=None) -> int:
         summary["noise_check"] = stage_noise(args, out)
     if "data" in stages:
         stage_data(args, out)
+    if "frames" in stages:
+        summary["frames"] = stage_frames(out)
     if "train" in stages:
         stage_train(args, out)
     if "eval" in stages:
