@@ -162,6 +162,8 @@ def stage_data(args, out: Path) -> None:
             "corrective": ["--episodes-per-task", str(n), "--seed", str(DEV_DATA_SEED_START),
                            "--action-noise", str(args.sigma), "--corrective-share", str(args.share)],
             "probe": ["--episodes-per-task", str(args.probe_episodes), "--seed", str(probe_seed)]}
+    if args.probe_episodes == 0:
+        del arms["probe"]                                   # smoke runs: the clean set is probed
     for arm, extra in arms.items():
         folder = out / f"data_{arm}"
         if (folder / "meta" / "fvla_checksums.json").exists():
@@ -211,7 +213,7 @@ def stage_eval(args, out: Path) -> dict:
         if not grounding.exists():
             logf = out / "logs" / f"eval_{arm}_grounding.log"
             run([sys.executable, "benchmarks/visual_grounding.py", ckpt, "--task", "assemble_gears",
-                 "--data", str(out / "data_probe"), "--threads", str(args.threads), "--leads", args.leads], logf)
+                 "--data", str(out / ("data_probe" if args.probe_episodes > 0 else "data_clean")), "--threads", str(args.threads), "--leads", args.leads], logf)
             grounding.write_text(json.dumps(last_json(logf), indent=1) + "\n")
         res["grounding"] = json.loads(grounding.read_text())
         results[arm] = res
@@ -281,7 +283,8 @@ def main(argv=None) -> int:
     p.add_argument("--stages", default="noise,data,frames,train,eval")
     p.add_argument("--tasks", default=",".join(TASK_ORDER))
     p.add_argument("--episodes-per-task", type=int, default=20)
-    p.add_argument("--probe-episodes", type=int, default=6)
+    p.add_argument("--probe-episodes", type=int, default=6,
+                   help="clean probe episodes per task for the image-swap check (0: probe data_clean, smoke runs only)")
     p.add_argument("--sigma", type=float, default=0.012, help="held offset scale, m (ActionNoiseConfig.sigma_m)")
     p.add_argument("--share", type=float, default=0.5, help="share of corrective episodes")
     p.add_argument("--noise-seeds", type=int, default=10)
