@@ -174,14 +174,17 @@ def stage_data(args, out: Path) -> None:
 
 
 def checkpoint_of(train_dir: Path) -> Path:
-    last = train_dir / "checkpoints" / "last"
-    return last.resolve() if last.exists() else train_dir
+    """The run's final (EMA) policy, else its newest checkpoint."""
+    for candidate in (train_dir / "final", train_dir / "checkpoints" / "last"):
+        if candidate.exists():
+            return candidate.resolve()
+    raise SystemExit(f"error: {train_dir} holds no trained policy (final/ or checkpoints/last); rerun the train stage")
 
 
 def stage_train(args, out: Path) -> None:
     for arm in ("clean", "corrective"):
         folder = out / f"train_{arm}"
-        if (folder / "checkpoints" / "last").exists() and (folder / "DONE").exists():
+        if (folder / "DONE").exists():
             log(f"train {arm}: done")
             continue
         cmd = [sys.executable, "-m", "fvla_drake.train", "--config", "forcevla2", "--data", str(out / f"data_{arm}"),
