@@ -249,10 +249,17 @@ def frame_corrections(folder: Path) -> dict:
                 hits = np.flatnonzero(np.linalg.norm(force, axis=1) > CONTACT_FORCE_N)
             event = int(hits[0]) if hits.size else n
         dp = np.linalg.norm(action[:event, :2], axis=1) * 1e3
-        rows.append({"task": ep.task_name, "episode": ep.episode_index if hasattr(ep, "episode_index") else None,
+        # the commanded target (state + dp) standing still horizontally: descents and settles, where
+        # a clean demonstration's tracking lag is ~0 and dp is the arm being off its target
+        state = np.asarray(d["observation.state"][lo:lo + event])[:, :2]
+        target = state + action[:event, :2]
+        still = np.r_[False, np.linalg.norm(np.diff(target, axis=0), axis=1) / 0.1 < 0.01]
+        rows.append({"task": ep.task_name, "episode": ep.episode_index,
                      "corrective": ep.metadata.get("corrective", int(ep.metadata.get("action_noise_m", 0) > 0)),
                      "approach_frames": int(event), "max_dp_xy_mm": round(float(dp.max()), 2) if dp.size else None,
-                     "frames_off_5mm": int((dp > 5).sum())})
+                     "frames_off_5mm": int((dp > 5).sum()), "still_frames": int(still.sum()),
+                     "max_dp_xy_still_mm": round(float(dp[still].max()), 2) if still.any() else None,
+                     "still_frames_off_5mm": int((dp[still] > 5).sum())})
     return {"episodes": rows}
 
 
@@ -264,7 +271,9 @@ def stage_frames(out: Path) -> dict:
             res[arm] = frame_corrections(folder)
             for row in res[arm]["episodes"]:
                 log(f"frames {arm} {row['task']} corrective={row['corrective']}: max |dp_xy| over the approach "
-                    f"{row['max_dp_xy_mm']} mm, {row['frames_off_5mm']} of {row['approach_frames']} frames > 5 mm")
+                    f"{row['max_dp_xy_mm']} mm, {row['frames_off_5mm']} of {row['approach_frames']} frames > 5 mm; with the "
+                    f"target still {row['max_dp_xy_still_mm']} mm, {row['still_frames_off_5mm']} of {row['still_frames']} "
+                    "frames > 5 mm")
     (out / "frames.json").write_text(json.dumps(res, indent=1) + "\n")
     return res
 
