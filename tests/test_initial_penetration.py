@@ -46,8 +46,8 @@ def test_the_v1_draws_of_assemble_gears_do_penetrate_and_are_redrawn():
     assert found and "gear_base_plate" in found[0].a + found[0].b and found[0].distance_m < -0.005
     redrawn = task.sample(UNSOLVABLE_V1_SEED)
     assert redrawn.params != first_draw(task, UNSOLVABLE_V1_SEED).params and not check.penetrations(redrawn)
-    penetrating = [s for s in range(DRAWS["assemble_gears"]) if check.penetrations(first_draw(task, s))]
-    assert len(penetrating) >= 2, "the gear task's v1 draws should include penetrating ones"
+    penetrating = [s for s in range(200) if check.penetrations(first_draw(task, s))]
+    assert penetrating == [21, 86, 91, 146, 164], penetrating       # docs/tasks.md's v1 list
 
 
 @pytest.mark.parametrize("name", TASK_NAMES)
