@@ -12,7 +12,14 @@ reports the success rate, the peak and mean contact force measured by the F/T se
 contact (|f| > 2 N), the deepest point-contact penetration seen (sampled at the 10 Hz action
 rate, so a brief impact between samples can be deeper), and the
 largest step-to-step jump of the sensed force (a numerical impact spike shows up there). The
-controller runs at 1 kHz in every setting; only the plant's step changes. Last line: JSON.
+controller runs at 1 kHz in every setting but `lagged_2ms`, where it runs with the plant at
+500 Hz (see SETTINGS). Last line: JSON.
+
+The 2 ms settings are run against the 1 ms reference on a few seeds (issue 25, item 8):
+
+    python benchmarks/physics_convergence.py --tasks all --seeds 5 \
+        --settings lagged_1ms,lagged_2ms,lagged_2ms_ctrl1k --workers 2 --resume \
+        --out results/physics_convergence/step_2ms
 """
 
 from __future__ import annotations
@@ -32,14 +39,24 @@ SETTINGS = {
     "lagged_1ms": {"time_step": 1e-3, "discrete_contact_approximation": "lagged"},
     "lagged_0.5ms": {"time_step": 5e-4, "discrete_contact_approximation": "lagged"},
     "sap_1ms": {"time_step": 1e-3, "discrete_contact_approximation": "sap"},
+    "lagged_2ms": {"time_step": 2e-3, "discrete_contact_approximation": "lagged", "controller_hz": 500.0},
+    "lagged_2ms_ctrl1k": {"time_step": 2e-3, "discrete_contact_approximation": "lagged"},
 }
+"""Plant settings: PlantConfig fields, plus `controller_hz` where the torque controller runs at
+another rate than the default 1 kHz. With a 2 ms plant step a 1 kHz controller computes every
+second torque from the same plant state as the one before (only its integrator and slew move),
+and only the torque held at a plant step acts: `lagged_2ms` runs both at 500 Hz,
+`lagged_2ms_ctrl1k` keeps the specified 1 kHz controller."""
 
 
 def _trial(job):
     task, seed, setting = job
     from fvla_drake.config import ControllerConfig, PlantConfig, StationConfig
     from fvla_drake.tasks.runner import run_episode
-    plant = dataclasses.replace(PlantConfig(), **SETTINGS[setting])
+    setting_fields = dict(SETTINGS[setting])
+    controller_hz = setting_fields.pop("controller_hz", None)
+    plant = dataclasses.replace(PlantConfig(), **setting_fields)
+    controller = ControllerConfig() if controller_hz is None else ControllerConfig(rate_hz=controller_hz)
     depth = [0.0]
 
     def watch(t, d):
@@ -49,7 +66,8 @@ def _trial(job):
         for i in range(results.num_point_pair_contacts()):
             depth[0] = max(depth[0], results.point_pair_contact_info(i).point_pair().depth)
 
-    r = run_episode(task, seed, station_config=StationConfig(plant=plant), on_step=watch)
+    r = run_episode(task, seed, station_config=StationConfig(plant=plant, controller=controller),
+                    on_step=watch)
     t, w = r.force_log
     f = np.linalg.norm(w[:3], axis=0)
     contact = f > 2.0

@@ -10,6 +10,7 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import Joint
+from numba import njit
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from fvla_drake.config import GRAVITY, FTSensorConfig
@@ -76,9 +77,11 @@ class ForceTorqueSensor(LeafSystem):
         """The tool's centre of mass in S, m."""
         # X_BcJc: the child-side joint frame in the child body (identity for a URDF weld).
         self._X_BJc = weld_joint.frame_on_child().GetFixedPoseInBodyFrame()
+        self._Jc_is_body = bool(self._X_BJc.IsExactlyIdentity())
+        self._weight_W = np.array([0.0, 0.0, -GRAVITY * self.tool_mass])
 
-        self.DeclareAbstractInputPort("reaction_forces", AbstractValue.Make([SpatialForce()]))
-        self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
+        self._in_forces = self.DeclareAbstractInputPort("reaction_forces", AbstractValue.Make([SpatialForce()]))
+        self._in_poses = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
         self._raw_index = self.DeclareDiscreteState(6)
         self._contact_index = self.DeclareDiscreteState(6)
         self.DeclareStateOutputPort("wrench", self._raw_index)
@@ -106,16 +109,37 @@ class ForceTorqueSensor(LeafSystem):
         return self._noise_block[sample % _NOISE_BLOCK]
 
     def _sample(self, context, discrete_state) -> None:
-        F_CJc_Jc = self.get_input_port(0).Eval(context)[self._joint_index]
-        true_S = -np.concatenate([F_CJc_Jc.translational(), F_CJc_Jc.rotational()])
+        # The update starts from the current state; the compiled kernel overwrites both groups.
+        F_CJc_Jc = self._in_forces.Eval(context)[self._joint_index]
         sample = int(round(context.get_time() / self._period))
-        measured = true_S + self._bias + self._noise(sample)
-        previous = context.get_discrete_state(self._raw_index).get_value()
-        filtered = measured if sample == 0 else previous + self._alpha * (measured - previous)
-        X_WB = self.get_input_port(1).Eval(context)[self._child_body_index]
-        R_WS = (X_WB @ self._X_BJc).rotation().matrix()
-        discrete_state.get_mutable_vector(self._raw_index).set_value(filtered)
-        discrete_state.get_mutable_vector(self._contact_index).set_value(filtered - self.weight_wrench(R_WS))
+        X_WB = self._in_poses.Eval(context)[self._child_body_index]
+        R_WS = (X_WB.rotation() if self._Jc_is_body else (X_WB @ self._X_BJc).rotation()).matrix()
+        _sample_kernel(F_CJc_Jc.get_coeffs(), self._bias, self._noise(sample), sample == 0, self._alpha, R_WS,
+                       self._weight_W, self.p_SC, discrete_state.get_mutable_vector(self._raw_index).get_mutable_value(),
+                       discrete_state.get_mutable_vector(self._contact_index).get_mutable_value())
+
+
+@njit(cache=True)
+def _sample_kernel(F_coeffs, bias, noise, first, alpha, R_WS, weight_W, p_SC, raw, contact):
+    """One sample, in place: raw <- low-pass(-F reordered [f; tau] + bias + noise), contact <- raw
+    minus the tool's weight at R_WS. F_coeffs: Drake's SpatialForce coefficients [tau; f]; `raw`
+    holds the previous filtered sample on entry. The same operations, in the same order, as
+    the numpy expressions of `ForceTorqueSensor.weight_wrench`."""
+    f_S = np.empty(3)
+    for i in range(3):
+        # R_WS.T @ weight_W with weight_W = [0, 0, -g m]: the two zero products add exactly 0.
+        f_S[i] = R_WS[0, i] * weight_W[0] + R_WS[1, i] * weight_W[1] + R_WS[2, i] * weight_W[2]
+    w = np.empty(6)
+    w[0], w[1], w[2] = f_S[0], f_S[1], f_S[2]
+    w[3] = p_SC[1] * f_S[2] - p_SC[2] * f_S[1]
+    w[4] = p_SC[2] * f_S[0] - p_SC[0] * f_S[2]
+    w[5] = p_SC[0] * f_S[1] - p_SC[1] * f_S[0]
+    for i in range(6):
+        true_i = -F_coeffs[i + 3] if i < 3 else -F_coeffs[i - 3]
+        measured = true_i + bias[i] + noise[i]
+        filtered = measured if first else raw[i] + alpha * (measured - raw[i])
+        raw[i] = filtered
+        contact[i] = filtered - w[i]
 
 
 def _validate(config: FTSensorConfig) -> None:

@@ -62,8 +62,8 @@ class HybridForcePositionController(LeafSystem):
         self._dt = 1.0 / config.rate_hz
         self._thresh = np.array([config.force_axis_threshold_N] * 3 + [config.force_axis_threshold_Nm] * 3)
         self._zeros6 = np.zeros(6)
-        iu = np.triu_indices(NUM_ARM_JOINTS, 1)
-        self._upper, self._lower = iu, (iu[1], iu[0])
+        self._zeros7 = np.zeros(NUM_ARM_JOINTS)
+        self._rnea_data = model.model.createData()
         q_init = np.asarray(config.nominal_posture if initial_q is None else initial_q, dtype=float)
         X_WS = model.frame_pose(q_init, "gripper_base")
         X_WE = model.frame_pose(q_init, "tcp")
@@ -89,8 +89,8 @@ class HybridForcePositionController(LeafSystem):
                                      {self.discrete_state_ticket(self._mem)})
         self.DeclarePeriodicDiscreteUpdateEvent(self._dt, 0.0, self._update)
         # Compile (or load from numba's cache) now, not inside the first simulation step.
-        self._step(q_init, np.zeros(n), np.zeros(6), model.ee_pose(q_init), self._zeros6, self._zeros6, True,
-                   memory.copy())
+        self._step(np.concatenate([q_init, np.zeros(n)]), np.zeros(6), model.ee_pose(q_init), self._zeros6,
+                   self._zeros6, True, memory.copy(), np.zeros(n))
 
     @property
     def config(self) -> ControllerConfig:
@@ -106,30 +106,34 @@ class HybridForcePositionController(LeafSystem):
     def _calc_selection(self, context, output) -> None:
         output.SetFromVector(context.get_discrete_state(self._mem).get_value()[kernel.MEM_SEL:kernel.MEM_SEL + 6])
 
-    def _step(self, q, v, reading, target, wrench_cmd, selection, use_threshold, mem) -> np.ndarray:
-        """Evaluates the model (Pinocchio) and runs the compiled step; updates `mem` in place."""
+    def _step(self, x, reading, target, wrench_cmd, selection, use_threshold, mem, tau) -> None:
+        """Evaluates the model (Pinocchio) and runs the compiled step; writes `mem` and `tau` in place."""
         model, data = self._model.model, self._model.data
-        pin.computeAllTerms(model, data, q, v)         # kinematics, Jacobians, M, nle in one pass
+        q = x[:NUM_ARM_JOINTS]
+        # What the step reads, without computeAllTerms' mass matrix, centre of mass, energies and
+        # Jacobian time derivative: nle = rnea(q, v, 0) (gravity + Coriolis), on its own Data (so
+        # the same numbers as computeAllTerms' nle, bit for bit; on the shared Data, what
+        # computeMinverse leaves there changes its last bits), the joint Jacobians and placements.
+        nle = pin.rnea(model, self._rnea_data, q, x[NUM_ARM_JOINTS:], self._zeros7)
+        pin.computeJointJacobians(model, data, q)
         pin.updateFramePlacements(model, data)
-        Minv = pin.computeMinverse(model, data, q)
-        Minv[self._lower] = Minv[self._upper]          # Pinocchio fills the upper triangle
+        Minv = pin.computeMinverse(model, data, q)     # upper triangle; the kernel mirrors it
         J = pin.getFrameJacobian(model, data, self._model.ee_id, pin.LOCAL_WORLD_ALIGNED)  # [Jv; Jw]
         X_WE = data.oMf[self._model.ee_id]
-        return kernel.hybrid_step(q, v, J, Minv, data.nle, X_WE.rotation, X_WE.translation,
-                                  data.oMf[self._model.sensor_id].rotation, reading, target, wrench_cmd,
-                                  selection, use_threshold, mem, self._gains)
+        kernel.controller_step(x, J, Minv, nle, X_WE.rotation, X_WE.translation,
+                               data.oMf[self._model.sensor_id].rotation, reading, target, wrench_cmd,
+                               selection, use_threshold, mem, self._gains, tau)
 
     def _update(self, context, state) -> None:
+        # The update's state starts as a copy of the current one: the kernel updates it in place.
         x = self._in_state.Eval(context)
         wrench_cmd = (self._in_target_wrench.Eval(context) if self._in_target_wrench.HasValue(context)
                       else self._zeros6)
         has_selection = self._in_selection.HasValue(context)
         selection = self._in_selection.Eval(context) if has_selection else self._zeros6
-        mem = context.get_discrete_state(self._mem).get_value().copy()
-        tau = self._step(x[:NUM_ARM_JOINTS], x[NUM_ARM_JOINTS:], self._in_wrench.Eval(context),
-                         self._in_pose.Eval(context), wrench_cmd, selection, not has_selection, mem)
-        state.get_mutable_vector(self._tau).set_value(tau)
-        state.get_mutable_vector(self._mem).set_value(mem)
+        self._step(x, self._in_wrench.Eval(context), self._in_pose.Eval(context), wrench_cmd, selection,
+                   not has_selection, state.get_mutable_vector(self._mem).get_mutable_value(),
+                   state.get_mutable_vector(self._tau).get_mutable_value())
 
 
 def validate_controller_config(config: ControllerConfig) -> None:

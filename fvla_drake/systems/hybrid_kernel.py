@@ -284,6 +284,25 @@ def hybrid_step(q, v, J, Minv, nle, R_WE, p_WE, R_WS, reading, target, wrench_cm
     return tau
 
 
+@njit(cache=True)
+def controller_step(x, J, Minv, nle, R_WE, p_WE, R_WS, reading, target, wrench_cmd, selection,
+                    use_threshold, mem, g, tau):
+    """`hybrid_step` from the controller's raw inputs, writing into the update's state.
+
+    x: the robot state [q (7); v (7)]; Minv: Pinocchio's inverse mass matrix, of which only the
+    upper triangle is filled (the lower one is filled here, in place); tau: the 7 joint torques,
+    written in place. One compiled call instead of the slicing and fancy indexing around it.
+    """
+    n = Minv.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            Minv[j, i] = Minv[i, j]
+    out = hybrid_step(x[:n], x[n:], J, Minv, nle, R_WE, p_WE, R_WS, reading, target, wrench_cmd,
+                      selection, use_threshold, mem, g)
+    for i in range(n):
+        tau[i] = out[i]
+
+
 def pack_gains(config, p_SE: np.ndarray, tau_max: np.ndarray, dt: float) -> np.ndarray:
     """All of a ControllerConfig's numbers in the flat array that `hybrid_step` reads."""
     g = np.zeros(G_SIZE)

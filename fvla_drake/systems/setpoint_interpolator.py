@@ -41,32 +41,31 @@ class SetpointInterpolator(LeafSystem):
         # [previous pose (7), next pose (7), wrench (6), gripper (1), t_next_start (1)]
         x0 = np.concatenate([pose0, pose0, np.zeros(6), [initial_gripper], [0.0]])
         self._segment = self.DeclareDiscreteState(x0)
-        self._out = self.DeclareDiscreteState(np.concatenate([pose0, np.zeros(6), [initial_gripper]]))
-        self.DeclareVectorOutputPort("target_pose", 7, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[:7]),
-                                     {self.discrete_state_ticket(self._out)})
-        self.DeclareVectorOutputPort("target_wrench", 6, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[7:13]),
-                                     {self.discrete_state_ticket(self._out)})
-        self.DeclareVectorOutputPort("gripper_command", 1, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[13:]),
-                                     {self.discrete_state_ticket(self._out)})
+        # One state group per output, so that every output is a state output (no Python call
+        # when the controller reads it at 1 kHz).
+        self._pose = self.DeclareDiscreteState(pose0)
+        self._wrench = self.DeclareDiscreteState(np.zeros(6))
+        self._gripper = self.DeclareDiscreteState(np.array([float(initial_gripper)]))
+        self.DeclareStateOutputPort("target_pose", self._pose)
+        self.DeclareStateOutputPort("target_wrench", self._wrench)
+        self.DeclareStateOutputPort("gripper_command", self._gripper)
         self.DeclarePeriodicDiscreteUpdateEvent(self._period, offset, self._sample)
         self.DeclarePeriodicDiscreteUpdateEvent(self._dt, 0.0, self._interpolate)
 
     def _sample(self, context, state) -> None:
-        seg = context.get_discrete_state(self._segment).get_value().copy()
-        out = context.get_discrete_state(self._out).get_value()
+        seg = state.get_mutable_vector(self._segment).get_mutable_value()
         action = self.get_input_port(0).Eval(context)
-        seg[:7] = out[:7]                 # start from where the set-point is now
+        seg[:7] = context.get_discrete_state(self._pose).get_value()   # start from where the set-point is now
         seg[7:14] = action[:7]
         seg[14:20] = action[7:13]
         seg[20] = action[13]
         seg[21] = context.get_time()
-        state.get_mutable_vector(self._segment).set_value(seg)
 
     def _interpolate(self, context, state) -> None:
+        # The update starts from the current state: only what changes is written.
         seg = context.get_discrete_state(self._segment).get_value()
+        wrench = state.get_mutable_vector(self._wrench).get_mutable_value()
+        wrench[:] = seg[14:20]
+        state.get_mutable_vector(self._gripper).get_mutable_value()[0] = seg[20]
         s = min(1.0, max(0.0, (context.get_time() - seg[21]) / self._period))
-        out = np.empty(14)
-        out[:7] = interpolate_pose(seg[:7], seg[7:14], s)
-        out[7:13] = seg[14:20]
-        out[13] = seg[20]
-        state.get_mutable_vector(self._out).set_value(out)
+        state.get_mutable_vector(self._pose).get_mutable_value()[:] = interpolate_pose(seg[:7], seg[7:14], s)
