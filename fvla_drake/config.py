@@ -51,7 +51,8 @@ class Rates:
     """Rates of every clocked part of the loop, in Hz."""
 
     plant_hz: float = 1000.0
-    """Plant discrete step and the torque controller: Rizon arms take torques at 1 kHz."""
+    """Plant discrete step and the torque controller: Rizon arms take torques at 1 kHz (a 2 ms
+    plant step is unstable with the controller's gains: PlantConfig)."""
     ft_sensor_hz: float = 300.0
     """The paper's F/T sensor rate (section 4, hardware set-up)."""
     frame_hz: float = 10.0
@@ -84,7 +85,11 @@ class PlantConfig:
 
     Chosen by measurement (results/physics_convergence/table.md, benchmarks/sim_speed.py):
     discrete at the controller's 1 kHz so that every torque sample meets one plant step (half
-    the step changes no task's success and the mean contact force by < 1 %); point contact
+    the step changes no task's success and the mean contact force by < 1 %). A 2 ms step is not
+    as good: with the controller's gains the arm goes unstable in free space within 0.1-0.2 s
+    (a torque loop one 2 ms sample late; the rotational task-space damping is what it cannot
+    carry) and the overload latch trips, on every task and seed tried, with the controller at
+    500 Hz or at 1 kHz (results/physics_convergence/step_2ms/); so 1 ms stays. Point contact
     with the `lagged` approximation (SAP gives impact spikes that lose clean_board: the
     convergence table and docs/performance.md), and hydroelastic contact would need compliant meshes on every object for no accuracy we need at
     this resolution (and is not replayed in Meshcat HTML).
