@@ -161,3 +161,27 @@ def test_bad_config_is_rejected_when_built(field, value, message):
     config = FTSensorConfig(**{field: value})
     with pytest.raises(ValueError, match=message):
         _build(config)
+
+
+def test_the_compiled_sample_is_the_numpy_definition_bit_for_bit():
+    """`_sample_kernel` computes exactly what the numpy expressions of the sensor's contract do:
+    -F reordered [f; tau] + bias + noise, low-passed, minus the tool's weight at R_WS."""
+    from fvla_drake.robot_model import cross3
+    from fvla_drake.systems.ft_sensor import _sample_kernel
+    rng = np.random.default_rng(5)
+    mass, p = 1.7, np.array([0.012, -0.021, 0.064])
+    weight_W = np.array([0.0, 0.0, -GRAVITY * mass])
+    for k in range(200):
+        coeffs = rng.normal(0, 10, 6)                   # SpatialForce coefficients [tau; f]
+        bias, noise = rng.normal(0, 0.1, 6), rng.normal(0, 0.05, 6)
+        R = RollPitchYaw(*rng.uniform(-3, 3, 3)).ToRotationMatrix().matrix()
+        previous = rng.normal(0, 10, 6)
+        first, alpha = k % 7 == 0, 0.53
+        measured = -np.concatenate([coeffs[3:], coeffs[:3]]) + bias + noise
+        filtered = measured if first else previous + alpha * (measured - previous)
+        f_S = R.T @ weight_W
+        contact = filtered - np.concatenate([f_S, cross3(p, f_S)])
+        raw, out = previous.copy(), np.empty(6)
+        _sample_kernel(coeffs, bias, noise, first, alpha, R, weight_W, p, raw, out)
+        assert np.array_equal(raw, filtered)
+        assert np.array_equal(out, contact)

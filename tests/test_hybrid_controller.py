@@ -167,3 +167,42 @@ def test_threshold_rule_selects_axes():
     from fvla_drake.robot_model import RizonModel
     c = HybridForcePositionController(RizonModel(), ControllerConfig())
     np.testing.assert_array_equal(c.selection_from_wrench([0.5, -3.0, 10.0, 0.1, 0.5, -0.31]), [0, 1, 1, 0, 1, 1])
+
+
+def test_the_controllers_step_is_the_computeAllTerms_step_bit_for_bit():
+    """The step's Pinocchio calls (rnea on its own Data, joint Jacobians, Minverse) and the compiled
+    mirroring of Minv give exactly the torques and memory of the reference computation
+    (computeAllTerms on a separate Data, Minv mirrored with numpy, then `hybrid_step`)."""
+    from fvla_drake.robot_model import RizonModel
+    from fvla_drake.systems import hybrid_kernel as kernel
+    ref_model = RizonModel()
+    controller = HybridForcePositionController(RizonModel())
+    iu = np.triu_indices(7, 1)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        x = np.concatenate([rng.uniform(-2, 2, 7), rng.uniform(-1, 1, 7)])
+        reading = rng.normal(0, 5, 6)
+        quat = rng.normal(size=4)
+        target = np.concatenate([rng.uniform(0.3, 0.7, 3), quat / np.linalg.norm(quat)])
+        wrench_cmd = rng.normal(0, 5, 6) * (rng.random(6) < 0.5)
+        selection = (rng.random(6) < 0.3).astype(float)
+        use_threshold = bool(rng.random() < 0.5)
+        mem = rng.normal(size=kernel.MEM_SIZE)
+        mem[kernel.MEM_FAULT] = 0.0
+        mem[kernel.MEM_SEL:kernel.MEM_SEL + 6] = rng.random(6) < 0.5
+
+        model, data = ref_model.model, ref_model.data
+        pin.computeAllTerms(model, data, x[:7], x[7:])
+        pin.updateFramePlacements(model, data)
+        Minv = pin.computeMinverse(model, data, x[:7])
+        Minv[(iu[1], iu[0])] = Minv[iu]
+        J = pin.getFrameJacobian(model, data, ref_model.ee_id, pin.LOCAL_WORLD_ALIGNED)
+        X_WE = data.oMf[ref_model.ee_id]
+        mem_ref = mem.copy()
+        tau_ref = kernel.hybrid_step(x[:7], x[7:], J, Minv, data.nle, X_WE.rotation, X_WE.translation,
+                                     data.oMf[ref_model.sensor_id].rotation, reading, target, wrench_cmd,
+                                     selection, use_threshold, mem_ref, controller._gains)
+        mem_new, tau_new = mem.copy(), np.zeros(7)
+        controller._step(x, reading, target, wrench_cmd, selection, use_threshold, mem_new, tau_new)
+        assert np.array_equal(tau_new, tau_ref)
+        assert np.array_equal(mem_new, mem_ref)

@@ -63,7 +63,6 @@ class HybridForcePositionController(LeafSystem):
         self._thresh = np.array([config.force_axis_threshold_N] * 3 + [config.force_axis_threshold_Nm] * 3)
         self._zeros6 = np.zeros(6)
         self._zeros7 = np.zeros(NUM_ARM_JOINTS)
-        self._rnea_data = model.model.createData()
         q_init = np.asarray(config.nominal_posture if initial_q is None else initial_q, dtype=float)
         X_WS = model.frame_pose(q_init, "gripper_base")
         X_WE = model.frame_pose(q_init, "tcp")
@@ -111,10 +110,9 @@ class HybridForcePositionController(LeafSystem):
         model, data = self._model.model, self._model.data
         q = x[:NUM_ARM_JOINTS]
         # What the step reads, without computeAllTerms' mass matrix, centre of mass, energies and
-        # Jacobian time derivative: nle = rnea(q, v, 0) (gravity + Coriolis), on its own Data (so
-        # the same numbers as computeAllTerms' nle, bit for bit; on the shared Data, what
-        # computeMinverse leaves there changes its last bits), the joint Jacobians and placements.
-        nle = pin.rnea(model, self._rnea_data, q, x[NUM_ARM_JOINTS:], self._zeros7)
+        # Jacobian time derivative: nle = rnea(q, v, 0) (gravity + Coriolis: computeAllTerms' nle
+        # bit for bit, where nonLinearEffects is not), the joint Jacobians and placements.
+        nle = pin.rnea(model, data, q, x[NUM_ARM_JOINTS:], self._zeros7)
         pin.computeJointJacobians(model, data, q)
         pin.updateFramePlacements(model, data)
         Minv = pin.computeMinverse(model, data, q)     # upper triangle; the kernel mirrors it
