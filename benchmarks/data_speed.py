@@ -1,14 +1,19 @@
 """Dataset layer speed: writer episodes/s and reader samples/s (random access, with augmentation).
 
     python benchmarks/data_speed.py [--episodes 20] [--frames 200] [--size 96] [--samples 2000]
-        [--gen-episodes 4] [--gen-workers 1]
+        [--gen-episodes 4] [--gen-workers 1] [--gen-tasks press_bottle]
+        [--baseline-code DIR | --no-baseline]
 
 Builds a synthetic dataset (fvla_drake.data.synthetic; three 96 x 96 views, the policy's
 resolution) in a temporary directory, times the writer (encode + parquet + commit, one
 process), `finalize`, opening the reader (memmap frame cache build included) and random access
 to training samples with and without the anchors.md augmentation. Prints a JSON object on its
-last line. The generator's episodes/hour (simulation + writing, on press_bottle) is measured by
-`generator_benchmark` (`--gen-episodes`, `--gen-workers`).
+last line. The generator's episodes/hour (simulation + writing) is measured by
+`generator_benchmark` (`--gen-episodes` per task of `--gen-tasks`, `--gen-workers`), with each
+worker's real-time factor, and the same generation run with the v1 code in the same run (issue 25,
+item 8): `--baseline-code DIR` names a checkout of `fvla_drake.benchmark.V1_COMMIT`; by default
+it is `<this repository>-v1-<commit>` next to this repository, made with `git worktree add` when
+absent. The JSON names the CPU (lscpu's model name): figures from different CPUs do not compare.
 """
 
 from __future__ import annotations
@@ -46,38 +51,147 @@ def _rss_mb() -> dict[str, float]:
     return out
 
 
-def generator_benchmark(args: argparse.Namespace) -> dict | None:
-    """The generation CLI's speed on real episodes: `python -m fvla_drake.data.generate --tasks
-    press_bottle --episodes-per-task <--gen-episodes> --workers <--gen-workers> --seed 0` into a
-    temporary directory, timed end to end (interpreter start, worker start, simulation with
-    the three cameras, conversion, encoding, commit, finalize). None with `--gen-episodes 0`."""
-    if args.gen_episodes <= 0:
-        return None
+REPO = Path(__file__).resolve().parents[1]
+
+
+def cpu_model() -> str:
+    """lscpu's 'Model name' (the CPU every timing here belongs to), or platform's guess."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        for line in out.splitlines():
+            key, _, val = line.partition(":")
+            if key.strip() == "Model name":
+                return val.strip()
+    except (OSError, subprocess.CalledProcessError):
+        pass
+    return platform.processor() or platform.machine()
+
+
+def default_baseline_dir() -> Path:
+    from fvla_drake.benchmark import V1_COMMIT
+    return REPO.parent / f"{REPO.name}-v1-{V1_COMMIT[:7]}"
+
+
+def ensure_baseline(path: Path | None) -> Path:
+    """The v1 checkout to time against: `path` if given (it must hold fvla_drake), else the
+    default folder, made with `git worktree add --detach` at V1_COMMIT when absent."""
+    from fvla_drake.benchmark import V1_COMMIT
+    if path is not None:
+        if not (path / "fvla_drake" / "data" / "generate.py").is_file():
+            raise SystemExit(f"--baseline-code {path}: no fvla_drake/data/generate.py there; pass a "
+                             f"checkout of commit {V1_COMMIT} (git worktree add DIR {V1_COMMIT[:7]}) "
+                             "or --no-baseline")
+        return path
+    path = default_baseline_dir()
+    if (path / "fvla_drake" / "data" / "generate.py").is_file():
+        return path
+    proc = subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), V1_COMMIT],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"cannot make the v1 checkout {path} (git worktree add at {V1_COMMIT[:7]}): "
+                         f"{proc.stderr.strip()[-500:]}\npass --baseline-code DIR (a checkout of that "
+                         "commit) or --no-baseline")
+    return path
+
+
+def _env_for(code: Path) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(code)
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env
+
+
+def _warm_up(code: Path) -> None:
+    """One short trial in a throw-away process: compiles (or loads) the code's numba kernels, so
+    that their first compilation in a fresh checkout is not timed."""
+    subprocess.run([sys.executable, "-c", "from fvla_drake.tasks.runner import run_episode; "
+                    "run_episode('press_bottle', 0, time_limit_s=0.3, record=True)"],
+                   cwd=code, env=_env_for(code), capture_output=True, text=True, check=True)
+
+
+def run_generator(code: Path, tasks: str, episodes: int, workers: int) -> dict:
+    """`python -m fvla_drake.data.generate --tasks TASKS --episodes-per-task N --workers K --seed 0`
+    with `code` on PYTHONPATH, into a temporary directory, timed end to end (interpreter start,
+    worker start, simulation with the cameras, conversion, encoding, commit, finalize)."""
     tmp = Path(tempfile.mkdtemp(prefix="fvla_gen_speed_"))
-    cmd = [sys.executable, "-m", "fvla_drake.data.generate", "--tasks", "press_bottle",
-           "--episodes-per-task", str(args.gen_episodes), "--workers", str(args.gen_workers),
+    cmd = [sys.executable, "-m", "fvla_drake.data.generate", "--tasks", tasks,
+           "--episodes-per-task", str(episodes), "--workers", str(workers),
            "--seed", "0", "--out", str(tmp / "ds"), "--no-progress"]
     try:
         t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parents[1])
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=code, env=_env_for(code))
         wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"generation with {code} failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
+        summary = json.loads(proc.stdout.strip().splitlines()[-1])
+        sim_s = {}
+        for f in sorted((tmp / "ds" / ".fvla" / "generate").glob("episode_*.json")):
+            e = json.loads(f.read_text())
+            sim_s[e["episode_index"]] = sum(float(a.get("sim_time_s", 0.0)) for a in e.get("attempts", []))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    if proc.returncode != 0:
-        raise RuntimeError(f"generation failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
-    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    timings = summary["episode_timings"]
+    sim_total = sum(sim_s.get(t["episode_index"], 0.0) for t in timings)
+    trial_wall = sum(t["sim_wall_s"] for t in timings)
+    worker_wall = sum(t["wall_s"] for t in timings)
     n = summary["generated"]
     return {
-        "generator_task": "press_bottle",
-        "generator_episodes": n,
-        "generator_workers": summary["workers"],
-        "generator_wall_s": round(wall, 2),
-        "generator_episodes_per_hour": round(n / wall * 3600.0, 1),
-        "generator_frames_per_episode": round(summary["frames"] / summary["episodes"], 1),
-        "generator_trial_s_per_episode": summary["mean_trial_wall_s"],
-        "generator_worker_s_per_episode": summary["mean_episode_wall_s"],
+        "code": str(code), "tasks": tasks, "episodes": n, "workers": summary["workers"],
+        "wall_s": round(wall, 2), "episodes_per_hour": round(n / wall * 3600.0, 1),
+        "frames_per_episode": round(summary["frames"] / summary["episodes"], 1),
+        "trial_s_per_episode": summary["mean_trial_wall_s"],
+        "worker_s_per_episode": summary["mean_episode_wall_s"],
+        # Each episode runs whole in one worker: a worker's real-time factor is simulated seconds
+        # over the seconds it spent on them, in the simulator alone and with recording/writing.
+        "worker_rtf_simulation": round(sim_total / trial_wall, 3) if trial_wall else None,
+        "worker_rtf_with_writing": round(sim_total / worker_wall, 3) if worker_wall else None,
+        "outside_simulator_share": round(1.0 - trial_wall / worker_wall, 3) if worker_wall else None,
+        "per_episode": [{"task": t["task"], "seed": t["seed"], "sim_s": round(sim_s.get(t["episode_index"], 0.0), 2),
+                         "trial_wall_s": round(t["sim_wall_s"], 2), "worker_wall_s": round(t["wall_s"], 2)}
+                        for t in timings],
     }
+
+
+def generator_benchmark(args: argparse.Namespace) -> dict | None:
+    """The generation CLI's speed on real episodes with this code and, unless `--no-baseline`,
+    with the v1 code on the same tasks and seeds, one after the other in this run. None with
+    `--gen-episodes 0`."""
+    if args.gen_episodes <= 0:
+        return None
+    baseline = None if args.no_baseline else ensure_baseline(args.baseline_code)
+    codes = [REPO] + ([baseline] if baseline is not None else [])
+    for code in codes:
+        _warm_up(code)
+    if args.together:
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(len(codes)) as ex:
+            runs = list(ex.map(lambda c: run_generator(c, args.gen_tasks, args.gen_episodes, args.gen_workers), codes))
+    else:
+        runs = [run_generator(code, args.gen_tasks, args.gen_episodes, args.gen_workers) for code in codes]
+    cur = runs[0]
+    out = {
+        "generator_tasks": args.gen_tasks,
+        "generator_episodes": cur["episodes"],
+        "generator_workers": cur["workers"],
+        "generator_wall_s": cur["wall_s"],
+        "generator_episodes_per_hour": cur["episodes_per_hour"],
+        "generator_frames_per_episode": cur["frames_per_episode"],
+        "generator_trial_s_per_episode": cur["trial_s_per_episode"],
+        "generator_worker_s_per_episode": cur["worker_s_per_episode"],
+        "generator_worker_rtf_simulation": cur["worker_rtf_simulation"],
+        "generator_worker_rtf_with_writing": cur["worker_rtf_with_writing"],
+        "generator_outside_simulator_share": cur["outside_simulator_share"],
+        "generator_runs": runs,
+        "generator_runs_together": bool(args.together),
+    }
+    if baseline is not None:
+        base = runs[1]
+        out["baseline_code"] = str(baseline)
+        out["baseline_episodes_per_hour"] = base["episodes_per_hour"]
+        out["baseline_worker_rtf_simulation"] = base["worker_rtf_simulation"]
+        out["speedup_vs_v1_end_to_end"] = round(base["wall_s"] / cur["wall_s"], 3)
+        out["speedup_vs_v1_simulation"] = round(base["trial_s_per_episode"] / cur["trial_s_per_episode"], 3)
+    return out
 
 
 def _time_samples(ds: LeRobotV3Dataset, n: int, seed: int) -> float:
@@ -98,11 +212,29 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=2000, help="random samples timed per mode")
     p.add_argument("--keep", type=Path, default=None, help="write the dataset here and keep it")
     p.add_argument("--gen-episodes", type=int, default=4,
-                   help="press_bottle episodes for the generator's episodes/hour (0: skip)")
+                   help="episodes per task of --gen-tasks for the generator's episodes/hour (0: skip)")
     p.add_argument("--gen-workers", type=int, default=1, help="generator worker processes")
+    p.add_argument("--gen-tasks", default="press_bottle", help="the generator's --tasks (all or a list)")
+    p.add_argument("--baseline-code", type=Path, default=None, metavar="DIR",
+                   help="a checkout of fvla_drake.benchmark.V1_COMMIT to time the same generation with "
+                        "(default: <repo>-v1-<commit> next to this repository, made with git worktree add)")
+    p.add_argument("--no-baseline", action="store_true", help="do not time the v1 code")
+    p.add_argument("--together", action="store_true",
+                   help="run this code's and the v1 code's generation at the same time (on a machine "
+                        "shared with other work, both then see the same load)")
+    p.add_argument("--skip-synthetic", action="store_true",
+                   help="only the generator's figures (no synthetic writer/reader measurements)")
     args = p.parse_args()
+    if args.baseline_code is not None and args.no_baseline:
+        p.error("--baseline-code and --no-baseline exclude each other")
     torch.set_num_threads(1)
 
+    if args.skip_synthetic:
+        result = {"benchmark": "data_speed", "machine": f"{platform.machine()} {os.cpu_count()} cpus",
+                  "cpu": cpu_model()}
+        result.update(generator_benchmark(args) or {})
+        print(json.dumps(result))
+        return
     tmp = Path(tempfile.mkdtemp(prefix="fvla_data_speed_"))
     root = args.keep or tmp / "ds"
     try:
@@ -141,6 +273,7 @@ def main() -> None:
         result = {
             "benchmark": "data_speed",
             "machine": f"{platform.machine()} {os.cpu_count()} cpus, torch threads 1",
+            "cpu": cpu_model(),
             "episodes": args.episodes,
             "frames_per_episode": args.frames,
             "image_size": args.size,
