@@ -130,15 +130,16 @@ def run_generator(code: Path, tasks: str, episodes: int, workers: int) -> dict:
             sim_s[e["episode_index"]] = sum(float(a.get("sim_time_s", 0.0)) for a in e.get("attempts", []))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    timings = summary["episode_timings"]
-    sim_total = sum(sim_s.get(t["episode_index"], 0.0) for t in timings)
-    trial_wall = sum(t["sim_wall_s"] for t in timings)
-    worker_wall = sum(t["wall_s"] for t in timings)
+    # The CLI's summary has the means; the per-episode simulated time is in the generation log.
     n = summary["generated"]
+    sim_total = sum(sim_s.values())
+    trial_wall = summary["mean_trial_wall_s"] * n
+    worker_wall = summary["mean_episode_wall_s"] * n
     return {
         "code": str(code), "tasks": tasks, "episodes": n, "workers": summary["workers"],
         "wall_s": round(wall, 2), "episodes_per_hour": round(n / wall * 3600.0, 1),
         "frames_per_episode": round(summary["frames"] / summary["episodes"], 1),
+        "sim_s_per_episode": round(sim_total / n, 2),
         "trial_s_per_episode": summary["mean_trial_wall_s"],
         "worker_s_per_episode": summary["mean_episode_wall_s"],
         # Each episode runs whole in one worker: a worker's real-time factor is simulated seconds
@@ -146,9 +147,6 @@ def run_generator(code: Path, tasks: str, episodes: int, workers: int) -> dict:
         "worker_rtf_simulation": round(sim_total / trial_wall, 3) if trial_wall else None,
         "worker_rtf_with_writing": round(sim_total / worker_wall, 3) if worker_wall else None,
         "outside_simulator_share": round(1.0 - trial_wall / worker_wall, 3) if worker_wall else None,
-        "per_episode": [{"task": t["task"], "seed": t["seed"], "sim_s": round(sim_s.get(t["episode_index"], 0.0), 2),
-                         "trial_wall_s": round(t["sim_wall_s"], 2), "worker_wall_s": round(t["wall_s"], 2)}
-                        for t in timings],
     }
 
 
