@@ -61,14 +61,20 @@ def test_below_threshold_values_and_nan_do_not_advance():
     assert _read(sim, sup)[0] == 0
 
 
-def test_after_the_last_subtask_the_prompt_is_empty():
+def test_after_the_last_subtask_the_last_prompt_is_held():
+    """Issue 25 item 7: after the last transition the policy is given the last subtask's prompt
+    (a prompt the dataset holds), never "" (a prompt training never saw); the index says done."""
     sim, sup, src = _supervisor()
+    seen = []
     for _ in range(4):
         _set(sim, src, 1.0)
         sim.AdvanceTo(sim.get_context().get_time() + 0.1)
+        seen.append(_read(sim, sup)[1])
         _set(sim, src, 0.0)
         sim.AdvanceTo(sim.get_context().get_time() + 0.1)
-    assert _read(sim, sup) == (3, "")
+        seen.append(_read(sim, sup)[1])
+    assert _read(sim, sup) == (3, PROMPTS[-1])
+    assert set(seen) <= set(PROMPTS)
 
 
 @pytest.mark.parametrize("prompts,threshold,message", [

@@ -25,7 +25,8 @@ class ForcePromptSupervisor(LeafSystem):
     - transition     (1: s_t in [0, 1], the predicted or scripted transition indicator)
     output_ports:
     - subtask_index  (1: 0 .. n-1; n once the last subtask is done)
-    - force_prompt   (abstract str: the current subtask's force prompt; "" when done)
+    - force_prompt   (abstract str: the current subtask's force prompt; once the last subtask
+                      is done, still the last subtask's prompt)
     @endsystem
 
     Rate: a periodic update at `rate_hz` (the action rate, 10 Hz). When s_t exceeds `threshold`
@@ -34,6 +35,11 @@ class ForcePromptSupervisor(LeafSystem):
     high s_t cannot skip several subtasks. The same system serves scripted runs (the
     demonstrator raises s_t to 1 when it finishes a subtask) and learned runs (the policy's
     predicted s_t), so recorded and learned prompts come from one place.
+
+    After the last transition `subtask_index` reads n (done) but `force_prompt` holds the last
+    subtask's prompt: every prompt a policy is given in closed loop is one the dataset holds
+    (the recorded episodes end at the last transition, on that prompt), and its prompt clock
+    (the time since the prompt last changed) runs on instead of restarting.
     """
 
     def __init__(self, force_prompts: Sequence[str], threshold: float = DEFAULT_TRANSITION_THRESHOLD, rate_hz: float = RATES.frame_hz,
@@ -78,4 +84,4 @@ class ForcePromptSupervisor(LeafSystem):
 
     def _calc_prompt(self, context, output) -> None:
         i = int(context.get_discrete_state(self._state).get_value()[0])
-        output.set_value(self._prompts[i] if i < len(self._prompts) else "")
+        output.set_value(self._prompts[min(i, len(self._prompts) - 1)])
