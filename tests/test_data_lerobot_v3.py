@@ -147,8 +147,18 @@ def test_info_and_stats_agree_with_data(reference, dataset):
     assert info["total_tasks"] == len(TASKS)
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
     assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    assert info["fvla_benchmark_version"] == 2
     feats = info["features"]
-    assert feats["observation.force_history"]["shape"] == [30, 6]
+    # every non-image feature is stored flat (1-D), the vectors with one name per value (issue 25 item 6)
+    assert feats["observation.force_history"]["shape"] == [180]
+    assert feats["observation.force_history"]["names"][:7] == ["t00.fx", "t00.fy", "t00.fz", "t00.tx", "t00.ty",
+                                                             "t00.tz", "t01.fx"]
+    assert feats["observation.force_history"]["names"][-1] == "t29.tz"
+    for name, f in feats.items():
+        if f["dtype"] != "video":
+            assert len(f["shape"]) == 1, name
+            if f["shape"][0] > 1:
+                assert len(f["names"]) == f["shape"][0], name
     assert feats["action"]["shape"] == [14] and feats["observation.state"]["shape"] == [8]
     assert feats["observation.images.wrist"]["dtype"] == "video"
     assert feats["observation.images.wrist"]["info"]["video.height"] == IMAGE[0]
@@ -159,6 +169,8 @@ def test_info_and_stats_agree_with_data(reference, dataset):
         values = dataset.data[name].astype(np.float64)
         s = stats[name]
         assert s["count"] == [len(values)]
+        for stat in ("min", "max", "mean", "std", "q01", "q50", "q99"):  # LeRobot's shapes: the feature's
+            assert np.asarray(s[stat]).shape == tuple(feats[name]["shape"]), (name, stat)
         for stat, fn in (("min", np.min), ("max", np.max), ("mean", np.mean), ("std", np.std)):
             np.testing.assert_allclose(np.asarray(s[stat]).reshape(values.shape[1:]),
                                        fn(values, axis=0), rtol=1e-9, atol=1e-9, err_msg=f"{name} {stat}")

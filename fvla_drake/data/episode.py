@@ -8,7 +8,8 @@ array has the episode length T as its first axis; frames are at `RATES.frame_hz`
 | images[camera] | [T, H, W, 3] | uint8 | RGB, one entry per name of `CAMERA_NAMES` |
 | state | [T, 8] | float32 | `[p_WE (m, 3), q_WE (wxyz, 4), gripper opening (m)]` |
 | force | [T, 6] | float32 | contact wrench in S at the frame time, `[N, N, N, Nm, Nm, Nm]` |
-| force_history | [T, 30, 6] | float32 | the 300 Hz wrench samples of the last 0.1 s, oldest first |
+| force_history | [T, 30, 6] | float32 | the 300 Hz wrench samples of the last 0.1 s, oldest first (stored flat, 180 values a frame) |
+| environment_state | [T, E] | float32 | privileged world state of the task's objects and targets, the fields of `DatasetSpec.environment_state_names` (None: not recorded) |
 | action | [T, 14] | float32 | `[dp (m, 3), dq (wxyz, 4), f target (N/Nm, 6), gripper target (m)]`, relative to the state at the same frame |
 | transition | [T] | float32 | the paper's label s_hat_t in [0, 1] |
 | subtask_index | [T] | int64 | index of the current subtask, >= 0 |
@@ -75,6 +76,8 @@ class Episode:
     seed: int
     success: bool
     metadata: dict[str, Scalar] = field(default_factory=dict)
+    environment_state: np.ndarray | None = None
+    """[T, E] float32, or None (a dataset whose spec names no environment-state fields)."""
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -87,6 +90,8 @@ class Episode:
         f["images"] = {k: np.ascontiguousarray(v, dtype=np.uint8) for k, v in f["images"].items()}
         for name in ("state", "force", "force_history", "action", "transition", "timestamp"):
             f[name] = np.ascontiguousarray(f[name], dtype=np.float32)
+        if f.get("environment_state") is not None:
+            f["environment_state"] = np.ascontiguousarray(f["environment_state"], dtype=np.float32)
         f["subtask_index"] = np.ascontiguousarray(f["subtask_index"], dtype=np.int64)
         f["force_prompt"] = [str(s) for s in f["force_prompt"]]
         f["seed"] = int(f["seed"])
@@ -105,6 +110,7 @@ class Episode:
         fps: float = RATES.frame_hz,
         cameras: tuple[str, ...] = CAMERA_NAMES,
         image_shapes: dict[str, tuple[int, int]] | None = None,
+        environment_state_width: int | None = None,
     ) -> None:
         """Check shapes, dtypes, finiteness and the value ranges of the contract.
 
@@ -112,6 +118,8 @@ class Episode:
             fps: frame rate (Hz) the timestamps must follow (`timestamp[i] = i / fps`).
             cameras: the camera names `images` must hold, exactly.
             image_shapes: optional `{camera: (H, W)}` the images must have.
+            environment_state_width: E, the fields `environment_state` must have (0: it must be
+                None); None accepts any width or None.
 
         Raises:
             ValueError: naming the first offending field and, where it applies, the frame.
@@ -126,6 +134,14 @@ class Episode:
         self._check_array("transition", self.transition, np.float32, (T,))
         self._check_array("subtask_index", self.subtask_index, np.int64, (T,))
         self._check_array("timestamp", self.timestamp, np.float32, (T,))
+        if self.environment_state is not None:
+            if environment_state_width == 0:
+                raise ValueError("environment_state: the dataset's spec names no environment-state fields; "
+                                 "record it with a spec that does, or leave it None")
+            self._check_array("environment_state", self.environment_state, np.float32, (T, environment_state_width))
+        elif environment_state_width:
+            raise ValueError(f"environment_state: missing; the dataset stores {environment_state_width} fields "
+                             "a frame (DatasetSpec.environment_state_names)")
 
         if not isinstance(self.images, dict):
             raise ValueError("images: expected a dict {camera name: [T, H, W, 3] uint8 array}")

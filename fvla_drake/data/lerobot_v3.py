@@ -57,6 +57,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.config import (
     ACTION_DIM,
     CAMERA_NAMES,
@@ -100,11 +101,26 @@ ACTION_NAMES = [
     "f_fx", "f_fy", "f_fz", "f_tx", "f_ty", "f_tz", "gripper",
 ]
 
-# per-frame numeric columns of the data files: name -> (dtype, shape)
+FORCE_HISTORY_KEY = "observation.force_history"
+FORCE_HISTORY_SHAPE = (RATES.force_samples_per_frame, FORCE_DIM)
+"""The model's shape of one frame's force history, [30 samples, 6 axes]; stored flat (180 values)."""
+FORCE_HISTORY_NAMES = [f"t{k:02d}.{axis}" for k in range(FORCE_HISTORY_SHAPE[0]) for axis in WRENCH_NAMES]
+"""Names of the stored force history's values, oldest sample first (`t00.fx` .. `t29.tz`)."""
+MODEL_SHAPES: dict[str, tuple[int, ...]] = {FORCE_HISTORY_KEY: FORCE_HISTORY_SHAPE}
+"""Features stored flat (LeRobot's editing tools take 1-D features only) that the readers reshape
+for the model: `values.reshape(-1, *MODEL_SHAPES[key])`, row-major (sample, axis)."""
+ENVIRONMENT_STATE_KEY = "observation.environment_state"
+"""Privileged world state of the task's objects and targets (labels for learning and analysis;
+no policy reads it). Present when the spec names fields (`DatasetSpec.environment_state_names`)."""
+BENCHMARK_VERSION_KEY = "fvla_benchmark_version"
+ENVIRONMENT_STATE_TASKS_KEY = "fvla_environment_state_tasks"
+"""info.json: {task name: the names of `observation.environment_state` that apply to it}."""
+
+# per-frame numeric columns of the data files: name -> (dtype, shape); every one 1-D
 NUMERIC_FEATURES: dict[str, tuple[str, tuple[int, ...]]] = {
     "observation.state": ("float32", (STATE_DIM,)),
     "observation.force": ("float32", (FORCE_DIM,)),
-    "observation.force_history": ("float32", (RATES.force_samples_per_frame, FORCE_DIM)),
+    FORCE_HISTORY_KEY: ("float32", (FORCE_HISTORY_SHAPE[0] * FORCE_HISTORY_SHAPE[1],)),
     "action": ("float32", (ACTION_DIM,)),
     "transition": ("float32", (1,)),
     "subtask_index": ("int64", (1,)),
@@ -172,6 +188,11 @@ class DatasetSpec:
     robot_type: str = "flexiv_rizon4s"
     chunks_size: int = DEFAULT_CHUNKS_SIZE
     video: VideoConfig = field(default_factory=VideoConfig)
+    environment_state_names: tuple[str, ...] = ()
+    """The fields of `observation.environment_state`, in column order (the union over the
+    dataset's tasks, `fvla_drake.data.environment_state`); () stores no such feature."""
+    environment_state_tasks: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    """(task name, the names that apply to it) per task; the others are 0 in its frames."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.chunks_size <= 1000:
@@ -179,10 +200,37 @@ class DatasetSpec:
         H, W = self.image_shape
         if H % 2 or W % 2 or H < 2 or W < 2:
             raise ValueError(f"image_shape must be even and >= 2, got {self.image_shape}")
+        names = tuple(self.environment_state_names)
+        if len(set(names)) != len(names):
+            raise ValueError(f"environment_state_names has duplicates: {names}")
+        for task, used in self.environment_state_tasks:
+            unknown = [n for n in used if n not in names]
+            if unknown:
+                raise ValueError(f"environment_state_tasks[{task!r}] names {unknown}, which are not in "
+                                 "environment_state_names")
 
     @property
     def video_keys(self) -> list[str]:
         return [image_key(c) for c in self.cameras]
+
+    def numeric_features(self) -> dict[str, tuple[str, tuple[int, ...]]]:
+        """name -> (dtype, stored shape) of every numeric data column (all 1-D or scalar)."""
+        out = dict(NUMERIC_FEATURES)
+        if self.environment_state_names:
+            out[ENVIRONMENT_STATE_KEY] = ("float32", (len(self.environment_state_names),))
+        return out
+
+    def data_columns(self) -> tuple[str, ...]:
+        """The data files' columns, in order (`observation.environment_state` after the force
+        history when the spec has one)."""
+        if not self.environment_state_names:
+            return DATA_COLUMNS
+        i = DATA_COLUMNS.index(FORCE_HISTORY_KEY) + 1
+        return DATA_COLUMNS[:i] + (ENVIRONMENT_STATE_KEY,) + DATA_COLUMNS[i:]
+
+    def data_schema(self) -> pa.Schema:
+        """Arrow schema of a data file."""
+        return _data_schema(self.numeric_features(), self.data_columns())
 
     def features(self) -> dict[str, dict]:
         """The `features` block of meta/info.json (insertion order = column order)."""
@@ -198,19 +246,21 @@ class DatasetSpec:
         names = {
             "observation.state": STATE_NAMES,
             "observation.force": WRENCH_NAMES,
-            "observation.force_history": ["sample", "axis"],
+            FORCE_HISTORY_KEY: FORCE_HISTORY_NAMES,
+            ENVIRONMENT_STATE_KEY: list(self.environment_state_names),
             "action": ACTION_NAMES,
         }
-        for name in DATA_COLUMNS:
+        numeric = self.numeric_features()
+        for name in self.data_columns():
             if name in STRING_FEATURES:
                 feats[name] = {"dtype": "string", "shape": [1], "names": None}
             else:
-                dtype, shape = NUMERIC_FEATURES[name]
+                dtype, shape = numeric[name]
                 feats[name] = {"dtype": dtype, "shape": list(shape), "names": names.get(name)}
         return feats
 
     def to_json(self) -> dict:
-        return {
+        out = {
             "image_shape": list(self.image_shape),
             "fps": self.fps,
             "cameras": list(self.cameras),
@@ -218,6 +268,10 @@ class DatasetSpec:
             "chunks_size": self.chunks_size,
             "video": self.video.to_json(),
         }
+        if self.environment_state_names:
+            out["environment_state_names"] = list(self.environment_state_names)
+            out["environment_state_tasks"] = {t: list(n) for t, n in self.environment_state_tasks}
+        return out
 
     @classmethod
     def from_json(cls, d: dict) -> "DatasetSpec":
@@ -232,6 +286,8 @@ class DatasetSpec:
                 codec=v["codec"], pix_fmt=v["pix_fmt"], crf=int(v["crf"]), qscale=int(v["qscale"]),
                 gop=int(v["gop"]), preset=v["preset"], extra_options=dict(v["extra_options"]),
             ),
+            environment_state_names=tuple(d.get("environment_state_names", ())),
+            environment_state_tasks=tuple((t, tuple(n)) for t, n in d.get("environment_state_tasks", {}).items()),
         )
 
 
@@ -259,46 +315,64 @@ def _publish(src: Path, dst: Path) -> None:
     os.replace(src, dst)
 
 
+PARQUET_COMPRESSION = "zstd"
+PARQUET_COMPRESSION_LEVEL = 9
+"""Every parquet file is zstd-compressed at this level (deterministic: same table, same bytes).
+Float columns use the BYTE_STREAM_SPLIT encoding (the bytes of each float regrouped by
+significance, which zstd compresses far better), the others dictionary/RLE; measured in
+docs/dataset.md ("Size")."""
+
+
 def _table_bytes(table: pa.Table) -> bytes:
+    floats = [f.name for f in table.schema if _leaf_type(f.type) in (pa.float32(), pa.float64())]
+    others = [f.name for f in table.schema if f.name not in floats]
     buf = io.BytesIO()
-    pq.write_table(table, buf, compression="snappy")
+    pq.write_table(table, buf, compression=PARQUET_COMPRESSION, compression_level=PARQUET_COMPRESSION_LEVEL,
+                   use_byte_stream_split=floats or False, use_dictionary=others or False)
     return buf.getvalue()
 
 
-def _data_schema() -> pa.schema:
-    """Arrow schema of a data file (the types HF `datasets` gives LeRobot's features)."""
+def _leaf_type(t: pa.DataType) -> pa.DataType:
+    while pa.types.is_list(t) or pa.types.is_fixed_size_list(t) or pa.types.is_large_list(t):
+        t = t.value_type
+    return t
+
+
+def _data_schema(numeric: dict[str, tuple[str, tuple[int, ...]]] = NUMERIC_FEATURES,
+                 columns: tuple[str, ...] = DATA_COLUMNS) -> pa.Schema:
+    """Arrow schema of a data file (the types HF `datasets` gives LeRobot's features: a scalar,
+    or a fixed-length `datasets.Sequence` for a 1-D feature)."""
     fields = []
-    for name in DATA_COLUMNS:
+    for name in columns:
         if name in STRING_FEATURES:
             fields.append(pa.field(name, pa.string()))
             continue
-        dtype, shape = NUMERIC_FEATURES[name]
+        dtype, shape = numeric[name]
         t = pa.from_numpy_dtype(np.dtype(dtype))
+        if len(shape) != 1:
+            raise ValueError(f"feature {name}: stored features are 1-D, got shape {shape}")
         if shape == (1,):
             fields.append(pa.field(name, t))
-        elif len(shape) == 1:
-            fields.append(pa.field(name, pa.list_(t, shape[0])))  # datasets.Sequence(length=n)
         else:
-            fields.append(pa.field(name, pa.list_(pa.list_(t))))  # datasets.Array2D storage
+            fields.append(pa.field(name, pa.list_(t, shape[0])))  # datasets.Sequence(length=n)
     return pa.schema(fields)
 
 
 DATA_SCHEMA = _data_schema()
+"""The schema of a data file without `observation.environment_state` (`DatasetSpec.data_schema`
+gives a dataset's own)."""
 
 
-def _arrow_column(name: str, values: np.ndarray) -> pa.Array:
-    """An Arrow array for one numeric feature from its [T, *shape] numpy values."""
-    typ = DATA_SCHEMA.field(name).type
+def _arrow_column(name: str, values: np.ndarray, schema: pa.Schema = DATA_SCHEMA) -> pa.Array:
+    """An Arrow array for one numeric feature from its [T, ...] numpy values (flattened per frame)."""
+    typ = schema.field(name).type
     values = np.ascontiguousarray(values)
     T = values.shape[0]
     if pa.types.is_fixed_size_list(typ):
-        return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), typ.list_size)
-    if pa.types.is_list(typ):  # [T, A, B] as list<list<>>
-        _, A, B = values.shape
-        inner = pa.ListArray.from_arrays(
-            pa.array(np.arange(0, T * A * B + 1, B, dtype=np.int32)), pa.array(values.reshape(-1))
-        )
-        return pa.ListArray.from_arrays(pa.array(np.arange(0, T * A + 1, A, dtype=np.int32)), inner)
+        flat = values.reshape(T, -1)
+        if flat.shape[1] != typ.list_size:
+            raise ValueError(f"{name}: {flat.shape[1]} values per frame, expected {typ.list_size}")
+        return pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1)), typ.list_size)
     return pa.array(values.reshape(T), type=typ)
 
 
@@ -316,22 +390,27 @@ def column_to_numpy(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...], 
 
 
 def episode_table(
-    episode: Episode, episode_index: int, first_index: int, task_index: int
+    episode: Episode, episode_index: int, first_index: int, task_index: int,
+    spec: "DatasetSpec | None" = None,
 ) -> pa.Table:
-    """The data-file table of an episode (columns `DATA_COLUMNS`, schema `DATA_SCHEMA`).
+    """The data-file table of an episode (columns `spec.data_columns()`, schema `spec.data_schema()`).
 
     Args:
         episode: validated episode.
         episode_index: its index in the dataset.
         first_index: dataset-wide index of its first frame (`index` column starts here).
         task_index: row of its task prompt in meta/tasks.parquet.
+        spec: the dataset's spec (default `DatasetSpec()`: no environment state).
     """
+    spec = spec if spec is not None else DatasetSpec()
+    schema = spec.data_schema()
     T = episode.length
     frame_index = np.arange(T, dtype=np.int64)
     cols = {
         "observation.state": episode.state,
         "observation.force": episode.force,
-        "observation.force_history": episode.force_history,
+        FORCE_HISTORY_KEY: episode.force_history,
+        ENVIRONMENT_STATE_KEY: episode.environment_state,
         "action": episode.action,
         "transition": episode.transition,
         "subtask_index": episode.subtask_index,
@@ -342,12 +421,12 @@ def episode_table(
         "task_index": np.full(T, task_index, dtype=np.int64),
     }
     arrays = []
-    for name in DATA_COLUMNS:
+    for name in spec.data_columns():
         if name == "force_prompt":
             arrays.append(pa.array(list(episode.force_prompt), type=pa.string()))
         else:
-            arrays.append(_arrow_column(name, cols[name]))
-    return pa.Table.from_arrays(arrays, schema=DATA_SCHEMA)
+            arrays.append(_arrow_column(name, cols[name], schema))
+    return pa.Table.from_arrays(arrays, schema=schema)
 
 
 # ---------------------------------------------------------------------------- statistics
@@ -521,6 +600,7 @@ class LeRobotV3Writer:
             fps=spec.fps,
             cameras=spec.cameras,
             image_shapes={c: spec.image_shape for c in spec.cameras},
+            environment_state_width=len(spec.environment_state_names),
         )
         prefix = f"{episode_index:06d}-"
         for stale in self.staging_dir.glob(prefix + "*"):
@@ -541,7 +621,7 @@ class LeRobotV3Writer:
                 videos[key] = {"path": rel, "sha256": _sha256(data), "bytes": len(data)}
                 histograms[key] = image_histogram(frames).tolist()
             # dataset-wide columns are provisional until finalize(): index from 0, task_index -1
-            table = episode_table(episode, episode_index, first_index=0, task_index=-1)
+            table = episode_table(episode, episode_index, first_index=0, task_index=-1, spec=spec)
             data_rel = self.data_relpath(episode_index)
             data_bytes = _table_bytes(table)
             write_file_synced(stage / "data.parquet", data_bytes)
@@ -557,7 +637,7 @@ class LeRobotV3Writer:
                 "metadata": dict(sorted(episode.metadata.items())),
                 "data_path": data_rel,
                 "data_sha256": _sha256(data_bytes),
-                "data_content_sha256": data_content_sha256(table),
+                "data_content_sha256": data_content_sha256(table, spec),
                 "videos": videos,
                 "image_histograms": histograms,
             }
@@ -619,8 +699,8 @@ class LeRobotV3Writer:
                 if path.stat().st_size != v["bytes"] or sha256_file(path) != v["sha256"]:
                     return f"video {key} does not match its record ({path})"
             data_path = self.root / r["data_path"]
-            table = _read_data_table(data_path, episode_index, r["length"])
-            if "data_content_sha256" in r and data_content_sha256(table) != r["data_content_sha256"]:
+            table = _read_data_table(data_path, episode_index, r["length"], self.spec.data_schema())
+            if "data_content_sha256" in r and data_content_sha256(table, self.spec) != r["data_content_sha256"]:
                 return f"data file does not match its record ({data_path})"
         except (DatasetError, KeyError, TypeError) as exc:
             return str(exc)
@@ -663,7 +743,10 @@ class LeRobotV3Writer:
             task_index.setdefault(r["task"], len(task_index))
 
         referenced: set[Path] = set()
-        per_feature: dict[str, list[np.ndarray]] = {k: [] for k in NUMERIC_FEATURES}
+        numeric = spec.numeric_features()
+        schema = spec.data_schema()
+        columns = spec.data_columns()
+        per_feature: dict[str, list[np.ndarray]] = {k: [] for k in numeric}
         episode_rows: list[dict[str, Any]] = []
         hist_total = {k: np.zeros((3, 256), dtype=np.int64) for k in spec.video_keys}
         checksums: dict[str, dict[str, Any]] = {}
@@ -679,16 +762,16 @@ class LeRobotV3Writer:
                     raise DatasetError(f"video {key} does not match its record (corrupt)", i, path)
             data_path = self.root / r["data_path"]
             referenced.add(data_path.resolve())
-            table = _read_data_table(data_path, i, T)
-            if "data_content_sha256" in r and data_content_sha256(table) != r["data_content_sha256"]:
+            table = _read_data_table(data_path, i, T, schema)
+            if "data_content_sha256" in r and data_content_sha256(table, spec) != r["data_content_sha256"]:
                 raise DatasetError("data file does not match its record (corrupt); rerun the generation "
                                    "with --resume to redo the episode", i, data_path)
             new = table.set_column(
-                DATA_COLUMNS.index("index"), "index",
-                _arrow_column("index", np.arange(first, first + T, dtype=np.int64)),
+                columns.index("index"), "index",
+                _arrow_column("index", np.arange(first, first + T, dtype=np.int64), schema),
             ).set_column(
-                DATA_COLUMNS.index("task_index"), "task_index",
-                _arrow_column("task_index", np.full(T, task_index[r["task"]], dtype=np.int64)),
+                columns.index("task_index"), "task_index",
+                _arrow_column("task_index", np.full(T, task_index[r["task"]], dtype=np.int64), schema),
             )
             new_bytes = _table_bytes(new)
             if data_path.read_bytes() != new_bytes:
@@ -714,7 +797,7 @@ class LeRobotV3Writer:
                 row[f"videos/{key}/to_timestamp"] = T / spec.fps
             row["meta/episodes/chunk_index"] = 0
             row["meta/episodes/file_index"] = 0
-            for name, (dtype, shape) in NUMERIC_FEATURES.items():
+            for name, (dtype, shape) in numeric.items():
                 values = column_to_numpy(new.column(name), shape, dtype)
                 per_feature[name].append(values)
                 for stat, val in numeric_stats(values).items():
@@ -765,7 +848,10 @@ class LeRobotV3Writer:
             "data_path": DATA_PATH,
             "video_path": VIDEO_PATH,
             "features": spec.features(),
+            BENCHMARK_VERSION_KEY: BENCHMARK_VERSION,
         }
+        if spec.environment_state_names:
+            info[ENVIRONMENT_STATE_TASKS_KEY] = {t: list(n) for t, n in spec.environment_state_tasks}
         atomic_write_bytes(self.root / INFO_PATH, _json_bytes(info))
         self._write_checksums(checksums)
         shutil.rmtree(self.staging_dir, ignore_errors=True)
@@ -797,16 +883,16 @@ class LeRobotV3Writer:
                     p.unlink()
 
 
-def _read_data_table(path: Path, episode_index: int, length: int) -> pa.Table:
-    """Read and check one episode's data file."""
+def _read_data_table(path: Path, episode_index: int, length: int, schema: pa.Schema = DATA_SCHEMA) -> pa.Table:
+    """Read and check one episode's data file (against the dataset's schema)."""
     if not path.exists():
         raise DatasetError("data file is missing", episode_index, path)
     try:
         table = pq.read_table(path)
     except (pa.ArrowException, OSError) as exc:
         raise DatasetError(f"data file is corrupt ({exc})", episode_index, path) from exc
-    if table.schema.remove_metadata() != DATA_SCHEMA:
-        raise DatasetError(f"data file has schema {table.schema}, expected {DATA_SCHEMA}",
+    if table.schema.remove_metadata() != schema:
+        raise DatasetError(f"data file has schema {table.schema}, expected {schema}",
                            episode_index, path)
     if table.num_rows != length:
         raise DatasetError(f"data file has {table.num_rows} rows, expected {length}",
@@ -814,18 +900,20 @@ def _read_data_table(path: Path, episode_index: int, length: int) -> pa.Table:
     return table
 
 
-def data_content_sha256(table: pa.Table) -> str:
+def data_content_sha256(table: pa.Table, spec: "DatasetSpec | None" = None) -> str:
     """SHA-256 of an episode's data values: every column but the dataset-wide `index` and
     `task_index` (which `finalize` fills), independent of how the parquet file encodes them."""
+    spec = spec if spec is not None else DatasetSpec()
+    numeric = spec.numeric_features()
     h = hashlib.sha256()
-    for name in DATA_COLUMNS:
+    for name in spec.data_columns():
         if name in ("index", "task_index"):
             continue
         h.update(name.encode() + b"\0")
         if name in STRING_FEATURES:
             h.update("\0".join(table.column(name).to_pylist()).encode())
         else:
-            dtype, shape = NUMERIC_FEATURES[name]
+            dtype, shape = numeric[name]
             h.update(np.ascontiguousarray(column_to_numpy(table.column(name), shape, dtype)).tobytes())
     return h.hexdigest()
 

@@ -42,10 +42,15 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset
 
+from fvla_drake.benchmark import BENCHMARK_VERSION, V1_COMMIT
 from fvla_drake.config import CAMERA_NAMES, CHUNK_SIZE
 from fvla_drake.data.episode import Episode, prompt_time
 from fvla_drake.data.lerobot_v3 import (
+    BENCHMARK_VERSION_KEY,
     CHECKSUMS_PATH,
+    ENVIRONMENT_STATE_KEY,
+    ENVIRONMENT_STATE_TASKS_KEY,
+    MODEL_SHAPES,
     CODEBASE_VERSION,
     DATA_SCHEMA,
     INFO_PATH,
@@ -197,6 +202,11 @@ class LeRobotV3Dataset(Dataset):
         self.video_keys = [k for k, v in self.info["features"].items() if v["dtype"] == "video"]
         self.cameras = [k.removeprefix("observation.images.") for k in self.video_keys]
         self.image_shapes = {k: tuple(self.info["features"][k]["shape"]) for k in self.video_keys}
+        env = self.info["features"].get(ENVIRONMENT_STATE_KEY)
+        self.environment_state_names: list[str] = list(env["names"]) if env else []
+        """The fields of `observation.environment_state` ([] when the dataset has none)."""
+        self.environment_state_tasks: dict[str, list[str]] = dict(self.info.get(ENVIRONMENT_STATE_TASKS_KEY, {}))
+        """Per task name, the fields that apply to it (the others are 0 in its frames)."""
         self.tasks = self._load_tasks()
         self.episodes = self._load_episodes()
         owners: dict[str, int | None] = {}
@@ -266,12 +276,25 @@ class LeRobotV3Dataset(Dataset):
         if info.get("codebase_version") != CODEBASE_VERSION:
             raise DatasetError(f"codebase_version {info.get('codebase_version')!r}, expected "
                                f"{CODEBASE_VERSION!r}", path=path)
+        version = info.get(BENCHMARK_VERSION_KEY, 1)
+        if version != BENCHMARK_VERSION:
+            raise DatasetError(
+                f"a benchmark v{version} dataset ({BENCHMARK_VERSION_KEY} "
+                f"{'absent: v1' if BENCHMARK_VERSION_KEY not in info else repr(version)}); this code reads "
+                f"v{BENCHMARK_VERSION} datasets (flat force history, environment state): regenerate it with "
+                f"`fvla-generate`, or read it with the v{version} code (`git checkout {V1_COMMIT[:7]}` for v1)",
+                path=path)
         feats = info.get("features", {})
         for name, (dtype, shape) in REQUIRED_FEATURES.items():
             f = feats.get(name)
             if f is None or f["dtype"] != dtype or tuple(f["shape"]) != shape:
                 raise DatasetError(f"feature {name!r} is {f}, expected dtype {dtype} shape "
                                    f"{list(shape)}", path=path)
+        env = feats.get(ENVIRONMENT_STATE_KEY)
+        if env is not None and (env.get("dtype") != "float32" or len(env.get("shape", ())) != 1
+                                or len(env.get("names") or ()) != env["shape"][0]):
+            raise DatasetError(f"feature {ENVIRONMENT_STATE_KEY!r} is {env}, expected float32 [E] with E names",
+                               path=path)
         for cam in CAMERA_NAMES:
             f = feats.get(image_key(cam))
             if f is None or f["dtype"] != "video" or len(f["shape"]) != 3 or f["shape"][2] != 3:
@@ -349,8 +372,11 @@ class LeRobotV3Dataset(Dataset):
     def _load_numeric(self) -> None:
         """Read every data file into contiguous numpy arrays (one per feature)."""
         N = self.num_frames
+        features = dict(REQUIRED_FEATURES)
+        if self.environment_state_names:
+            features[ENVIRONMENT_STATE_KEY] = ("float32", (len(self.environment_state_names),))
         arrays = {name: np.empty((N,) + (shape if shape != (1,) else ()), dtype=dtype)
-                  for name, (dtype, shape) in REQUIRED_FEATURES.items()}
+                  for name, (dtype, shape) in features.items()}
         prompts: dict[str, int] = {}
         prompt_codes = np.empty(N, dtype=np.int32)
         for ep in self.episodes:
@@ -364,12 +390,12 @@ class LeRobotV3Dataset(Dataset):
             if table.num_rows != ep.length:
                 raise DatasetError(f"data file has {table.num_rows} rows, expected {ep.length}",
                                    ep.episode_index, path)
-            missing = [c for c in DATA_SCHEMA.names if c not in table.column_names]
+            missing = [c for c in list(DATA_SCHEMA.names) + list(features) if c not in table.column_names]
             if missing:
                 raise DatasetError(f"data file lacks columns {missing}", ep.episode_index, path)
             sl = slice(ep.from_index, ep.from_index + ep.length)
             try:
-                for name, (dtype, shape) in REQUIRED_FEATURES.items():
+                for name, (dtype, shape) in features.items():
                     arrays[name][sl] = column_to_numpy(table.column(name), shape, dtype)
             except (ValueError, pa.ArrowException) as exc:
                 raise DatasetError(f"data file has malformed columns ({exc})",
@@ -392,6 +418,10 @@ class LeRobotV3Dataset(Dataset):
             ):
                 raise DatasetError("task_index disagrees with meta/tasks.parquet (was finalize() "
                                    "run?)", ep.episode_index, path)
+        self.environment_state = arrays.pop(ENVIRONMENT_STATE_KEY, None)
+        """[N, E] float32 privileged labels (`environment_state_names`), or None; never in a sample."""
+        for name, shape in MODEL_SHAPES.items():  # stored flat, the model's shape here
+            arrays[name] = arrays[name].reshape((N,) + shape)
         self.data = arrays
         self.force_prompts = list(prompts)
         self._prompt_codes = prompt_codes
@@ -643,6 +673,7 @@ class LeRobotV3Dataset(Dataset):
             seed=ep.seed,
             success=ep.success,
             metadata=dict(ep.metadata),
+            environment_state=(None if self.environment_state is None else self.environment_state[sl].copy()),
         )
 
     def action_chunk_stats(self, stride: int = 1) -> dict[str, list]:
