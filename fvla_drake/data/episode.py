@@ -241,6 +241,23 @@ class Episode:
             )
 
 
+WRENCH_RESOLUTION = (2.0 ** -6, 2.0 ** -6, 2.0 ** -6, 2.0 ** -11, 2.0 ** -11, 2.0 ** -11)
+"""The resolution the dataset stores a wrench at, per axis (N: 1/64 = 0.016, Nm: 1/2048 = 0.0005):
+a real F/T sensor reports counts, and these are finer than the simulated sensor's noise
+(`FTSensorConfig.noise_std` 0.05 N, 0.002 Nm; the rounding adds an error of std resolution / sqrt(12),
+0.0045 N and 0.00014 Nm). Powers of two, so the rounded values are exact in float32 and their low
+mantissa bits are zero, which is what lets the parquet files compress them (docs/dataset.md, "Size")."""
+
+
+def quantize_wrench(wrench: np.ndarray) -> np.ndarray:
+    """[..., 6] wrench values rounded to `WRENCH_RESOLUTION` (float32, exact)."""
+    w = np.asarray(wrench, dtype=np.float64)
+    if w.shape[-1:] != (6,):
+        raise ValueError(f"quantize_wrench: expected [..., 6] values, got {list(w.shape)}")
+    res = np.asarray(WRENCH_RESOLUTION)
+    return (np.rint(w / res) * res).astype(np.float32)
+
+
 def prompt_time(subtask_index: np.ndarray, timestamp: np.ndarray, episode_start: np.ndarray | None = None) -> np.ndarray:
     """Seconds since the current force prompt started, per frame: `timestamp` minus the
     timestamp of the first frame of the frame's run of equal `subtask_index` (0 on that frame).

@@ -77,7 +77,8 @@ import numpy as np
 
 from fvla_drake.config import RATES, ActionNoiseConfig, default_cameras
 from fvla_drake.systems.force_prompt_supervisor import DEFAULT_TRANSITION_THRESHOLD
-from fvla_drake.data.episode import Episode
+from fvla_drake.data.environment_state import scatter
+from fvla_drake.data.episode import Episode, quantize_wrench
 from fvla_drake.data.lerobot_v3 import (
     JOURNAL_DIR,
     DatasetError,
@@ -245,7 +246,11 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
     """Convert one recorded trial (`run_episode(..., record=True)`) to an `Episode`.
 
     - state = [p_WE, q_WE (unit, in the reference hemisphere), gripper opening]; force = the frame's contact wrench;
-      force_history from the 300 Hz log (`force_history_from_log`);
+      force_history from the 300 Hz log (`force_history_from_log`); both stored at the sensor's
+      resolution (`quantize_wrench`: what a real F/T sensor reports is counts), the labels below
+      computed from the unrounded wrench;
+    - environment_state = the task's privileged world state (`Task.environment_state_names`) in
+      the spec's union layout (`fvla_drake.data.environment_state.scatter`; 0 in other tasks' fields);
     - action = `relative_action` of the demonstrator's absolute command;
     - subtask_index and force_prompt = the supervisor's (checked against the task's prompts);
     - transition = s_hat_t of the frame's subtask (`subtask_transition_label`), its goal the pose
@@ -297,7 +302,12 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
     expert_transition = _stack(frames, "transition", 1)[:, 0]
 
     log_t, log_w = result.force_log
-    history = force_history_from_log(log_t, log_w, times, wrench)
+    history = quantize_wrench(force_history_from_log(log_t, log_w, times, wrench))
+    environment_state = None
+    if spec.environment_state_names:
+        fields = tuple(task.environment_state_names)
+        environment_state = scatter(_stack(frames, "environment_state", len(fields)), fields,
+                                    spec.environment_state_names)
 
     prompts = [str(f["force_prompt"]) for f in frames]
     for t, (s, text) in enumerate(zip(sub, prompts)):
@@ -332,7 +342,7 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
     return Episode.from_raw(
         images=images,
         state=np.concatenate([p, q, grip], axis=1),
-        force=wrench,
+        force=quantize_wrench(wrench),       # = the history's newest sample, at the same resolution
         force_history=history,
         action=relative_action(action_abs, p, q),
         transition=s_hat,
@@ -344,6 +354,7 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
         seed=seed,
         success=bool(result.summary["success"]),
         metadata=meta,
+        environment_state=environment_state,
     )
 
 
@@ -540,7 +551,9 @@ def default_spec() -> DatasetSpec:
     if len(shapes) != 1:
         raise GenerationError(f"the default cameras have different resolutions {sorted(shapes)}; "
                               "the dataset needs one image shape")
-    return DatasetSpec(image_shape=shapes.pop())
+    from fvla_drake.data.environment_state import environment_state_layout
+    names, per_task = environment_state_layout()   # every task's fields, whatever tasks a run records
+    return DatasetSpec(image_shape=shapes.pop(), environment_state_names=names, environment_state_tasks=per_task)
 
 
 def _prepare_output(root: Path, config: GenerationConfig, resume: bool) -> LeRobotV3Writer:

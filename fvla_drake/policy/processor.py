@@ -13,7 +13,9 @@ key                              shape           meaning
 observation.images.{cam}         [B, 3, H, W]    uint8 RGB, or float in [0, 1]
 observation.state                [B, 8]          p_WE (m), q_WE (wxyz), gripper opening (m)
 observation.force                [B, 6]          contact wrench in S (N, Nm)
-observation.force_history        [B, T, 6]       300 Hz wrench samples, oldest first (ACP)
+observation.force_history        [B, T, 6]       300 Hz wrench samples, oldest first (ACP); the
+                                                 dataset's flat [B, T * 6] (t00.fx .. t29.tz) is
+                                                 reshaped here
 observation.prompt_time          [B]             s since the current force prompt started
 task                             list[str]       task prompt
 force_prompt                     list[str]       the current subtask's force prompt
@@ -21,6 +23,9 @@ action                           [B, H, 14]      targets relative to the chunk's
 action_is_pad                    [B, H] bool     steps past the episode end
 transition                       [B]             s_hat_t in [0, 1]
 ===============================  ==============  ===========================================
+
+Nothing else reaches the network: in particular `observation.environment_state` (the dataset's
+privileged labels) is never read here (`tests/test_policy_system.py` checks it).
 """
 
 from __future__ import annotations
@@ -268,6 +273,8 @@ class PolicyProcessor(nn.Module):
         if cfg.uses_force_history:
             why = f"variant {cfg.variant!r} reads the wrench history"
             raw = torch.as_tensor(_require(batch, FORCE_HISTORY_KEY, why), device=self.device)
+            if raw.ndim == 2 and raw.shape[-1] % cfg.force_dim == 0:   # the dataset's flat storage
+                raw = raw.reshape(raw.shape[0], -1, cfg.force_dim)
             if raw.ndim != 3 or raw.shape[-1] != cfg.force_dim or raw.shape[1] < cfg.vlm_force_tokens:
                 raise ValueError(
                     f"{FORCE_HISTORY_KEY!r} must be [B, >= {cfg.vlm_force_tokens}, {cfg.force_dim}], got {tuple(raw.shape)}"

@@ -29,6 +29,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import CoulombFriction
 from pydrake.multibody.tree import SpatialInertia
 
+from fvla_drake.systems.environment_state import pose_names, pose_values
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from fvla_drake.tasks.base import COMMON_FAILURES, FAILURE_TIMEOUT, FAILURE_UNDECIDED, TOOL_DOWN, Subtask, Task, TaskInstance, contact_properties
 from fvla_drake.tasks.expert import PAD_BELOW_TCP_ROUNDED as PAD_BELOW_TCP
@@ -205,6 +206,16 @@ class AssembleGears(Task):
     # --- judging ----------------------------------------------------------------------------
     def make_monitor(self, station, instance):
         return AssembleGearsMonitor(station.plant, self.cfg, instance)
+
+    # --- privileged labels ------------------------------------------------------------------
+    environment_state_names = pose_names("gear") + ("shaft.x", "shaft.y", "shaft.z", "shaft.key_yaw")
+    """The gear's pose; the shaft's axis (x, y), its tip's height z and the key's direction (rad)."""
+
+    def environment_state_reader(self, plant, instance):
+        gear = int(plant.GetBodyByName("gear").index())
+        sx, sy = instance.params["shaft_xy"]
+        shaft = [sx, sy, instance.extras["shaft_tip_z"], instance.params["key_angle"]]
+        return {}, lambda poses, inputs: pose_values(poses[gear]) + shaft
 
     # --- the demonstrator -------------------------------------------------------------------
     def grasp_yaw(self, slot_angle: float) -> float:

@@ -131,6 +131,22 @@ class Task(abc.ABC):
     def make_monitor(self, station, instance: TaskInstance) -> "TaskMonitor":
         """The success monitor: a LeafSystem on privileged state (see tasks/monitor.py)."""
 
+    # --- privileged labels ----------------------------------------------------------------
+    environment_state_names: ClassVar[tuple[str, ...]] = ()
+    """The fields of the task's privileged world state, the dataset's `observation.environment_state`
+    (object poses as `obj.x` .. `obj.qz` in W, m and wxyz; targets; the dirt left)."""
+
+    def environment_state_reader(self, plant, instance: TaskInstance):
+        """(further station outputs the values need {name: size}, fn(body_poses, inputs) -> the
+        values of `environment_state_names`), for `fvla_drake.systems.environment_state.EnvironmentState`."""
+        raise NotImplementedError(f"task '{self.name}' defines no environment state")
+
+    def make_environment_state(self, station, instance: TaskInstance) -> LeafSystem:
+        """The EnvironmentState system of this trial (inputs named as the station outputs they read)."""
+        from fvla_drake.systems.environment_state import EnvironmentState
+        inputs, fn = self.environment_state_reader(station.plant, instance)
+        return EnvironmentState(self.environment_state_names, fn, inputs)
+
     # --- the demonstrator -----------------------------------------------------------------
     @abc.abstractmethod
     def make_expert(self, station, instance: TaskInstance, mode: str = "hybrid") -> LeafSystem:

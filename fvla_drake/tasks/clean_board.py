@@ -34,6 +34,7 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.plant import CoulombFriction
 from pydrake.multibody.tree import SpatialInertia, UnitInertia
 
+from fvla_drake.systems.environment_state import pose_names, pose_values
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from fvla_drake.systems.dirt_markers import DirtMarkerConfig, DirtMarkers
 from fvla_drake.tasks.base import COMMON_FAILURES, FAILURE_TIMEOUT, TOOL_DOWN, Subtask, Task, contact_properties
@@ -126,6 +127,26 @@ def add_dirt_markers(builder, parts, surface_body, p_BM, n_BM, config: DirtMarke
     builder.ExportOutput(markers.GetOutputPort("wipe_force"), "dirt_wipe_force")
     parts.extras["dirt_markers"] = markers
     return markers
+
+
+DIRT_FIELDS = ("dirt.markers_left", "dirt.x", "dirt.y", "dirt.z")
+"""The dirt left on a surface: how many markers are not wiped yet, and their centroid in W (m;
+of all markers once none is left)."""
+
+
+def dirt_state_reader(plant, surface: str, p_BM: np.ndarray, extra=None):
+    """An environment-state reader of a surface body's pose and its dirt (`DIRT_FIELDS`), from
+    the station's `dirt_wiped` output; `extra(poses)` appends further values."""
+    body = int(plant.GetBodyByName(surface).index())
+    p_BM = np.asarray(p_BM, dtype=np.float64)
+
+    def values(poses, inputs):
+        X_WB = poses[body]
+        left = np.asarray(inputs["dirt_wiped"]) <= 0.5
+        p_WM = X_WB.multiply(p_BM[left].T if left.any() else p_BM.T).T
+        out = pose_values(X_WB) + [float(left.sum()), *p_WM.mean(axis=0).tolist()]
+        return out + (list(extra(poses)) if extra is not None else [])
+    return {"dirt_wiped": len(p_BM)}, values
 
 
 class WipeMonitor(TaskMonitor):
@@ -361,6 +382,13 @@ class CleanBoard(Task):
         c = self.cfg
         return WipeMonitor(int(np.prod(c.marker_grid)), c.success_fraction, c.excess_force_N, c.excess_time_s,
                            c.markers.force_window_N, c.contact_threshold_N)
+
+    # --- privileged labels ------------------------------------------------------------------
+    environment_state_names = pose_names("board") + DIRT_FIELDS
+    """The board's top-face centre (its true pose: hidden height and tilt) and the dirt left."""
+
+    def environment_state_reader(self, plant, instance):
+        return dirt_state_reader(plant, "board", self.marker_positions(instance.params))
 
     # --- the demonstrator -------------------------------------------------------------------
     def stroke_points(self, params, X_WB: RigidTransform, tcp_height: float) -> list[np.ndarray]:

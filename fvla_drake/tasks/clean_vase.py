@@ -43,6 +43,8 @@ from pydrake.multibody.plant import CoulombFriction
 from pydrake.multibody.tree import FixedOffsetFrame, PdControllerGains, RevoluteJoint, SpatialInertia
 from pydrake.systems.framework import LeafSystem
 
+from fvla_drake.systems.environment_state import pose_names
+from fvla_drake.tasks.clean_board import DIRT_FIELDS, dirt_state_reader
 from fvla_drake.robot_model import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from fvla_drake.systems.dirt_markers import DirtMarkerConfig
 from fvla_drake.tasks.base import COMMON_FAILURES, Subtask, Task, TaskInstance, contact_properties
@@ -311,6 +313,15 @@ class CleanVase(Task):
         c = self.cfg
         return WipeMonitor(len(c.marker_rows) * c.markers_per_row, c.success_fraction, c.excess_force_N,
                            c.excess_time_s, c.markers.force_window_N, c.contact_threshold_N)
+
+    # --- privileged labels ------------------------------------------------------------------
+    environment_state_names = pose_names("vase") + DIRT_FIELDS + ("vase.radius",)
+    """The vase's foot frame V (its true pose: hidden foot offset, tilt; it turns with
+    `vase_rotate`), the dirt band left and the hidden radius (m)."""
+
+    def environment_state_reader(self, plant, instance):
+        radius = instance.params["radius"]
+        return dirt_state_reader(plant, "vase", self.marker_geometry(instance.params)[0], lambda poses: [radius])
 
     # --- the demonstrator -------------------------------------------------------------------
     def arc(self, X_WV: RigidTransform, a0: float, a1: float, height: float, tcp_radius: float) -> list[np.ndarray]:

@@ -23,6 +23,7 @@ from pydrake.multibody.tree import FixedOffsetFrame, PdControllerGains, Prismati
 from pydrake.geometry import CollisionFilterDeclaration, Cylinder, GeometrySet
 from pydrake.systems.framework import LeafSystem
 
+from fvla_drake.systems.environment_state import pose_names, pose_values
 from fvla_drake.assets.make_rizon4s_urdf import FINGER_SIZE
 from fvla_drake.tasks.base import COMMON_FAILURES, FAILURE_TIMEOUT, TOOL_DOWN, Subtask, Task, TaskInstance, contact_properties
 from fvla_drake.tasks.expert import PAD_BELOW_TCP_ROUNDED as PAD_BELOW_TCP
@@ -195,6 +196,23 @@ class PressBottle(Task):
 
     def make_monitor(self, station, instance):
         return PressBottleMonitor(station.plant, self.cfg, instance)
+
+    # --- privileged labels ------------------------------------------------------------------
+    environment_state_names = ("bottle.x", "bottle.y", "bottle.z", "bottle.base_z", "bottle.compression",
+                               "bottle.stiffness")
+    """The cap's top centre (m), the stand's base height (m; drops with `base_drop`), the cap's
+    compression (m) and the spring's hidden stiffness (N/m)."""
+
+    def environment_state_reader(self, plant, instance):
+        cap = int(plant.GetBodyByName("bottle_cap").index())
+        stand = int(plant.GetBodyByName("bottle_body").index())
+        rest = instance.params["body_height"] + self.cfg.cap_height     # cap top above the stand's base
+        k = instance.params["stiffness"]
+
+        def values(poses, inputs):
+            p_cap, z_base = poses[cap].translation(), poses[stand].translation()[2]
+            return [*p_cap.tolist(), z_base, max(0.0, z_base + rest - p_cap[2]), k]
+        return {}, values
 
     def nominal_stiffness(self) -> float:
         """What a position-only operator assumes: the geometric mean of the stiffness range."""

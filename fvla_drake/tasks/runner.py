@@ -63,12 +63,14 @@ class FrameRecorder(LeafSystem):
     - camera_<name>   (ImageRgba8U, one per camera)
     - ee_pose (7), gripper_opening (1), contact_wrench (6)
     - action (14), label (10), transition (1), subtask_index (1), force_prompt (abstract str)
+    - environment_state (environment_state_size; only when that is > 0: the task's privileged
+      world state, `fvla_drake.systems.environment_state.EnvironmentState`)
     @endsystem
 
     A publish event: it changes no state; frames accumulate in `frames` (Python list).
     """
 
-    def __init__(self, camera_names, rate_hz: float = RATES.frame_hz):
+    def __init__(self, camera_names, rate_hz: float = RATES.frame_hz, environment_state_size: int = 0):
         super().__init__()
         from pydrake.systems.sensors import ImageRgba8U
         self.camera_names = tuple(camera_names)
@@ -78,6 +80,11 @@ class FrameRecorder(LeafSystem):
                            ("label", 10), ("transition", 1), ("subtask_index", 1)):
             self.DeclareVectorInputPort(name, size)
         self.DeclareAbstractInputPort("force_prompt", AbstractValue.Make(""))
+        self._vector_inputs = ["ee_pose", "gripper_opening", "contact_wrench", "action", "label", "transition",
+                               "subtask_index"]
+        if environment_state_size > 0:
+            self.DeclareVectorInputPort("environment_state", int(environment_state_size))
+            self._vector_inputs.append("environment_state")
         self.frames: list[dict[str, Any]] = []
         self.DeclarePeriodicPublishEvent(1.0 / rate_hz, RECORD_OFFSET_S, self._record)
 
@@ -85,7 +92,7 @@ class FrameRecorder(LeafSystem):
         frame = {"t": context.get_time() - RECORD_OFFSET_S}
         for name in self.camera_names:
             frame[f"image_{name}"] = image_to_rgb(self.GetInputPort(f"camera_{name}").Eval(context))
-        for name in ("ee_pose", "gripper_opening", "contact_wrench", "action", "label", "transition", "subtask_index"):
+        for name in self._vector_inputs:
             frame[name] = np.array(self.GetInputPort(name).Eval(context), dtype=np.float64)
         frame["force_prompt"] = self.GetInputPort("force_prompt").Eval(context)
         self.frames.append(frame)
@@ -228,7 +235,15 @@ def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", pe
     force_log = LogVectorOutput(st.GetOutputPort("contact_wrench"), builder, 1.0 / config.ft_sensor.rate_hz)
     recorder = None
     if record:
-        recorder = builder.AddNamedSystem("recorder", FrameRecorder(station.camera_names))
+        env = None
+        if task.environment_state_names:    # privileged labels: read by the recorder only
+            env = builder.AddNamedSystem("environment_state", task.make_environment_state(station, instance))
+            for i in range(env.num_input_ports()):
+                builder.Connect(st.GetOutputPort(env.get_input_port(i).get_name()), env.get_input_port(i))
+        recorder = builder.AddNamedSystem("recorder", FrameRecorder(
+            station.camera_names, environment_state_size=len(task.environment_state_names)))
+        if env is not None:
+            builder.Connect(env.get_output_port(), recorder.GetInputPort("environment_state"))
         for name in station.camera_names:
             builder.Connect(st.GetOutputPort(f"camera_{name}"), recorder.GetInputPort(f"camera_{name}"))
         for name in ("ee_pose", "gripper_opening", "contact_wrench"):

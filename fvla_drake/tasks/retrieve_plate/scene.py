@@ -10,6 +10,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.plant import CoulombFriction
 from pydrake.multibody.tree import SpatialInertia
 
+from fvla_drake.systems.environment_state import pose_names, pose_values
 from fvla_drake.assets.make_rizon4s_urdf import FINGER_SIZE, GRIPPER_BASE_SIZE
 from fvla_drake.systems.sand_drag import SandBed, SandBody, SandDrag
 from fvla_drake.tasks.base import COMMON_FAILURES, TOOL_DOWN, Subtask, Task
@@ -163,6 +164,16 @@ class RetrievePlate(Task):
     # --- judging --------------------------------------------------------------------------
     def make_monitor(self, station, instance):
         return RetrievePlateMonitor(station.plant, self.cfg, self.surface_z(), self.plate_size(instance.params))
+
+    # --- privileged labels ------------------------------------------------------------------
+    environment_state_names = pose_names("plate") + ("plate.height", "box.x", "box.y", "sand.z")
+    """The buried plate's centre pose and hidden height (m), the box's centre and the sand's surface."""
+
+    def environment_state_reader(self, plant, instance):
+        plate = int(plant.GetBodyByName("plate").index())
+        p = instance.params
+        rest = [p["plate_height"], p["box_x"], p["box_y"], self.surface_z()]
+        return {}, lambda poses, inputs: pose_values(poses[plate]) + rest
 
     # --- the demonstrator -----------------------------------------------------------------
     def make_expert(self, station, instance, mode="hybrid"):
