@@ -39,6 +39,7 @@ from fvla_drake.data.generate import (
     subtask_transition_label,
 )
 from fvla_drake.data.quaternion import quat_mul
+from fvla_drake.data.episode import WRENCH_RESOLUTION, quantize_wrench
 from fvla_drake.data.reader import LeRobotV3Dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -120,14 +121,28 @@ def test_dataset_matches_an_independent_recording(reference):
     assert np.all(np.abs(np.diff(ep.state[:, 3:7], axis=0)).max(axis=1) < 0.1)    # no sign flips
     np.testing.assert_allclose(ep.state[:, 7], [f["gripper_opening"][0] for f in frames], atol=1e-7)
 
-    # force = the frame's contact wrench; history = the 30 sensor samples up to the frame
+    # force = the frame's contact wrench; history = the 30 sensor samples up to the frame; both
+    # at the sensor's resolution (issue 25 item 9)
     wrench = np.stack([f["contact_wrench"] for f in frames])
-    np.testing.assert_allclose(ep.force, wrench, atol=1e-5)
+    np.testing.assert_array_equal(ep.force, quantize_wrench(wrench))
     np.testing.assert_array_equal(ep.force_history[:, -1], ep.force)
+    half = np.asarray(WRENCH_RESOLUTION) / 2 + 1e-6
     _, log_w = raw.force_log  # column j holds the sample taken at (j - 1) / 300 s
     for t in (0, 1, ep.length // 2, ep.length - 1):
         cols = np.maximum(30 * t + 1 - np.arange(29, -1, -1), 1)
-        np.testing.assert_allclose(ep.force_history[t], log_w[:, cols].T, atol=1e-5)
+        assert np.all(np.abs(ep.force_history[t] - log_w[:, cols].T) <= half)
+        np.testing.assert_array_equal(ep.force_history[t], quantize_wrench(log_w[:, cols].T))
+
+    # environment_state: the task's privileged fields in their union columns, 0 in the others
+    names = ds.environment_state_names
+    assert ds.environment_state_tasks[TASK] == list(task.environment_state_names)
+    mine = [names.index(n) for n in task.environment_state_names]
+    np.testing.assert_allclose(ep.environment_state[:, mine], np.stack([f["environment_state"] for f in frames]),
+                               rtol=1e-6, atol=1e-7)
+    others = np.ones(len(names), bool)
+    others[mine] = False
+    assert others.any() and np.all(ep.environment_state[:, others] == 0.0)
+    assert "observation.environment_state" not in ds[0]       # a label, never a sample's input
 
     # actions relative to the state at their frame: re-derive the absolute targets
     target = np.stack([f["action"] for f in frames])

@@ -190,3 +190,30 @@ def test_subtasks_are_counted_only_for_policies_that_drive_the_supervisor(tmp_pa
     policy = build_policy(tiny_config(variant), prompts=[PROMPT]).eval()
     r = run_episode("press_bottle", 1_000_000, policy=LoadedPolicy("tiny", tmp_path, policy), time_limit_s=0.2)
     assert (r.summary["subtasks_completed"] == 0) if counted else (r.summary["subtasks_completed"] is None)
+
+
+def test_every_variant_runs_closed_loop_without_the_privileged_environment_state(tmp_path):
+    """Issue 25 item 5: observation.environment_state is a dataset label, never a policy input.
+    Every variant runs a short closed-loop trial (as `eval` runs it): no EnvironmentState system in
+    the diagram, no policy port that could read one, and actions from the policy's own
+    observations. Where the labels are recorded (the demonstrator's recorded trial), the system
+    feeds the recorder alone."""
+    from fvla_drake.policy.configuration import VARIANTS
+    from fvla_drake.policy_runtime import LoadedPolicy
+    from fvla_drake.tasks.runner import make_episode_sim, simulate_episode
+    for variant in VARIANTS:
+        torch.manual_seed(0)
+        policy = build_policy(tiny_config(variant), prompts=[PROMPT, "move above the bottle cap"]).eval()
+        sim = make_episode_sim("press_bottle", 1_000_000, policy=LoadedPolicy("tiny", tmp_path, policy),
+                               time_limit_s=0.15)
+        assert not sim.diagram.HasSubsystemNamed("environment_state"), variant
+        assert not any("environment" in sim.agent.get_input_port(i).get_name()
+                       for i in range(sim.agent.num_input_ports())), variant
+        simulate_episode(sim)
+        action = sim.agent.GetOutputPort("action").Eval(sim.agent.GetMyContextFromRoot(sim.context))
+        assert np.all(np.isfinite(action)), variant
+    sim = make_episode_sim("press_bottle", 1_000_000, record=True, time_limit_s=0.15)
+    env = sim.diagram.GetSubsystemByName("environment_state")
+    readers = [(s.get_name(), i) for (s, i), (src, _) in sim.diagram.connection_map().items() if src is env]
+    assert readers == [("recorder", sim.recorder.GetInputPort("environment_state").get_index())]
+    assert len(simulate_episode(sim).frames[-1]["environment_state"]) == 6
