@@ -103,12 +103,24 @@ def test_a_v1_dataset_gets_a_clear_error_naming_its_version(dataset, tmp_path):
     import shutil
     root = tmp_path / "v1"
     shutil.copytree(dataset, root)
-    _rewrite_info(root, lambda info: info.pop("fvla_benchmark_version"))    # what v1 wrote: no key
+    def as_v1(info):           # what v1 wrote: no version, the force history as [30, 6]
+        info.pop("fvla_benchmark_version")
+        info["features"]["observation.force_history"].update(shape=[30, 6], names=["sample", "axis"])
+    _rewrite_info(root, as_v1)
     with pytest.raises(DatasetError, match=r"benchmark v1 dataset .*v2 datasets.*" + V1_COMMIT[:7]):
         LeRobotV3Dataset(root, frame_cache="lru")
     _rewrite_info(root, lambda info: info.update(fvla_benchmark_version=3))
     with pytest.raises(DatasetError, match="benchmark v3 dataset"):
         LeRobotV3Dataset(root, frame_cache="lru")
+
+
+def test_a_v2_dataset_whose_info_lost_the_version_key_is_still_v2(dataset, tmp_path):
+    """LeRobot's editing tools rewrite info.json without the keys they do not know."""
+    import shutil
+    root = tmp_path / "edited"
+    shutil.copytree(dataset, root)
+    _rewrite_info(root, lambda info: info.pop("fvla_benchmark_version"))
+    assert len(LeRobotV3Dataset(root, frame_cache="lru").episodes) == 2
 
 
 def test_the_processor_never_reads_the_environment_state():

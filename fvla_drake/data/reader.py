@@ -128,6 +128,16 @@ def collate_samples(samples: list[dict], keys: list[str] | None = None) -> dict:
                 else [s[k] for s in samples]) for k in (keys if keys is not None else samples[0])}
 
 
+def dataset_version(info: dict) -> int:
+    """The benchmark version of a dataset from its meta/info.json: `fvla_benchmark_version`, or
+    where that is absent, from the layout: a 2-D `observation.force_history` is v1 (which wrote no
+    version), a flat one v2 (LeRobot's editing tools rewrite info.json without keys they do not know)."""
+    if BENCHMARK_VERSION_KEY in info:
+        return info[BENCHMARK_VERSION_KEY]
+    shape = (info.get("features", {}).get("observation.force_history") or {}).get("shape")
+    return 1 if shape is not None and len(shape) == 2 else BENCHMARK_VERSION
+
+
 class LeRobotV3Dataset(Dataset):
     """Random-access training samples of a finalized dataset (see the module docstring).
 
@@ -276,11 +286,11 @@ class LeRobotV3Dataset(Dataset):
         if info.get("codebase_version") != CODEBASE_VERSION:
             raise DatasetError(f"codebase_version {info.get('codebase_version')!r}, expected "
                                f"{CODEBASE_VERSION!r}", path=path)
-        version = info.get(BENCHMARK_VERSION_KEY, 1)
+        version = dataset_version(info)
         if version != BENCHMARK_VERSION:
             raise DatasetError(
                 f"a benchmark v{version} dataset ({BENCHMARK_VERSION_KEY} "
-                f"{'absent: v1' if BENCHMARK_VERSION_KEY not in info else repr(version)}); this code reads "
+                f"{'absent, 2-D force history: v1' if BENCHMARK_VERSION_KEY not in info else repr(version)}); this code reads "
                 f"v{BENCHMARK_VERSION} datasets (flat force history, environment state): regenerate it with "
                 f"`fvla-generate`, or read it with the v{version} code (`git checkout {V1_COMMIT[:7]}` for v1)",
                 path=path)
