@@ -12,6 +12,13 @@ that worker processes write independently):
     videos/observation.images.{cam}/chunk-{c:03d}/file-{f:03d}.mp4
     .fvla/                                          the writer's journal (spec, episode records)
 
+Features (benchmark v2): every non-image feature is stored 1-D with one name per value
+(`observation.force_history` as 180 values `t00.fx` .. `t29.tz`, oldest sample first; the readers
+reshape it with `MODEL_SHAPES`), and its statistics have the feature's shape, which is what
+LeRobot's editing tools (`delete_episodes`, `split_dataset`, `merge_datasets`) require.
+`meta/info.json` records `fvla_benchmark_version` and, with `observation.environment_state`, the
+fields that apply to each task. Parquet: zstd, BYTE_STREAM_SPLIT floats (`_table_bytes`).
+
 Commit protocol (crash safety and resume):
 1. `stage_episode` builds every file of the episode in `.fvla/staging/<episode>-<pid>-<token>/`
    and returns a `StagedEpisode` whose record holds every file's SHA-256 (a worker process may

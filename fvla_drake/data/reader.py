@@ -148,7 +148,7 @@ class LeRobotV3Dataset(Dataset):
     | observation.images.{left,right,wrist} | [3, H, W] | uint8 |
     | observation.state | [8] | float32 |
     | observation.force | [6] | float32 (N, Nm) |
-    | observation.force_history | [30, 6] | float32 |
+    | observation.force_history | [30, 6] | float32 (stored flat, 180 values; reshaped here) |
     | observation.prompt_time | [] | float32 (s since the current force prompt started) |
     | action | [H_chunk, 14] | float32, relative to the state at t |
     | action_is_pad | [H_chunk] | bool |
@@ -156,6 +156,10 @@ class LeRobotV3Dataset(Dataset):
     | subtask_index, episode_index, frame_index, index, task_index | [] | int64 |
     | timestamp | [] | float32 (s) |
     | task, force_prompt | str | |
+
+    `observation.environment_state` (the privileged labels, when the dataset has them) is never
+    in a sample: it is `self.environment_state` [N, E] with `environment_state_names`, for
+    analysis and label heads that read it on purpose.
     """
 
     def __init__(
