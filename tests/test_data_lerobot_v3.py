@@ -136,7 +136,8 @@ def test_round_trip_field_by_field(dataset):
             assert getattr(got, name) == getattr(want, name), name
         for cam, frames in want.images.items():
             assert got.images[cam].shape == frames.shape and got.images[cam].dtype == np.uint8
-            assert psnr(got.images[cam], frames) > 40.0, cam  # near-lossless H.264 (CRF 10, 4:4:4)
+            # v2's H.264 4:2:0 CRF 23: 31.4-32.0 dB on these 32 px synthetic frames (measured)
+            assert psnr(got.images[cam], frames) > 30.0, cam
 
 
 def test_info_and_stats_agree_with_data(reference, dataset):

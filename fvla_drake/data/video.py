@@ -41,23 +41,24 @@ class VideoDecodeError(RuntimeError):
 class VideoConfig:
     """Encoder settings of the dataset's videos.
 
-    The defaults are near-lossless H.264 without chroma subsampling: at the policy's 96 x 96,
-    4:2:0 would keep only 48 x 48 colour samples, and CRF 10 keeps smooth rendered images above
-    about 45 dB PSNR at a few KB per frame. `mpeg4` is the fallback when the FFmpeg build has no
-    libx264.
+    The defaults (benchmark v2) are H.264 4:2:0 at CRF 23 with a keyframe every 30 frames: 2.8x
+    smaller than v1's near-lossless 4:4:4 CRF 10 with a keyframe a second, at an image quality the
+    shipped checkpoint's actions do not notice (docs/dataset.md, "Size", has the measurements).
+    `mpeg4` is the fallback when the FFmpeg build has no libx264.
     """
 
     codec: str = "libx264"
     """`libx264` (preferred) or `mpeg4`; `"auto"` picks libx264 when available."""
-    pix_fmt: str = "yuv444p"
-    """Pixel format of the stream: `yuv444p` (no chroma subsampling) or `yuv420p` (widest
-    player support). mpeg4 supports only yuv420p, which it then uses."""
-    crf: int = 10
+    pix_fmt: str = "yuv420p"
+    """Pixel format of the stream: `yuv420p` (chroma at half resolution; every player) or
+    `yuv444p` (no chroma subsampling; v1's). mpeg4 supports only yuv420p, which it then uses."""
+    crf: int = 23
     """x264 constant rate factor, 0 (lossless in YUV) .. 51; ignored by mpeg4."""
     qscale: int = 2
     """mpeg4 fixed quantiser, 1 (best) .. 31; ignored by libx264."""
-    gop: int = 10
-    """Keyframe interval, frames (1 s at 10 Hz): bounds a seeking reader's decode cost."""
+    gop: int = 30
+    """Keyframe interval, frames (3 s at 10 Hz, one action chunk): bounds a seeking reader's decode
+    cost (at most 29 frames before the one asked for); keyframes are most of a small stream's bytes."""
     preset: str = "medium"
     """x264 speed/size preset; does not change quality at fixed CRF much."""
     extra_options: dict[str, str] = field(default_factory=dict)
