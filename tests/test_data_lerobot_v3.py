@@ -136,8 +136,8 @@ def test_round_trip_field_by_field(dataset):
             assert getattr(got, name) == getattr(want, name), name
         for cam, frames in want.images.items():
             assert got.images[cam].shape == frames.shape and got.images[cam].dtype == np.uint8
-            # v2's H.264 4:2:0 CRF 23: 31.4-32.0 dB on these 32 px synthetic frames (measured)
-            assert psnr(got.images[cam], frames) > 30.0, cam
+            # v2's H.264 4:2:0 CRF 26: 28.2-33.3 dB on these 32 px synthetic frames (measured)
+            assert psnr(got.images[cam], frames) > 27.0, cam
 
 
 def test_info_and_stats_agree_with_data(reference, dataset):
@@ -319,7 +319,9 @@ def test_parallel_workers_equal_serial_run(reference, tmp_path):
     procs = [run_worker(root, ids[1::2][::-1]), run_worker(root, ids[0::2][::-1])]
     assert [p.wait(timeout=120) for p in procs] == [0, 0]
     LeRobotV3Writer(root).finalize(expected_episodes=len(ids))
-    assert tree(root) == tree(reference)
+    got, want = tree(root), tree(reference)
+    assert sorted(got) == sorted(want)
+    assert [k for k in want if got[k] != want[k]] == []
 
 
 def test_resume_after_kill_equals_uninterrupted_run(reference, tmp_path):

@@ -41,9 +41,11 @@ class VideoDecodeError(RuntimeError):
 class VideoConfig:
     """Encoder settings of the dataset's videos.
 
-    The defaults (benchmark v2) are H.264 4:2:0 at CRF 23 with a keyframe every 30 frames: 2.8x
-    smaller than v1's near-lossless 4:4:4 CRF 10 with a keyframe a second, at an image quality the
-    shipped checkpoint's actions do not notice (docs/dataset.md, "Size", has the measurements).
+    The defaults (benchmark v2) are H.264 4:2:0 at CRF 26 with a keyframe a second: about 2.8x
+    smaller than v1's near-lossless 4:4:4 CRF 10, at an image quality the shipped checkpoint's
+    actions do not notice (docs/dataset.md, "Size", has the measurements). A longer keyframe
+    interval would save another ~20 %, but made libx264's rare run-to-run differences frequent
+    (the module docstring), so the interval stays v1's.
     `mpeg4` is the fallback when the FFmpeg build has no libx264.
     """
 
@@ -52,13 +54,14 @@ class VideoConfig:
     pix_fmt: str = "yuv420p"
     """Pixel format of the stream: `yuv420p` (chroma at half resolution; every player) or
     `yuv444p` (no chroma subsampling; v1's). mpeg4 supports only yuv420p, which it then uses."""
-    crf: int = 23
+    crf: int = 26
     """x264 constant rate factor, 0 (lossless in YUV) .. 51; ignored by mpeg4."""
     qscale: int = 2
     """mpeg4 fixed quantiser, 1 (best) .. 31; ignored by libx264."""
-    gop: int = 30
-    """Keyframe interval, frames (3 s at 10 Hz, one action chunk): bounds a seeking reader's decode
-    cost (at most 29 frames before the one asked for); keyframes are most of a small stream's bytes."""
+    gop: int = 10
+    """Keyframe interval, frames (1 s at 10 Hz): bounds a seeking reader's decode cost. 30 gave ~20 %
+    smaller streams but one differing bitstream in ~30 encodes of a test clip under load (0 in 80
+    at 10), more than `encode_video`'s agreement rule can absorb."""
     preset: str = "medium"
     """x264 speed/size preset; does not change quality at fixed CRF much."""
     extra_options: dict[str, str] = field(default_factory=dict)
