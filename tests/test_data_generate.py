@@ -171,11 +171,12 @@ def test_dataset_matches_an_independent_recording(reference):
         rows = np.flatnonzero(sub == s)
         assert np.all(s_hat[rows[-2:]] > 0.95)
 
-    # images: the decoded videos against the renders (lossy, CRF 10)
+    # images: the decoded videos against the renders (v2: 4:2:0, CRF 26; 32.4-36.6 dB measured
+    # against v1's near-lossless frames, benchmarks/video_encoding_check.py)
     for cam in ds.cameras:
         recorded = np.stack([f[f"image_{cam}"] for f in frames]).astype(np.float64)
         mse = np.mean((ep.images[cam].astype(np.float64) - recorded) ** 2)
-        assert 10 * math.log10(255.0**2 / max(mse, 1e-12)) > 35.0, cam
+        assert 10 * math.log10(255.0**2 / max(mse, 1e-12)) > 30.0, cam
 
     sample = ds[int(ds.episodes[1].from_index) + 3]
     assert sample["action"].shape == (30, 14) and sample["task"] == task.prompt
