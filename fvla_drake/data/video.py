@@ -14,7 +14,10 @@ levels off from the usual one (measured with 3 busy-loop processes on 2 cores; c
 the x264 options in the SEI are identical). `encode_video` therefore encodes until one output
 has come out twice (`_AGREEMENT`), which is the usual stream unless the same rare outlier comes
 out twice in a row (estimated ~1e-5 per video). Cost: about twice one encode. So the same frames
-give the same bytes with the same PyAV/FFmpeg build on any machine.
+give the same bytes with the same PyAV/FFmpeg build on any machine. Benchmark v2 (4:2:0, CRF 26)
+saw an outlier come out twice in a row once, under a load average of ~20 on 2 cores, so the
+agreement is now 3 encodes (about three times one encode's cost), and the RGB -> YUV conversion
+no longer goes through BLAS (`_mix`), one source of run-to-run differences ruled out by construction.
 `tests/test_data_lerobot_v3.py` checks it.
 
 Colour: ITU-R BT.601, limited ("TV") range, the default that players assume for untagged
@@ -112,15 +115,28 @@ _YUV_OFFSET = np.array([16.0, 128.0, 128.0])
 _YUV_TO_RGB = np.linalg.inv(_RGB_TO_YUV)
 
 
+def _mix(x: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """[..., 3] float64 x times the 3 x 3 matrix M (x @ M.T), element by element in a fixed order.
+
+    Not `@`: numpy hands matrix products to BLAS, whose kernels may sum the three products in
+    another order (or fuse them) depending on the arrays' memory alignment, so the last bit, and
+    after rounding a colour level now and then, could differ between runs of the same frames.
+    The elementwise ufuncs here are exact IEEE operations whatever the alignment."""
+    out = np.empty(x.shape, dtype=np.float64)
+    for i in range(3):
+        out[..., i] = x[..., 0] * M[i, 0] + x[..., 1] * M[i, 1] + x[..., 2] * M[i, 2]
+    return out
+
+
 def rgb_to_yuv(rgb: np.ndarray) -> np.ndarray:
     """[..., 3] uint8 RGB -> [..., 3] uint8 Y'CbCr (BT.601, limited range), rounded to nearest."""
-    yuv = rgb.astype(np.float64) @ _RGB_TO_YUV.T + _YUV_OFFSET
+    yuv = _mix(rgb.astype(np.float64), _RGB_TO_YUV) + _YUV_OFFSET
     return np.clip(np.rint(yuv), 0, 255).astype(np.uint8)
 
 
 def yuv_to_rgb(yuv: np.ndarray) -> np.ndarray:
     """[..., 3] uint8 Y'CbCr (BT.601, limited range) -> [..., 3] uint8 RGB, clipped to [0, 255]."""
-    rgb = (yuv.astype(np.float64) - _YUV_OFFSET) @ _YUV_TO_RGB.T
+    rgb = _mix(yuv.astype(np.float64) - _YUV_OFFSET, _YUV_TO_RGB)
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
 
 
@@ -163,9 +179,11 @@ def _frame_rgb(frame: av.VideoFrame) -> np.ndarray:
     return yuv_to_rgb(yuv)
 
 
-_AGREEMENT = 2
+_AGREEMENT = 3
 """`encode_video` returns the first bitstream that `_AGREEMENT` encodes produced (see the module
-docstring: libx264's rare nondeterminism under load)."""
+docstring: libx264's rare nondeterminism under load). 3 since benchmark v2: with 2, one outlier
+came out twice in a row (tests/test_data_generate.py's resume run, load average ~20 on 2 cores,
+yuv420p CRF 26), so outliers can come in bursts."""
 _MAX_ENCODES = 9
 
 
