@@ -457,12 +457,14 @@ def test_small_chunks_and_mpeg4_fallback(tmp_path):
         eps[0].images["left"], 10.0, spec.video)
 
 
-def test_encoder_output_is_the_first_that_two_encodes_agree_on(monkeypatch):
-    """libx264 now and then emits another stream under load (fvla_drake.data.video's docstring):
-    encode_video returns the first output seen twice, and names the failure if none repeats."""
+def test_encoder_output_is_the_first_that_three_encodes_agree_on(monkeypatch):
+    """libx264 now and then emits another stream under load (fvla_drake.data.video's docstring),
+    sometimes twice in a row: encode_video returns the first output seen three times, and names
+    the failure if none repeats."""
     import fvla_drake.data.video as video
 
-    outputs = iter([b"usual", b"outlier", b"usual", b"never reached"])
+    assert video._AGREEMENT == 3
+    outputs = iter([b"usual", b"outlier", b"outlier", b"usual", b"usual", b"never reached"])
     monkeypatch.setattr(video, "_encode_once", lambda *a: next(outputs))
     assert video.encode_video(np.zeros((2, 4, 4, 3), np.uint8), 10.0, VideoConfig()) == b"usual"
 
