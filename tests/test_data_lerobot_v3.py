@@ -136,7 +136,8 @@ def test_round_trip_field_by_field(dataset):
             assert getattr(got, name) == getattr(want, name), name
         for cam, frames in want.images.items():
             assert got.images[cam].shape == frames.shape and got.images[cam].dtype == np.uint8
-            assert psnr(got.images[cam], frames) > 40.0, cam  # near-lossless H.264 (CRF 10, 4:4:4)
+            # v2's H.264 4:2:0 CRF 26: 28.2-33.3 dB on these 32 px synthetic frames (measured)
+            assert psnr(got.images[cam], frames) > 27.0, cam
 
 
 def test_info_and_stats_agree_with_data(reference, dataset):
@@ -147,8 +148,18 @@ def test_info_and_stats_agree_with_data(reference, dataset):
     assert info["total_tasks"] == len(TASKS)
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
     assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    assert info["fvla_benchmark_version"] == 2
     feats = info["features"]
-    assert feats["observation.force_history"]["shape"] == [30, 6]
+    # every non-image feature is stored flat (1-D), the vectors with one name per value (issue 25 item 6)
+    assert feats["observation.force_history"]["shape"] == [180]
+    assert feats["observation.force_history"]["names"][:7] == ["t00.fx", "t00.fy", "t00.fz", "t00.tx", "t00.ty",
+                                                             "t00.tz", "t01.fx"]
+    assert feats["observation.force_history"]["names"][-1] == "t29.tz"
+    for name, f in feats.items():
+        if f["dtype"] != "video":
+            assert len(f["shape"]) == 1, name
+            if f["shape"][0] > 1:
+                assert len(f["names"]) == f["shape"][0], name
     assert feats["action"]["shape"] == [14] and feats["observation.state"]["shape"] == [8]
     assert feats["observation.images.wrist"]["dtype"] == "video"
     assert feats["observation.images.wrist"]["info"]["video.height"] == IMAGE[0]
@@ -159,6 +170,8 @@ def test_info_and_stats_agree_with_data(reference, dataset):
         values = dataset.data[name].astype(np.float64)
         s = stats[name]
         assert s["count"] == [len(values)]
+        for stat in ("min", "max", "mean", "std", "q01", "q50", "q99"):  # LeRobot's shapes: the feature's
+            assert np.asarray(s[stat]).shape == tuple(feats[name]["shape"]), (name, stat)
         for stat, fn in (("min", np.min), ("max", np.max), ("mean", np.mean), ("std", np.std)):
             np.testing.assert_allclose(np.asarray(s[stat]).reshape(values.shape[1:]),
                                        fn(values, axis=0), rtol=1e-9, atol=1e-9, err_msg=f"{name} {stat}")
@@ -306,7 +319,9 @@ def test_parallel_workers_equal_serial_run(reference, tmp_path):
     procs = [run_worker(root, ids[1::2][::-1]), run_worker(root, ids[0::2][::-1])]
     assert [p.wait(timeout=120) for p in procs] == [0, 0]
     LeRobotV3Writer(root).finalize(expected_episodes=len(ids))
-    assert tree(root) == tree(reference)
+    got, want = tree(root), tree(reference)
+    assert sorted(got) == sorted(want)
+    assert [k for k in want if got[k] != want[k]] == []
 
 
 def test_resume_after_kill_equals_uninterrupted_run(reference, tmp_path):
@@ -442,12 +457,14 @@ def test_small_chunks_and_mpeg4_fallback(tmp_path):
         eps[0].images["left"], 10.0, spec.video)
 
 
-def test_encoder_output_is_the_first_that_two_encodes_agree_on(monkeypatch):
-    """libx264 now and then emits another stream under load (fvla_drake.data.video's docstring):
-    encode_video returns the first output seen twice, and names the failure if none repeats."""
+def test_encoder_output_is_the_first_that_three_encodes_agree_on(monkeypatch):
+    """libx264 now and then emits another stream under load (fvla_drake.data.video's docstring),
+    sometimes twice in a row: encode_video returns the first output seen three times, and names
+    the failure if none repeats."""
     import fvla_drake.data.video as video
 
-    outputs = iter([b"usual", b"outlier", b"usual", b"never reached"])
+    assert video._AGREEMENT == 3
+    outputs = iter([b"usual", b"outlier", b"outlier", b"usual", b"usual", b"never reached"])
     monkeypatch.setattr(video, "_encode_once", lambda *a: next(outputs))
     assert video.encode_video(np.zeros((2, 4, 4, 3), np.uint8), 10.0, VideoConfig()) == b"usual"
 

@@ -14,7 +14,10 @@ levels off from the usual one (measured with 3 busy-loop processes on 2 cores; c
 the x264 options in the SEI are identical). `encode_video` therefore encodes until one output
 has come out twice (`_AGREEMENT`), which is the usual stream unless the same rare outlier comes
 out twice in a row (estimated ~1e-5 per video). Cost: about twice one encode. So the same frames
-give the same bytes with the same PyAV/FFmpeg build on any machine.
+give the same bytes with the same PyAV/FFmpeg build on any machine. Benchmark v2 (4:2:0, CRF 26)
+saw an outlier come out twice in a row once, under a load average of ~20 on 2 cores, so the
+agreement is now 3 encodes (about three times one encode's cost), and the RGB -> YUV conversion
+no longer goes through BLAS (`_mix`), one source of run-to-run differences ruled out by construction.
 `tests/test_data_lerobot_v3.py` checks it.
 
 Colour: ITU-R BT.601, limited ("TV") range, the default that players assume for untagged
@@ -41,23 +44,27 @@ class VideoDecodeError(RuntimeError):
 class VideoConfig:
     """Encoder settings of the dataset's videos.
 
-    The defaults are near-lossless H.264 without chroma subsampling: at the policy's 96 x 96,
-    4:2:0 would keep only 48 x 48 colour samples, and CRF 10 keeps smooth rendered images above
-    about 45 dB PSNR at a few KB per frame. `mpeg4` is the fallback when the FFmpeg build has no
-    libx264.
+    The defaults (benchmark v2) are H.264 4:2:0 at CRF 26 with a keyframe a second: about 2.8x
+    smaller than v1's near-lossless 4:4:4 CRF 10, at an image quality the shipped checkpoint's
+    actions do not notice (docs/dataset.md, "Size", has the measurements). A longer keyframe
+    interval would save another ~20 %, but made libx264's rare run-to-run differences frequent
+    (the module docstring), so the interval stays v1's.
+    `mpeg4` is the fallback when the FFmpeg build has no libx264.
     """
 
     codec: str = "libx264"
     """`libx264` (preferred) or `mpeg4`; `"auto"` picks libx264 when available."""
-    pix_fmt: str = "yuv444p"
-    """Pixel format of the stream: `yuv444p` (no chroma subsampling) or `yuv420p` (widest
-    player support). mpeg4 supports only yuv420p, which it then uses."""
-    crf: int = 10
+    pix_fmt: str = "yuv420p"
+    """Pixel format of the stream: `yuv420p` (chroma at half resolution; every player) or
+    `yuv444p` (no chroma subsampling; v1's). mpeg4 supports only yuv420p, which it then uses."""
+    crf: int = 26
     """x264 constant rate factor, 0 (lossless in YUV) .. 51; ignored by mpeg4."""
     qscale: int = 2
     """mpeg4 fixed quantiser, 1 (best) .. 31; ignored by libx264."""
     gop: int = 10
-    """Keyframe interval, frames (1 s at 10 Hz): bounds a seeking reader's decode cost."""
+    """Keyframe interval, frames (1 s at 10 Hz): bounds a seeking reader's decode cost. 30 gave ~20 %
+    smaller streams but one differing bitstream in ~30 encodes of a test clip under load (0 in 80
+    at 10), more than `encode_video`'s agreement rule can absorb."""
     preset: str = "medium"
     """x264 speed/size preset; does not change quality at fixed CRF much."""
     extra_options: dict[str, str] = field(default_factory=dict)
@@ -108,15 +115,28 @@ _YUV_OFFSET = np.array([16.0, 128.0, 128.0])
 _YUV_TO_RGB = np.linalg.inv(_RGB_TO_YUV)
 
 
+def _mix(x: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """[..., 3] float64 x times the 3 x 3 matrix M (x @ M.T), element by element in a fixed order.
+
+    Not `@`: numpy hands matrix products to BLAS, whose kernels may sum the three products in
+    another order (or fuse them) depending on the arrays' memory alignment, so the last bit, and
+    after rounding a colour level now and then, could differ between runs of the same frames.
+    The elementwise ufuncs here are exact IEEE operations whatever the alignment."""
+    out = np.empty(x.shape, dtype=np.float64)
+    for i in range(3):
+        out[..., i] = x[..., 0] * M[i, 0] + x[..., 1] * M[i, 1] + x[..., 2] * M[i, 2]
+    return out
+
+
 def rgb_to_yuv(rgb: np.ndarray) -> np.ndarray:
     """[..., 3] uint8 RGB -> [..., 3] uint8 Y'CbCr (BT.601, limited range), rounded to nearest."""
-    yuv = rgb.astype(np.float64) @ _RGB_TO_YUV.T + _YUV_OFFSET
+    yuv = _mix(rgb.astype(np.float64), _RGB_TO_YUV) + _YUV_OFFSET
     return np.clip(np.rint(yuv), 0, 255).astype(np.uint8)
 
 
 def yuv_to_rgb(yuv: np.ndarray) -> np.ndarray:
     """[..., 3] uint8 Y'CbCr (BT.601, limited range) -> [..., 3] uint8 RGB, clipped to [0, 255]."""
-    rgb = (yuv.astype(np.float64) - _YUV_OFFSET) @ _YUV_TO_RGB.T
+    rgb = _mix(yuv.astype(np.float64) - _YUV_OFFSET, _YUV_TO_RGB)
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
 
 
@@ -159,9 +179,11 @@ def _frame_rgb(frame: av.VideoFrame) -> np.ndarray:
     return yuv_to_rgb(yuv)
 
 
-_AGREEMENT = 2
+_AGREEMENT = 3
 """`encode_video` returns the first bitstream that `_AGREEMENT` encodes produced (see the module
-docstring: libx264's rare nondeterminism under load)."""
+docstring: libx264's rare nondeterminism under load). 3 since benchmark v2: with 2, one outlier
+came out twice in a row (tests/test_data_generate.py's resume run, load average ~20 on 2 cores,
+yuv420p CRF 26), so outliers can come in bursts."""
 _MAX_ENCODES = 9
 
 
