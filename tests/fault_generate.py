@@ -47,7 +47,7 @@ def fake_episode_from_recording(task, result, spec, seed, metadata):
 
 
 runner.run_episode = fake_run_episode
-tasks.get_task = lambda name: SimpleNamespace(name=name)
+tasks.get_task = lambda name: SimpleNamespace(name=name, environment_state_names=())
 gen.episode_from_recording = fake_episode_from_recording
 
 if __name__ == "__main__":
