@@ -342,6 +342,11 @@ class ActionNoiseConfig:
     hold_rate_hz: float = 0.5
     """"held": while a transfer runs with no offset (after a release), a new hold starts with
     this rate (per second); every transfer starts with one."""
+    release_force_N: float = 2.0
+    """While the F/T sensor reads a contact force above this (N), no move counts as free space
+    and the offset is released ("ou": decays): a position-controlled move through a medium (the
+    sand sweeps of retrieve_plate) is contact, not a transfer. The routing analysis' contact
+    threshold (`runner.CONTACT_FORCE_N`)."""
     seed: int = 0
     """Seeds the noise: step k draws from Generator([seed, k])."""
 

@@ -26,14 +26,18 @@ def action(p, force_z=0.0, gripper=0.078):
     return np.concatenate([p, POSE0[3:], [0, 0, force_z, 0, 0, 0], [gripper]])
 
 
-def run(fn, config, duration=20.0, sample_dt=0.1):
+def run(fn, config, duration=20.0, sample_dt=0.1, wrench=None):
     b = DiagramBuilder()
     src = b.AddSystem(ScriptedAction(fn))
     noise = b.AddSystem(ActionNoise(config))
-    b.Connect(src.get_output_port(), noise.get_input_port())
+    b.Connect(src.get_output_port(), noise.GetInputPort("action"))
+    if wrench is not None:
+        b.ExportInput(noise.GetInputPort("contact_wrench"), "wrench")
     diagram = b.Build()
     sim = Simulator(diagram)
     ctx = sim.get_mutable_context()
+    if wrench is not None:
+        diagram.get_input_port(0).FixValue(ctx, np.asarray(wrench, float))
     nctx, sctx = noise.GetMyContextFromRoot(ctx), src.GetMyContextFromRoot(ctx)
     rows = []
     for k in range(1, int(round(duration / sample_dt)) + 1):
@@ -193,3 +197,14 @@ def test_a_fast_descent_holds_an_offset_briefly_then_runs_clean():
     assert len(on) > 0 and on[0] <= 2                             # the descent starts off its target
     assert len(on) * 0.1 <= HELD.descent_hold_max_s + 0.1 + 1e-9  # each hold at most descent_hold_max_s
     assert np.all(out[:, 2:] == inp[:, 2:])
+
+
+@pytest.mark.parametrize("config", [HELD, CFG], ids=["held", "ou"])
+def test_a_sensed_contact_force_releases_the_offset(config):
+    """A position-controlled move through a medium (retrieve_plate's sand sweeps) is contact."""
+    free, inp = run(moving, config, duration=8.0)
+    assert np.abs(free[:, :2] - inp[:, :2]).max() > 1e-3
+    light, _ = run(moving, config, duration=8.0, wrench=[0.0, 0.0, -0.5 * config.release_force_N, 0, 0, 0])
+    np.testing.assert_array_equal(light, free)                 # below the threshold: unchanged
+    pushed, inp = run(moving, config, duration=8.0, wrench=[0.0, 3.0 * config.release_force_N, 0.0, 0, 0, 0])
+    assert np.abs(pushed[:, :2] - inp[:, :2]).max() < 1e-9     # touching all along: never offset

@@ -21,6 +21,8 @@ class ActionNoise(LeafSystem):
     input_ports:
     - action    (14: absolute [target p_WE (3, m), q_WE wxyz (4), target contact wrench in S
                  (6, N and Nm), gripper opening (1, m)], from the demonstrator)
+    - contact_wrench (6: the F/T sensor's contact wrench in S, N and Nm; optional: unconnected,
+                 no sensed contact)
     output_ports:
     - action    (14: the same, with p_WE[0:2] + offset (m); the other 12 values passed on)
     - offset    (2: the current offset, m, for logs and tests)
@@ -31,7 +33,7 @@ class ActionNoise(LeafSystem):
     plus the held offset (direct feedthrough). The offset is active while the action is a
     free-space transfer (no force axis: every |target force| below the controller's axis
     threshold; the commanded position moving horizontally at least `min_speed_m_s`; the gripper
-    command unchanged). Mode "held" also counts a fast vertical move (a descent or a lift at
+    command unchanged; the sensed contact force at most `release_force_N`). Mode "held" also counts a fast vertical move (a descent or a lift at
     `min_speed_m_s` or more, 3-D; the guarded approaches are slower) as a move, whose holds last
     at most `descent_hold_max_s`: a move's first step draws an offset (norm uniform in
     `hold_norm_range` x `sigma_m`, direction uniform) and a hold time; the offset stays constant
@@ -54,6 +56,7 @@ class ActionNoise(LeafSystem):
         self._dt = 1.0 / rate_hz
         self._force_threshold = float(force_threshold_N)
         self._in = self.DeclareVectorInputPort("action", 14)
+        self._wrench = self.DeclareVectorInputPort("contact_wrench", 6)
         # [offset x, offset y, previous commanded p (3), previous gripper, have previous,
         #  hold time left (s), active at the previous step]
         self._state = self.DeclareDiscreteState(np.zeros(9))
@@ -85,7 +88,9 @@ class ActionNoise(LeafSystem):
         x = context.get_discrete_state(self._state).get_value().copy()
         action = np.asarray(self._in.Eval(context), dtype=float)
         delta = x[:2]
-        active = bool(x[6] > 0 and c.sigma_m > 0 and self.active(action, x[2:5], x[5]))
+        touching = self._wrench.HasValue(context) and \
+            float(np.linalg.norm(np.asarray(self._wrench.Eval(context))[:3])) > c.release_force_N
+        active = bool(x[6] > 0 and c.sigma_m > 0 and not touching and self.active(action, x[2:5], x[5]))
         k = int(round(context.get_time() / self._dt))
         if c.mode == "ou":
             if active:
@@ -95,7 +100,7 @@ class ActionNoise(LeafSystem):
             else:
                 delta = math.exp(-self._dt / c.decay_tau_s) * delta
         else:
-            moving = bool(x[6] > 0 and c.sigma_m > 0 and self.descending(action, x[2:5], x[5]))
+            moving = bool(x[6] > 0 and c.sigma_m > 0 and not touching and self.descending(action, x[2:5], x[5]))
             delta, x[7] = self._held(delta, float(x[7]), active, moving, bool(x[8] > 0), k)
             active = moving
         norm = float(np.linalg.norm(delta))
@@ -141,6 +146,8 @@ def check_config(config: ActionNoiseConfig) -> None:
     if not (c.sigma_m >= 0 and c.tau_s > 0 and c.decay_tau_s > 0 and c.max_offset_m >= 0 and c.seed >= 0):
         raise ValueError(f"ActionNoise: sigma_m, max_offset_m and seed must be >= 0 and the time constants > 0, "
                          f"got {c}")
+    if not c.release_force_N > 0:
+        raise ValueError(f"ActionNoise: release_force_N must be > 0 N, got {c.release_force_N}")
     lo, hi = c.hold_norm_range
     d0, d1 = c.hold_duration_range_s
     if not (0 <= lo <= hi and 0 < d0 <= d1 and c.hold_rate_hz >= 0):

@@ -223,7 +223,8 @@ def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", pe
     noise = None
     if action_noise is not None and action_noise.sigma_m > 0:
         noise = builder.AddNamedSystem("action_noise", ActionNoise(action_noise))
-        builder.Connect(agent.GetOutputPort("action"), noise.get_input_port())
+        builder.Connect(agent.GetOutputPort("action"), noise.GetInputPort("action"))
+        builder.Connect(st.GetOutputPort("contact_wrench"), noise.GetInputPort("contact_wrench"))
         builder.Connect(noise.GetOutputPort("action"), interp.get_input_port())
     else:
         builder.Connect(agent.GetOutputPort("action"), interp.get_input_port())
