@@ -45,6 +45,10 @@ rule would put every downward tool (w ~ 0) on the sign boundary, flipping the st
 frame to frame; this one's boundary is 180 deg away from straight down, where the tasks never go.
 Relative rotations (the action's dq, near identity) keep w >= 0."""
 
+CONTACT_FORCE_N = 2.0
+"""|contact force| (N, at the F/T sensor) above which the tool counts as touching: the routing
+analysis' "in contact" and the action noise's release."""
+
 GRIPPER_MAX_OPENING_M = 0.095
 """AG-95 stroke, 0-95 mm (DH Robotics data sheet; reference/rizon4s.md)."""
 
@@ -342,11 +346,10 @@ class ActionNoiseConfig:
     hold_rate_hz: float = 0.5
     """"held": while a transfer runs with no offset (after a release), a new hold starts with
     this rate (per second); every transfer starts with one."""
-    release_force_N: float = 2.0
+    release_force_N: float = CONTACT_FORCE_N
     """While the F/T sensor reads a contact force above this (N), no move counts as free space
     and the offset is released ("ou": decays): a position-controlled move through a medium (the
-    sand sweeps of retrieve_plate) is contact, not a transfer. The routing analysis' contact
-    threshold (`runner.CONTACT_FORCE_N`)."""
+    sand sweeps of retrieve_plate) is contact, not a transfer."""
     seed: int = 0
     """Seeds the noise: step k draws from Generator([seed, k])."""
 

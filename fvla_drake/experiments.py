@@ -74,7 +74,7 @@ from pathlib import Path
 from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.data.generate import GENERATION_CONFIG_PATH, GENERATION_LOG_PATH
 from fvla_drake.eval import TASK_COLUMNS
-from fvla_drake.policy.configuration import VARIANTS, make_config, same_network_as
+from fvla_drake.policy.configuration import TOKEN_GROUPS, VARIANTS, make_config, same_network_as
 from fvla_drake.policy_runtime import EXECUTION_FILE
 from fvla_drake.seeds import EVAL_SEED_START
 from fvla_drake.traces import TASKS as TRACE_TASKS
@@ -642,7 +642,7 @@ def routing_table(episodes_jsonl: Path) -> dict:
             n = a[key + "_n"]
             groups.setdefault(grp, {})[name] = round(a[key + "_sum"] / n, 4) if n else None
         if groups:
-            row["groups"] = {g: groups[g] for g in ("visual", "text", "state", "force") if g in groups}
+            row["groups"] = {g: groups[g] for g in TOKEN_GROUPS if g in groups}
         out[task] = row
     return out
 

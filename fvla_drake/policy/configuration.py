@@ -59,6 +59,9 @@ CONFIG_FORMAT_VERSION = 1
 DEFAULT_VARIANT = "forcevla2"
 
 COND_GROUPS: tuple[str, ...] = ("visual", "state", "force")
+TOKEN_GROUPS: tuple[str, ...] = ("visual", "text", "state", "force")
+"""The conditioning's token groups that routing is reported for: the image tokens of E, its text
+tokens, E'_state, and the force tokens (the E_F bypass token, VLM force tokens)."""
 """Token groups that may form E_cond, and the names of the three cross-scale MoE experts."""
 
 # Action layout of the data contract (docs/conventions.md): [dp (7); f (6); gripper (1)].

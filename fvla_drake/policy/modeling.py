@@ -47,7 +47,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fvla_drake.policy.checkpoint import PretrainedPolicy
-from fvla_drake.policy.configuration import COND_GROUPS, PolicyConfig, make_config
+from fvla_drake.policy.configuration import COND_GROUPS, TOKEN_GROUPS, PolicyConfig, make_config
 from fvla_drake.policy.layers import (
     INIT_STD,
     ActionExpertBlock,
@@ -66,9 +66,6 @@ from fvla_drake.policy.tokenizer import WordTokenizer
 
 GATE_NAMES: tuple[str, ...] = COND_GROUPS
 """Names of the cross-scale MoE experts, in order: visual, state, force."""
-TOKEN_GROUPS: tuple[str, ...] = ("visual", "text", "state", "force")
-"""The conditioning's token groups that routing is reported for: the image tokens of E, its text
-tokens, E'_state, and the force tokens (the E_F bypass token, VLM force tokens)."""
 
 
 @dataclass

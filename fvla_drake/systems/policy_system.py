@@ -11,6 +11,7 @@ from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageRgba8U
 
 from fvla_drake.config import CAMERA_NAMES, GRIPPER_MAX_OPENING_M, RATES
+from fvla_drake.policy.configuration import COND_GROUPS, TOKEN_GROUPS
 from fvla_drake.policy.labels import acp_command, chunk_to_absolute
 from fvla_drake.robot_model import quat_wxyz_to_matrix
 from fvla_drake.systems.force_prompt_supervisor import DEFAULT_TRANSITION_THRESHOLD
@@ -287,10 +288,10 @@ def _store_heads(mem: _Memory, pred: dict) -> None:
     """s_t and the mean routing weights (NaN where the variant has none) of a prediction."""
     mem.transition = float(pred["transition"][0])
     g = pred.get("gates") or {}
-    mem.gates = [float(g[n][0]) if n in g else float("nan") for n in ("visual", "state", "force")]
+    mem.gates = [float(g[n][0]) if n in g else float("nan") for n in COND_GROUPS]
     gg = pred.get("group_gates") or {}
     mem.group_gates = [float(gg[n][0][e]) if n in gg else float("nan")
-                       for n in ("visual", "text", "state", "force") for e in range(3)]
+                       for n in TOKEN_GROUPS for e in range(len(COND_GROUPS))]
 
 
 def _mean_quat(quats, weights) -> np.ndarray:

@@ -26,7 +26,8 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
-from fvla_drake.config import HOME_Q, RATES, ActionNoiseConfig, ControllerConfig, StationConfig, task_cameras
+from fvla_drake.config import CONTACT_FORCE_N, HOME_Q, RATES, ActionNoiseConfig, ControllerConfig, StationConfig, task_cameras
+from fvla_drake.policy.configuration import COND_GROUPS, TOKEN_GROUPS
 from fvla_drake.robot_model import RizonModel, inverse_kinematics
 from fvla_drake.station import Station, build_station
 from fvla_drake.systems.action_noise import ActionNoise
@@ -394,12 +395,10 @@ def _advances_subtasks(policy) -> bool:
     return bool(getattr(config, "predict_transition", True))
 
 
-CONTACT_FORCE_N = 2.0
-"""A frame counts as 'in contact' for the routing analysis when |contact force| exceeds this."""
 
 
-ROUTING_EXPERTS = ("visual", "state", "force")
-ROUTING_GROUPS = ("visual", "text", "state", "force")
+ROUTING_EXPERTS = COND_GROUPS
+ROUTING_GROUPS = TOKEN_GROUPS
 """The rows of `EpisodeResult.gates_trace`' group gates (token groups) and their columns (experts)."""
 
 
