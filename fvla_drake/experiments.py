@@ -74,7 +74,7 @@ from pathlib import Path
 from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.data.generate import GENERATION_CONFIG_PATH, GENERATION_LOG_PATH
 from fvla_drake.eval import TASK_COLUMNS
-from fvla_drake.policy.configuration import TOKEN_GROUPS, VARIANTS, make_config, same_network_as
+from fvla_drake.policy.configuration import COND_GROUPS, TOKEN_GROUPS, VARIANTS, make_config, same_network_as
 from fvla_drake.policy_runtime import EXECUTION_FILE
 from fvla_drake.seeds import EVAL_SEED_START
 from fvla_drake.traces import TASKS as TRACE_TASKS
@@ -483,7 +483,7 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
             for t, r in routing.items():
                 text.append(f"| {t} | {r['frames_free']} / {r['frames_in_contact']} | "
                             + " | ".join(f"{_f(r[f'{k}_free'])} → {_f(r[f'{k}_contact'])}"
-                                         for k in ("visual", "state", "force")) + " |")
+                                         for k in COND_GROUPS) + " |")
             grouped = routing.get("all", {}).get("groups")
             if grouped:
                 text += ["", "Per token group, all tasks (the paper's claim: the force expert's weight on the "
@@ -493,7 +493,7 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
                          "force expert free → contact |", "|---|---|---|---|"]
                 for grp, r in grouped.items():
                     text.append(f"| {grp} | " + " | ".join(f"{_f(r.get(f'{k}_free'))} → {_f(r.get(f'{k}_contact'))}"
-                                                         for k in ("visual", "state", "force")) + " |")
+                                                         for k in COND_GROUPS) + " |")
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "table.md").write_text("\n".join(text) + "\n")
     (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -613,13 +613,13 @@ def routing_table(episodes_jsonl: Path) -> dict:
         for task in (e["task"], "all"):
             a = acc.setdefault(task, {"frames_free": 0, "frames_in_contact": 0})
             for where, n in (("free", r["frames_free"]), ("contact", r["frames_in_contact"])):
-                for k in ("visual", "state", "force"):
+                for k in COND_GROUPS:
                     v = r.get(f"{k}_{where}")
                     if v is not None:
                         a[f"{k}_{where}_sum"] = a.get(f"{k}_{where}_sum", 0.0) + v * n
             for grp, gr in (r.get("groups") or {}).items():
                 for where, n in (("free", r["frames_free"]), ("contact", r["frames_in_contact"])):
-                    for k in ("visual", "state", "force"):
+                    for k in COND_GROUPS:
                         v = gr.get(f"{k}_{where}")
                         if v is not None:
                             key = f"{grp}/{k}_{where}"
@@ -632,7 +632,7 @@ def routing_table(episodes_jsonl: Path) -> dict:
     for task in order + (["all"] if "all" in acc else []):      # the paper's task order, "all" last
         a = acc[task]
         row = {"frames_free": a["frames_free"], "frames_in_contact": a["frames_in_contact"]}
-        for k in ("visual", "state", "force"):
+        for k in COND_GROUPS:
             for where, n in (("free", a["frames_free"]), ("contact", a["frames_in_contact"])):
                 s = a.get(f"{k}_{where}_sum")
                 row[f"{k}_{where}"] = round(s / n, 4) if s is not None and n else None
