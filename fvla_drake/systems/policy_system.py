@@ -69,6 +69,30 @@ def acp_compliance_offset(f_env_W: np.ndarray, offset_W: np.ndarray, k: float, k
     return f_along / k + (f - f_along) / k_max
 
 
+def observation_batch(images: dict, state: np.ndarray, force: np.ndarray, history: np.ndarray | None,
+                      task: str, force_prompt: str, prompt_time_s: float) -> dict:
+    """A batch of one observation in the model's layout, from its values: images {name: H x W x 3
+    uint8}, state [8] and force [6] float32, history [samples, 6] float32 or None (variants
+    without a force history), the task and force prompts, the prompt's clock in s."""
+    torch = _torch()
+    batch = {}
+    for name, rgb in images.items():
+        batch[f"observation.images.{name}"] = torch.from_numpy(np.ascontiguousarray(np.asarray(rgb).transpose(2, 0, 1)))[None]
+    batch["observation.state"] = torch.from_numpy(np.asarray(state, dtype=np.float32))[None]
+    batch["observation.force"] = torch.from_numpy(np.asarray(force, dtype=np.float32))[None]
+    if history is not None:
+        batch["observation.force_history"] = torch.from_numpy(np.asarray(history, dtype=np.float32))[None]
+    batch["task"] = [task]
+    batch["force_prompt"] = [force_prompt]
+    batch["observation.prompt_time"] = torch.tensor([prompt_time_s], dtype=torch.float32)
+    return batch
+
+
+def _torch():
+    import torch
+    return torch
+
+
 class PolicySystem(LeafSystem):
     """Runs a ForceVLA2-family checkpoint at the action rate and outputs the hybrid action.
 
@@ -153,28 +177,21 @@ class PolicySystem(LeafSystem):
 
     # --- observation ------------------------------------------------------------------------
     def _batch(self, context, mem) -> dict:
-        torch = self._torch
-        batch = {}
-        for name in self._cams:
-            img = self.GetInputPort(f"camera_{name}").Eval(context)
-            rgb = np.asarray(img.data)[:, :, :3]
-            batch[f"observation.images.{name}"] = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))[None]
+        images = {name: np.asarray(self.GetInputPort(f"camera_{name}").Eval(context).data)[:, :, :3] for name in self._cams}
         pose = np.asarray(self._ee.Eval(context), dtype=np.float64)
         state = np.concatenate([pose, self._grip.Eval(context)]).astype(np.float32)
-        batch["observation.state"] = torch.from_numpy(state)[None]
-        batch["observation.force"] = torch.from_numpy(np.asarray(self._wrench.Eval(context), dtype=np.float32))[None]
+        history = None
         if self._history:
-            hist = np.array(mem.history[-self._hist_len:], dtype=np.float32)
-            if len(hist) < self._hist_len:
-                pad = np.repeat(hist[:1] if len(hist) else np.zeros((1, 6), np.float32), self._hist_len - len(hist), 0)
-                hist = np.concatenate([pad, hist])
-            batch["observation.force_history"] = torch.from_numpy(hist)[None]
-        batch["task"] = [self._prompt]
-        batch["force_prompt"] = [self._prompt_port.Eval(context)]
+            history = np.array(mem.history[-self._hist_len:], dtype=np.float32)
+            if len(history) < self._hist_len:
+                pad = np.repeat(history[:1] if len(history) else np.zeros((1, 6), np.float32),
+                                self._hist_len - len(history), 0)
+                history = np.concatenate([pad, history])
         # the supervisor's clock: s since the force prompt last changed, in action steps
         # (the dataset's observation.prompt_time is frame-quantised the same way)
-        batch["observation.prompt_time"] = torch.tensor([(mem.step - mem.prompt_since_step) / self._rate_hz],
-                                                        dtype=torch.float32)
+        batch = observation_batch(images, state, np.asarray(self._wrench.Eval(context), dtype=np.float32),
+                                  history, self._prompt, self._prompt_port.Eval(context),
+                                  (mem.step - mem.prompt_since_step) / self._rate_hz)
         return batch, state
 
     def _sample_force(self, context, state) -> None:
@@ -218,13 +235,7 @@ class PolicySystem(LeafSystem):
             mem.head_evaluations += 1
         mem.since_replan += 1
         # The targets for this step: from the newest chunk, or the ensemble of stored chunks.
-        entries = [(k - start, c) for start, c in mem.chunks if 0 <= k - start < len(c["gripper"])]
-        if not entries:
-            entries = [(len(mem.chunks[-1][1]["gripper"]) - 1, mem.chunks[-1][1])]
-        if not self._exec.temporal_ensemble:
-            entries = entries[-1:]
-        w = np.array([math.exp(-self._exec.ensemble_decay * (len(entries) - 1 - j)) for j in range(len(entries))])
-        w /= w.sum()
+        entries, w = chunk_entries(mem.chunks, k, self._exec.temporal_ensemble, self._exec.ensemble_decay)
         if self._acp:
             p_v = sum(wi * c["p_virtual"][i] for wi, (i, c) in zip(w, entries))
             q = _mean_quat([c["q"][i] for i, c in entries], w)
@@ -242,10 +253,7 @@ class PolicySystem(LeafSystem):
             out[7:13] = 0.0
             out[13] = grip
         else:
-            out[:3] = sum(wi * c["p_WE"][i] for wi, (i, c) in zip(w, entries))
-            out[3:7] = _mean_quat([c["q_WE"][i] for i, c in entries], w)
-            out[7:13] = sum(wi * c["wrench_S"][i] for wi, (i, c) in zip(w, entries))
-            out[13] = float(sum(wi * c["gripper"][i] for wi, (i, c) in zip(w, entries)))
+            out[:14] = hybrid_targets(entries, w)
         out[13] = float(np.clip(out[13], 0.0, GRIPPER_MAX_OPENING_M))
         out[14] = mem.transition
         out[15:18] = mem.gates
@@ -292,6 +300,32 @@ def _store_heads(mem: _Memory, pred: dict) -> None:
     gg = pred.get("group_gates") or {}
     mem.group_gates = [float(gg[n][0][e]) if n in gg else float("nan")
                        for n in TOKEN_GROUPS for e in range(len(COND_GROUPS))]
+
+
+def chunk_entries(chunks: list, k: int, temporal_ensemble: bool, decay: float) -> tuple[list, np.ndarray]:
+    """The stored chunks' entries for action step k and their weights: [(index in the chunk,
+    chunk)] of every chunk (start step, absolute chunk) that covers k (the newest alone without
+    the temporal ensemble; the newest chunk's last entry when none covers k), weighted
+    exp(-decay * age in chunks), normalised."""
+    entries = [(k - start, c) for start, c in chunks if 0 <= k - start < len(c["gripper"])]
+    if not entries:
+        entries = [(len(chunks[-1][1]["gripper"]) - 1, chunks[-1][1])]
+    if not temporal_ensemble:
+        entries = entries[-1:]
+    w = np.array([math.exp(-decay * (len(entries) - 1 - j)) for j in range(len(entries))])
+    w /= w.sum()
+    return entries, w
+
+
+def hybrid_targets(entries: list, w: np.ndarray) -> np.ndarray:
+    """The weighted absolute hybrid action [p_WE (3), q_WE (4), wrench_S (6), gripper (1)] of
+    `chunk_entries`' entries (quaternions averaged in one hemisphere; the gripper not clipped)."""
+    out = np.empty(14)
+    out[:3] = sum(wi * c["p_WE"][i] for wi, (i, c) in zip(w, entries))
+    out[3:7] = _mean_quat([c["q_WE"][i] for i, c in entries], w)
+    out[7:13] = sum(wi * c["wrench_S"][i] for wi, (i, c) in zip(w, entries))
+    out[13] = float(sum(wi * c["gripper"][i] for wi, (i, c) in zip(w, entries)))
+    return out
 
 
 def _mean_quat(quats, weights) -> np.ndarray:

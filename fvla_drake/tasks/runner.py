@@ -159,7 +159,8 @@ class EpisodeSim:
 def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", perturb: str | None = None,
                      cameras: bool = False, html: str | Path | None = None, record: bool = False,
                      station_config: StationConfig | None = None, time_limit_s: float | None = None,
-                     action_noise: ActionNoiseConfig | None = None) -> EpisodeSim:
+                     action_noise: ActionNoiseConfig | None = None,
+                     export_agent_inputs: tuple[str, ...] = (), export_agent_outputs: tuple[str, ...] = ()) -> EpisodeSim:
     """Builds one trial: the task's instance for `seed`, its station, the agent and the judges.
 
     Args:
@@ -178,6 +179,8 @@ def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", pe
         action_noise: with sigma > 0, an `ActionNoise` between the agent and the set-point
             interpolator (DART-style demonstrations): the arm executes the perturbed command, the
             recorder keeps the agent's own.
+        export_agent_inputs, export_agent_outputs: agent ports exported from the trial's diagram
+            under their own names (an environment's action and observation, `fvla_drake.gym`).
 
     Returns:
         The `EpisodeSim`, its context at t = 0 with the task's initial state set.
@@ -262,6 +265,10 @@ def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", pe
             builder.Connect(agent.GetOutputPort(name), recorder.GetInputPort(name))
         builder.Connect(supervisor.GetOutputPort("subtask_index"), recorder.GetInputPort("subtask_index"))
         builder.Connect(supervisor.GetOutputPort("force_prompt"), recorder.GetInputPort("force_prompt"))
+    for name in export_agent_inputs:
+        builder.ExportInput(agent.GetInputPort(name), name)
+    for name in export_agent_outputs:
+        builder.ExportOutput(agent.GetOutputPort(name), name)
     diagram = builder.Build()
 
     simulator = Simulator(diagram)
@@ -344,6 +351,21 @@ def simulate_episode(sim: EpisodeSim, progress: Callable[[float, int, str], None
             t += 0.1
             break
     wall = time.perf_counter() - wall0
+    summary = episode_summary(sim, wall, gates_trace)
+    log = sim.force_log.FindLog(context)
+    times, wrench = log.sample_times(), log.data()
+    html_path = sim.write_html() if write_html else None
+    return EpisodeResult(summary=summary, frames=sim.recorder.frames if sim.recorder else None,
+                         force_log=(times, wrench), html=html_path, instance=sim.instance,
+                         gates_trace=np.array(gates_trace) if gates_trace else None)
+
+
+def episode_summary(sim: EpisodeSim, wall_s: float, gates_trace: list | None = None) -> dict[str, Any]:
+    """The summary of a trial as it stands (the scenario command's JSON): the monitor's outcome
+    (an undecided trial is a timeout), the largest contact force of the F/T log, the subtasks
+    the supervisor passed and, with a learned policy's `gates_trace` rows, the routing summary."""
+    context, task, policy, monitor, supervisor = sim.context, sim.task, sim.policy, sim.monitor, sim.supervisor
+    monitor_ctx = monitor.GetMyContextFromRoot(context)
     outcome = monitor.outcome(monitor_ctx, timed_out=True)
     if not outcome.success and outcome.failure == "undecided":
         outcome.failure = FAILURE_TIMEOUT
@@ -353,7 +375,7 @@ def simulate_episode(sim: EpisodeSim, progress: Callable[[float, int, str], None
     summary = {
         "task": task.name, "seed": sim.seed, "policy": policy if isinstance(policy, str) else getattr(policy, "name", "policy"),
         "perturb": sim.perturb, "success": bool(outcome.success), "failure": outcome.failure,
-        "sim_time_s": round(float(context.get_time()), 3), "wall_time_s": round(wall, 3),
+        "sim_time_s": round(float(context.get_time()), 3), "wall_time_s": round(wall_s, 3),
         "max_force_N": round(max_force, 3),
         # a policy without a transition head never advances the supervisor: nothing to count
         "subtasks_completed": (int(min(supervisor.GetOutputPort("subtask_index").Eval(sup_ctx)[0], len(task.subtasks)))
@@ -363,10 +385,7 @@ def simulate_episode(sim: EpisodeSim, progress: Callable[[float, int, str], None
     }
     if gates_trace and np.all(np.isfinite(np.array(gates_trace)[:, 2:5])):
         summary["details"]["routing"] = routing_summary(np.array(gates_trace))
-    html_path = sim.write_html() if write_html else None
-    return EpisodeResult(summary=summary, frames=sim.recorder.frames if sim.recorder else None,
-                         force_log=(times, wrench), html=html_path, instance=sim.instance,
-                         gates_trace=np.array(gates_trace) if gates_trace else None)
+    return summary
 
 
 def run_episode(task_name: str, seed: int, policy: str | Any = "expert", perturb: str | None = None,
