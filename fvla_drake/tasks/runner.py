@@ -26,7 +26,8 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
-from fvla_drake.config import CONTACT_FORCE_N, HOME_Q, RATES, ActionNoiseConfig, ControllerConfig, StationConfig, task_cameras
+from fvla_drake.config import (CONTACT_FORCE_N, HOME_Q, RATES, TASK_FRAMING, ActionNoiseConfig, ControllerConfig,
+                               StationConfig, task_cameras)
 from fvla_drake.policy.configuration import COND_GROUPS, TOKEN_GROUPS
 from fvla_drake.robot_model import RizonModel, inverse_kinematics
 from fvla_drake.station import Station, build_station
@@ -277,7 +278,7 @@ def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", pe
     replay = None
     if html is not None:
         from fvla_drake.replay import Recorder
-        replay = Recorder(station.meshcat, station.visualizer)
+        replay = Recorder(station.meshcat, station.visualizer, task=task_name if task_name in TASK_FRAMING else None)
     return EpisodeSim(task=task, instance=instance, seed=int(seed), policy=policy, perturb=perturb, config=config,
                       station=station, diagram=diagram, simulator=simulator, station_system=st, agent=agent,
                       supervisor=supervisor, monitor=monitor, force_log=force_log,
