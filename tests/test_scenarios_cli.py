@@ -189,3 +189,18 @@ def test_console_entry_points_are_declared_and_the_scenario_one_dispatches(capsy
     assert common.scenario_cli(["press_bottle", "--seed", "4"]) == 0 and seen == [("press_bottle", ["--seed", "4"])]
     assert common.scenario_cli([]) == 2 and "fvla-scenario TASK" in capsys.readouterr().out
 
+
+
+def test_the_same_file_for_video_and_html_is_refused(tmp_path, trials, capsys):
+    path = tmp_path / "x"
+    with pytest.raises(SystemExit) as e:
+        main("press_bottle", ["--policy", "expert", "--quiet", "--html", str(path), "--video", str(path)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--html and --video name the same file" in err and trials.ran == 0
+
+
+def test_a_video_path_under_a_file_is_refused_before_the_trial(tmp_path, trials, capsys):
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(SystemExit) as e:
+        main("press_bottle", ["--policy", "expert", "--quiet", "--video", str(tmp_path / "f" / "v.mp4")])
+    assert e.value.code == 2 and "--video" in capsys.readouterr().err and trials.ran == 0

@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+from fvla_drake.config import RATES
 from fvla_drake.tasks import TASK_NAMES
 
 
@@ -48,6 +49,9 @@ def build_parser(task_name: str) -> argparse.ArgumentParser:
     p.add_argument("--html", type=Path, default=None, help="replay path (default out/<task>_seed<seed>.html)")
     p.add_argument("--no-html", action="store_true", help="do not record a replay")
     p.add_argument("--summary", type=Path, default=None, help="also write the JSON summary to this file")
+    p.add_argument("--video", type=Path, default=None, metavar="PATH",
+                   help="also write an mp4 of what the policy saw: the camera views side by side, the measured "
+                        "and commanded contact force over time, the subtask and its force prompt")
     p.add_argument("--station-config", type=Path, default=None, metavar="YAML",
                    help="station scenario overrides (fvla_drake.config.StationConfig fields, e.g. "
                         "'controller: {kp_null: 5.0}'); the trial still sets its start posture, gripper "
@@ -86,12 +90,16 @@ def main(task_name: str, argv: list[str] | None = None) -> int:
                      f"{', '.join(task_perturbations(task_name)) or 'none'}")
     html = None if args.no_html else (args.html or Path("out") / f"{task_name}_seed{args.seed}.html")
     # Before the trial: a path that cannot be written would otherwise lose it at the end.
-    for flag, path in (("--html", html), ("--summary", args.summary)):
+    outputs = (("--html", html), ("--summary", args.summary), ("--video", args.video))
+    for flag, path in outputs:
         reason = unwritable_reason(path) if path is not None else None
         if reason is not None:
             parser.error(f"{flag} {path}: cannot write there: {reason}")
-    if html is not None and args.summary is not None and html.absolute() == args.summary.absolute():
-        parser.error(f"--html and --summary name the same file {html}")
+    named = [(flag, path.absolute()) for flag, path in outputs if path is not None]
+    for i, (flag_a, a) in enumerate(named):
+        for flag_b, b in named[i + 1:]:
+            if a == b:
+                parser.error(f"{flag_a} and {flag_b} name the same file {a}")
     station_config = None
     if args.station_config is not None:
         from fvla_drake.config import ConfigError, load_station_config
@@ -126,7 +134,7 @@ def main(task_name: str, argv: list[str] | None = None) -> int:
 
     try:
         sim = make_episode_sim(task_name, args.seed, policy=policy, perturb=args.perturb, cameras=args.cameras,
-                               html=html, station_config=station_config)
+                               html=html, station_config=station_config, record=args.video is not None)
     except ValueError as e:
         if station_config is None:
             raise
@@ -143,6 +151,14 @@ def main(task_name: str, argv: list[str] | None = None) -> int:
             print(f"[{task_name}] replay: {sim.write_html()}", file=sys.stderr)
         except OSError as e:
             errors.append(f"could not write the replay --html {html}: {e.strerror or e}")
+    if args.video is not None:
+        from fvla_drake.trial_video import write_trial_video
+        try:
+            path = write_trial_video(args.video, result.frames, sim.station.camera_names,
+                                     [st.name for st in task.subtasks], fps=RATES.frame_hz)
+            print(f"[{task_name}] video: {path}", file=sys.stderr)
+        except OSError as e:
+            errors.append(f"could not write the video --video {args.video}: {e.strerror or e}")
     if args.summary:
         try:
             atomic_write_text(args.summary, json.dumps(result.summary, indent=2) + "\n")

@@ -58,6 +58,11 @@ class EpisodeResult:
     visual, state and force experts; NaN where the model has no such group)."""
 
 
+_OPTIONAL_RECORDER_INPUTS = ("label",)
+"""Recorder inputs an agent may lack (a learned policy's PolicySystem: no `label`); the frame
+then has no such key."""
+
+
 class FrameRecorder(LeafSystem):
     """Collects one dataset frame per action step (10 Hz, offset RECORD_OFFSET_S).
 
@@ -97,7 +102,10 @@ class FrameRecorder(LeafSystem):
         for name in self.camera_names:
             frame[f"image_{name}"] = image_to_rgb(self.GetInputPort(f"camera_{name}").Eval(context))
         for name in self._vector_inputs:
-            frame[name] = np.array(self.GetInputPort(name).Eval(context), dtype=np.float64)
+            port = self.GetInputPort(name)
+            if name in _OPTIONAL_RECORDER_INPUTS and not port.HasValue(context):
+                continue                      # a learned policy has no demonstrator labels
+            frame[name] = np.array(port.Eval(context), dtype=np.float64)
         frame["force_prompt"] = self.GetInputPort("force_prompt").Eval(context)
         self.frames.append(frame)
 
@@ -263,6 +271,8 @@ def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", pe
         for name in ("ee_pose", "gripper_opening", "contact_wrench"):
             builder.Connect(st.GetOutputPort(name), recorder.GetInputPort(name))
         for name in ("action", "label", "transition"):
+            if name in _OPTIONAL_RECORDER_INPUTS and not agent.HasOutputPort(name):
+                continue
             builder.Connect(agent.GetOutputPort(name), recorder.GetInputPort(name))
         builder.Connect(supervisor.GetOutputPort("subtask_index"), recorder.GetInputPort("subtask_index"))
         builder.Connect(supervisor.GetOutputPort("force_prompt"), recorder.GetInputPort("force_prompt"))
