@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 from pydrake.common.value import AbstractValue, Value
 from pydrake.systems.framework import LeafSystem
-from pydrake.systems.sensors import ImageRgba8U
 
 from fvla_drake.config import CAMERA_NAMES, GRIPPER_MAX_OPENING_M, RATES
 from fvla_drake.policy.labels import chunk_to_absolute
+from fvla_drake.systems.policy_system import declare_observation_ports, padded_history
 
 
 class ExternalPolicy(LeafSystem):
@@ -59,12 +59,7 @@ class ExternalPolicy(LeafSystem):
         self._rate_hz = float(rate_hz)
         self._cams = tuple(camera_names)
         self._hist_len = int(history_samples)
-        for name in self._cams:
-            self.DeclareAbstractInputPort(f"camera_{name}", AbstractValue.Make(ImageRgba8U()))
-        self._ee = self.DeclareVectorInputPort("ee_pose", 7)
-        self._wrench = self.DeclareVectorInputPort("contact_wrench", 6)
-        self._grip = self.DeclareVectorInputPort("gripper_opening", 1)
-        self._prompt_port = self.DeclareAbstractInputPort("force_prompt", AbstractValue.Make(""))
+        self._ee, self._wrench, self._grip, self._prompt_port = declare_observation_ports(self, self._cams)
         self._command = self.DeclareVectorInputPort("command", 14)
         self._command_transition = self.DeclareVectorInputPort("command_transition", 1)
         pose0 = np.asarray(initial_pose, dtype=float)
@@ -100,11 +95,7 @@ class ExternalPolicy(LeafSystem):
             obs[f"observation.images.{name}"] = np.array(img.data[:, :, :3], dtype=np.uint8, copy=True)
         obs["observation.state"] = self._state(context)
         obs["observation.force"] = np.asarray(self._wrench.Eval(context), dtype=np.float32).copy()
-        hist = np.array(mem.history[-self._hist_len:], dtype=np.float32).reshape(-1, 6)
-        if len(hist) < self._hist_len:
-            pad = np.repeat(hist[:1] if len(hist) else np.zeros((1, 6), np.float32), self._hist_len - len(hist), 0)
-            hist = np.concatenate([pad, hist])
-        obs["observation.force_history"] = hist.reshape(-1)
+        obs["observation.force_history"] = padded_history(mem.history, self._hist_len).reshape(-1)
         prompt = str(self._prompt_port.Eval(context))
         obs["observation.prompt_time"] = np.array([self._prompt_time(mem, prompt)], dtype=np.float32)
         obs["force_prompt"] = prompt

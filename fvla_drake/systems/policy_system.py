@@ -69,6 +69,27 @@ def acp_compliance_offset(f_env_W: np.ndarray, offset_W: np.ndarray, k: float, k
     return f_along / k + (f - f_along) / k_max
 
 
+def declare_observation_ports(system: LeafSystem, camera_names) -> tuple:
+    """Declares a policy slot's observation inputs on `system`, in this order: `camera_<name>`
+    (ImageRgba8U) per camera, `ee_pose` (7), `contact_wrench` (6), `gripper_opening` (1),
+    `force_prompt` (abstract str). Returns the last four ports."""
+    for name in camera_names:
+        system.DeclareAbstractInputPort(f"camera_{name}", AbstractValue.Make(ImageRgba8U()))
+    return (system.DeclareVectorInputPort("ee_pose", 7), system.DeclareVectorInputPort("contact_wrench", 6),
+            system.DeclareVectorInputPort("gripper_opening", 1),
+            system.DeclareAbstractInputPort("force_prompt", AbstractValue.Make("")))
+
+
+def padded_history(samples: list, length: int) -> np.ndarray:
+    """The newest `length` F/T samples [length, 6] float32, oldest first, padded at the start with
+    the oldest (zeros before the first sample)."""
+    history = np.array(samples[-length:], dtype=np.float32).reshape(-1, 6)
+    if len(history) < length:
+        pad = np.repeat(history[:1] if len(history) else np.zeros((1, 6), np.float32), length - len(history), 0)
+        history = np.concatenate([pad, history])
+    return history
+
+
 def observation_batch(images: dict, state: np.ndarray, force: np.ndarray, history: np.ndarray | None,
                       task: str, force_prompt: str, prompt_time_s: float) -> dict:
     """A batch of one observation in the model's layout, from its values: images {name: H x W x 3
@@ -149,12 +170,7 @@ class PolicySystem(LeafSystem):
         """Whether the per-step head evaluation has anything to report (s_t or the gates)."""
         self._history = bool(getattr(policy.config, "uses_force_history", False)) or self._acp
         self._cams = tuple(camera_names)
-        for name in self._cams:
-            self.DeclareAbstractInputPort(f"camera_{name}", AbstractValue.Make(ImageRgba8U()))
-        self._ee = self.DeclareVectorInputPort("ee_pose", 7)
-        self._wrench = self.DeclareVectorInputPort("contact_wrench", 6)
-        self._grip = self.DeclareVectorInputPort("gripper_opening", 1)
-        self._prompt_port = self.DeclareAbstractInputPort("force_prompt", AbstractValue.Make(""))
+        self._ee, self._wrench, self._grip, self._prompt_port = declare_observation_ports(self, self._cams)
         pose0 = np.asarray(initial_pose, dtype=float)
         # [action (14), transition, gates (3), group gates (12)]
         self._out = self.DeclareDiscreteState(np.concatenate([pose0, np.zeros(6), [initial_gripper], [0.0],
@@ -180,13 +196,7 @@ class PolicySystem(LeafSystem):
         images = {name: np.asarray(self.GetInputPort(f"camera_{name}").Eval(context).data)[:, :, :3] for name in self._cams}
         pose = np.asarray(self._ee.Eval(context), dtype=np.float64)
         state = np.concatenate([pose, self._grip.Eval(context)]).astype(np.float32)
-        history = None
-        if self._history:
-            history = np.array(mem.history[-self._hist_len:], dtype=np.float32)
-            if len(history) < self._hist_len:
-                pad = np.repeat(history[:1] if len(history) else np.zeros((1, 6), np.float32),
-                                self._hist_len - len(history), 0)
-                history = np.concatenate([pad, history])
+        history = padded_history(mem.history, self._hist_len) if self._history else None
         # the supervisor's clock: s since the force prompt last changed, in action steps
         # (the dataset's observation.prompt_time is frame-quantised the same way)
         batch = observation_batch(images, state, np.asarray(self._wrench.Eval(context), dtype=np.float32),
