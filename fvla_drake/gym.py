@@ -221,7 +221,7 @@ class FvlaDrakeEnv(DrakeGymEnv):
         ctx = sup.GetMyContextFromRoot(self.simulator.get_context())
         return int(min(sup.GetOutputPort("subtask_index").Eval(ctx)[0], len(self._task.subtasks)))
 
-    def _info(self, final: bool, outcome=None) -> dict[str, Any]:
+    def _info(self, final: bool) -> dict[str, Any]:
         monitor = self._sim.monitor
         mctx = monitor.GetMyContextFromRoot(self.simulator.get_context())
         decided = monitor.decided(mctx)
