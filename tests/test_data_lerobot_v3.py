@@ -457,21 +457,68 @@ def test_small_chunks_and_mpeg4_fallback(tmp_path):
         eps[0].images["left"], 10.0, spec.video)
 
 
-def test_encoder_output_is_the_first_that_three_encodes_agree_on(monkeypatch):
-    """libx264 now and then emits another stream under load (fvla_drake.data.video's docstring),
-    sometimes twice in a row: encode_video returns the first output seen three times, and names
-    the failure if none repeats."""
+def test_encoder_returns_what_two_encodes_agree_on_and_warns_on_a_mismatch(monkeypatch):
+    """Two agreeing encodes are the result; after a mismatch (a warning) one stream must come out
+    three times; the failure is named if none does (fvla_drake.data.video's docstring)."""
     import fvla_drake.data.video as video
 
-    assert video._AGREEMENT == 3
+    frames = np.zeros((2, 4, 4, 3), np.uint8)
+    calls = []
+    monkeypatch.setattr(video, "_encode_once", lambda *a: calls.append(1) or b"same")
+    assert video.encode_video(frames, 10.0, VideoConfig()) == b"same" and len(calls) == 2
+
     outputs = iter([b"usual", b"outlier", b"outlier", b"usual", b"usual", b"never reached"])
     monkeypatch.setattr(video, "_encode_once", lambda *a: next(outputs))
-    assert video.encode_video(np.zeros((2, 4, 4, 3), np.uint8), 10.0, VideoConfig()) == b"usual"
+    with pytest.warns(RuntimeWarning, match="two encodes of the same 2 frames differ"):
+        assert video.encode_video(frames, 10.0, VideoConfig()) == b"usual"
 
     counter = iter(range(100))
     monkeypatch.setattr(video, "_encode_once", lambda *a: b"%d" % next(counter))
-    with pytest.raises(RuntimeError, match="different bitstreams"):
-        video.encode_video(np.zeros((2, 4, 4, 3), np.uint8), 10.0, VideoConfig())
+    with pytest.warns(RuntimeWarning), pytest.raises(RuntimeError, match="different bitstreams"):
+        video.encode_video(frames, 10.0, VideoConfig())
+
+
+CLIP = Path(__file__).parent / "data" / "x264_clip.npz"
+"""30 frames of one camera of a recorded press_bottle demonstration (seed 0's episode of
+tests/test_data_generate.py) whose stream from libx264's AVX-512 path depends on uninitialised
+heap memory (fvla_drake.data.video's docstring)."""
+
+_ENCODE_CLIP = """
+import hashlib, sys, numpy as np
+from fvla_drake.data.video import VideoConfig, _encode_once
+frames = np.load(sys.argv[1])["frames"]
+print(hashlib.sha256(_encode_once(frames, 10.0, VideoConfig())).hexdigest())
+"""
+
+
+@pytest.mark.skipif(not __import__("fvla_drake.data.video", fromlist=["x"]).cpu_has_x264_avx2(),
+                    reason="x264's AVX2 flag set needs AVX2, FMA3, BMI1/2 and LZCNT")
+@pytest.mark.skipif(__import__("platform").libc_ver()[0] != "glibc", reason="MALLOC_PERTURB_ is glibc's")
+def test_the_default_encoder_does_not_read_uninitialised_memory():
+    """glibc's MALLOC_PERTURB_ fills fresh and freed heap memory with another byte in each run:
+    the default VideoConfig (x264's AVX2 path) gives the same stream whatever it is. With
+    `x264_asm="auto"` on an AVX-512 CPU each value gave another stream."""
+    config = VideoConfig()
+    assert config.codec_options()["x264-params"] == "asm=AVX2"
+    assert config.to_json()["x264_asm"] == "AVX2"
+    digests = set()
+    for perturb in ("0", "85", "170"):
+        proc = subprocess.run([sys.executable, "-c", _ENCODE_CLIP, str(CLIP)], capture_output=True, text=True,
+                              env=dict(os.environ, MALLOC_PERTURB_=perturb, PYTHONPATH=str(REPO)), timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        digests.add(proc.stdout.strip())
+    assert len(digests) == 1, digests
+
+
+def test_x264_params_merge_and_bad_asm():
+    """A user's x264-params follow the pin (theirs win); an unknown x264_asm is named."""
+    from fvla_drake.data.video import cpu_has_x264_avx2
+
+    opts = VideoConfig(extra_options={"x264-params": "asm=0:ref=2"}).codec_options()
+    assert opts["x264-params"] == ("asm=AVX2:asm=0:ref=2" if cpu_has_x264_avx2() else "asm=0:ref=2")
+    assert "x264-params" not in VideoConfig(x264_asm="auto").codec_options()
+    with pytest.raises(ValueError, match="x264_asm must be 'AVX2' or 'auto'"):
+        VideoConfig(x264_asm="avx512").codec_options()
 
 
 def test_colour_conversion_round_trip():

@@ -293,6 +293,7 @@ class DatasetSpec:
             video=VideoConfig(
                 codec=v["codec"], pix_fmt=v["pix_fmt"], crf=int(v["crf"]), qscale=int(v["qscale"]),
                 gop=int(v["gop"]), preset=v["preset"], extra_options=dict(v["extra_options"]),
+                x264_asm=v.get("x264_asm", "auto"),  # written before the AVX2 pin: x264's detection
             ),
             environment_state_names=tuple(d.get("environment_state_names", ())),
             environment_state_tasks=tuple((t, tuple(n)) for t, n in d.get("environment_state_tasks", {}).items()),

@@ -3,22 +3,27 @@
 Determinism: the encoder runs single-threaded (x264's output depends on its thread count, and
 the thread count is written into the stream's SEI) with fixed options and the container's
 `bitexact` flag, and the RGB <-> YUV conversions are done here in numpy (`rgb_to_yuv`,
-`yuv_to_rgb`), never by FFmpeg's swscale: PyAV 18's implicit swscale conversion of rgb24 frames
-picked one of two outputs on a loaded machine (2 distinct files in 600 encodes of the same
-frames, measured), which broke byte-identical datasets.
+`yuv_to_rgb`, element by element: `_mix`), never by FFmpeg's swscale: PyAV 18's implicit swscale
+conversion of rgb24 frames picked one of two outputs on a loaded machine (2 distinct files in 600
+encodes of the same frames, measured), which broke byte-identical datasets.
 
-Even so, single-threaded libx264 (core 165, FFmpeg 8.1.3 in PyAV 18.1.1) now and then emits
-another bitstream for the same input on a loaded machine: 7 of 1,500 encodes of one 21-frame
-clip, 3 distinct outliers, one of them 5 times, each a valid stream decoding to pixels up to 18
-levels off from the usual one (measured with 3 busy-loop processes on 2 cores; cause not found:
-the x264 options in the SEI are identical). `encode_video` therefore encodes until one output
-has come out twice (`_AGREEMENT`), which is the usual stream unless the same rare outlier comes
-out twice in a row (estimated ~1e-5 per video). Cost: about twice one encode. So the same frames
-give the same bytes with the same PyAV/FFmpeg build on any machine. Benchmark v2 (4:2:0, CRF 26)
-saw an outlier come out twice in a row once, under a load average of ~20 on 2 cores, so the
-agreement is now 3 encodes (about three times one encode's cost), and the RGB -> YUV conversion
-no longer goes through BLAS (`_mix`), one source of run-to-run differences ruled out by construction.
-`tests/test_data_lerobot_v3.py` checks it.
+libx264 runs its **AVX2 code path** (`VideoConfig.x264_asm`), not the AVX-512 one it picks by
+itself on an AVX-512 CPU. That path (libx264 core 165, FFmpeg 8.1.3 in PyAV 18.1.1, Intel Xeon
+Skylake-SP) reads uninitialised heap memory: with glibc's `MALLOC_PERTURB_` (which fills fresh
+and freed heap memory with a chosen byte) set to 0, 85, 170 or 201, the same 30 frames gave four
+different streams, each repeatable; on the AVX2 path one stream for all four. Without it the
+stream depends on what the heap held: 51 of 400 encodes of one recorded 88-frame camera clip
+gave one of 4 other streams (mostly among a process's first encodes, loaded machine or idle),
+0 of 400 on the AVX2 path; a synthetic clip gave 0 in 1,500, so it depends on the content too.
+Memcheck cannot see it (it does not emulate AVX-512) and finds nothing on the AVX2 path. Pinning
+one instruction set has a second use: an Intel AVX-512 machine and an AMD AVX2 one run the same
+x264 functions. A CPU without AVX2 falls back to x264's own choice (its files are another
+machine's bytes).
+
+`encode_video` still encodes each clip twice and returns the stream when the two agree; if they
+ever differ it warns and encodes until one stream has come out `_AGREEMENT_AFTER_MISMATCH`
+times, so a new source of nondeterminism shows itself instead of passing silently.
+`tests/test_data_lerobot_v3.py` checks both, with the 30-frame clip (`tests/data/x264_clip.npz`).
 
 Colour: ITU-R BT.601, limited ("TV") range, the default that players assume for untagged
 standard-definition H.264; the streams are tagged so.
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import io
 import os
+import warnings
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -63,12 +69,17 @@ class VideoConfig:
     """mpeg4 fixed quantiser, 1 (best) .. 31; ignored by libx264."""
     gop: int = 10
     """Keyframe interval, frames (1 s at 10 Hz): bounds a seeking reader's decode cost. 30 gave ~20 %
-    smaller streams but one differing bitstream in ~30 encodes of a test clip under load (0 in 80
-    at 10), more than `encode_video`'s agreement rule can absorb."""
+    smaller streams but one differing bitstream in ~30 encodes of a test clip (0 in 80 at 10),
+    measured on x264's AVX-512 path, before `x264_asm` pinned AVX2."""
     preset: str = "medium"
     """x264 speed/size preset; does not change quality at fixed CRF much."""
+    x264_asm: str = "AVX2"
+    """libx264's instruction-set path: "AVX2" (x264's own flag set of that name) where the CPU has
+    AVX2, FMA3, BMI1/2 and LZCNT, else x264's detection; "auto" is always x264's detection (on an
+    AVX-512 CPU its AVX-512 path, which is not deterministic: the module docstring)."""
     extra_options: dict[str, str] = field(default_factory=dict)
-    """Further codec options, passed as they are."""
+    """Further codec options, passed as they are (an `x264-params` string is appended to the
+    one `x264_asm` sets, so its own `asm=` wins)."""
 
     def resolved_codec(self) -> str:
         """The codec that will be used: `codec`, or for "auto" libx264 if present else mpeg4."""
@@ -82,15 +93,31 @@ class VideoConfig:
         """The pixel format that will be used (mpeg4 knows only yuv420p)."""
         return "yuv420p" if self.resolved_codec() == "mpeg4" else self.pix_fmt
 
+    def resolved_x264_asm(self) -> str:
+        """The x264 `asm` value that will be used: "AVX2" or "auto" (see `x264_asm`)."""
+        if self.x264_asm not in ("AVX2", "auto"):
+            raise ValueError(f"VideoConfig.x264_asm must be 'AVX2' or 'auto', got {self.x264_asm!r}")
+        if self.x264_asm == "AVX2" and not cpu_has_x264_avx2():
+            return "auto"
+        return self.x264_asm
+
     def codec_options(self) -> dict[str, str]:
         """The options dict handed to the encoder."""
         codec = self.resolved_codec()
         opts = {"g": str(self.gop), "threads": "1"}
         if codec == "libx264":
             opts.update({"crf": str(self.crf), "preset": self.preset})
+            asm = self.resolved_x264_asm()
+            params = [] if asm == "auto" else [f"asm={asm}"]
+            if self.extra_options.get("x264-params"):
+                params.append(self.extra_options["x264-params"])
+            extra = {k: v for k, v in self.extra_options.items() if k != "x264-params"}
+            if params:
+                opts["x264-params"] = ":".join(params)
         else:
             opts.update({"flags": "+bitexact"})  # the fixed quantiser is set in encode_video
-        opts.update(self.extra_options)
+            extra = dict(self.extra_options)
+        opts.update(extra)
         return opts
 
     def to_json(self) -> dict:
@@ -101,8 +128,31 @@ class VideoConfig:
             "qscale": self.qscale,
             "gop": self.gop,
             "preset": self.preset,
+            "x264_asm": self.resolved_x264_asm() if self.resolved_codec() == "libx264" else "auto",
             "extra_options": dict(sorted(self.extra_options.items())),
         }
+
+
+_X264_AVX2_FLAGS = ("avx2", "fma", "bmi1", "bmi2", "abm")
+"""/proc/cpuinfo flags behind x264's "AVX2" set (abm: LZCNT)."""
+
+
+def cpu_has_x264_avx2() -> bool:
+    """Whether this CPU runs x264's "AVX2" flag set (AVX2, FMA3, BMI1, BMI2, LZCNT): from
+    /proc/cpuinfo on Linux, else numpy's CPU features (AVX2 and FMA3); False off x86."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return all(x in flags for x in _X264_AVX2_FLAGS)
+    except OSError:
+        pass
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:
+        return False
+    return bool(features.get("AVX2") and features.get("FMA3"))
 
 
 # ITU-R BT.601 limited range: Y in [16, 235], Cb/Cr in [16, 240], from R'G'B' in [0, 255].
@@ -179,11 +229,10 @@ def _frame_rgb(frame: av.VideoFrame) -> np.ndarray:
     return yuv_to_rgb(yuv)
 
 
-_AGREEMENT = 3
-"""`encode_video` returns the first bitstream that `_AGREEMENT` encodes produced (see the module
-docstring: libx264's rare nondeterminism under load). 3 since benchmark v2: with 2, one outlier
-came out twice in a row (tests/test_data_generate.py's resume run, load average ~20 on 2 cores,
-yuv420p CRF 26), so outliers can come in bursts."""
+_AGREEMENT = 2
+"""`encode_video` returns the stream once two encodes have produced it (the module docstring)."""
+_AGREEMENT_AFTER_MISMATCH = 3
+"""After any two encodes differed: how many times one stream must come out."""
 _MAX_ENCODES = 9
 
 
@@ -191,19 +240,24 @@ def encode_video(frames: np.ndarray, fps: float, config: VideoConfig) -> bytes:
     """Encode `frames` [T, H, W, 3] uint8 RGB at `fps` (Hz) into mp4 bytes, deterministically.
 
     Frame i gets the presentation time i / fps (s). H and W must be even. The result is the
-    first bitstream that `_AGREEMENT` encodes agree on (the module docstring says why).
+    stream two encodes agree on; after a mismatch (a warning), the first that came out
+    `_AGREEMENT_AFTER_MISMATCH` times (the module docstring says why).
 
     Raises:
-        RuntimeError: no two of `_MAX_ENCODES` encodes agreed (never seen).
+        RuntimeError: no stream came out often enough in `_MAX_ENCODES` encodes.
     """
     seen: dict[bytes, int] = {}
     for _ in range(_MAX_ENCODES):
         data = _encode_once(frames, fps, config)
         seen[data] = seen.get(data, 0) + 1
-        if seen[data] >= _AGREEMENT:
+        if len(seen) == 2 and seen[data] == 1:
+            warnings.warn(f"encode_video: two encodes of the same {len(frames)} frames differ "
+                          f"(codec options {config.codec_options()}); encoding until one stream "
+                          f"comes out {_AGREEMENT_AFTER_MISMATCH} times", RuntimeWarning, stacklevel=2)
+        if seen[data] >= (_AGREEMENT if len(seen) == 1 else _AGREEMENT_AFTER_MISMATCH):
             return data
     raise RuntimeError(f"encode_video: {_MAX_ENCODES} encodes of the same frames gave "
-                       f"{len(seen)} different bitstreams")
+                       f"{len(seen)} different bitstreams, none {_AGREEMENT_AFTER_MISMATCH} times")
 
 
 def _encode_once(frames: np.ndarray, fps: float, config: VideoConfig) -> bytes:
