@@ -41,12 +41,16 @@ SETTINGS = {
     "sap_1ms": {"time_step": 1e-3, "discrete_contact_approximation": "sap"},
     "lagged_2ms": {"time_step": 2e-3, "discrete_contact_approximation": "lagged", "controller_hz": 500.0},
     "lagged_2ms_ctrl1k": {"time_step": 2e-3, "discrete_contact_approximation": "lagged"},
+    "lagged_2ms_kdrot_half": {"time_step": 2e-3, "discrete_contact_approximation": "lagged",
+                              "controller_hz": 500.0, "kd_pose_scale": (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)},
 }
 """Plant settings: PlantConfig fields, plus `controller_hz` where the torque controller runs at
 another rate than the default 1 kHz. With a 2 ms plant step a 1 kHz controller computes every
 second torque from the same plant state as the one before (only its integrator and slew move),
 and only the torque held at a plant step acts: `lagged_2ms` runs both at 500 Hz,
-`lagged_2ms_ctrl1k` keeps the specified 1 kHz controller."""
+`lagged_2ms_ctrl1k` keeps the specified 1 kHz controller. `kd_pose_scale` multiplies
+`ControllerConfig.kd_pose` per axis: `lagged_2ms_kdrot_half` is the 500 Hz loop with half the
+rotational task-space damping, which keeps the arm stable at 2 ms (step_2ms/gain_probe.py)."""
 
 
 def _trial(job):
@@ -55,8 +59,12 @@ def _trial(job):
     from fvla_drake.tasks.runner import run_episode
     setting_fields = dict(SETTINGS[setting])
     controller_hz = setting_fields.pop("controller_hz", None)
+    kd_scale = setting_fields.pop("kd_pose_scale", None)
     plant = dataclasses.replace(PlantConfig(), **setting_fields)
     controller = ControllerConfig() if controller_hz is None else ControllerConfig(rate_hz=controller_hz)
+    if kd_scale is not None:
+        controller = dataclasses.replace(controller, kd_pose=tuple(float(k * s) for k, s in
+                                                                   zip(controller.kd_pose, kd_scale)))
     depth = [0.0]
 
     def watch(t, d):
