@@ -40,6 +40,7 @@ from fvla_drake.data.generate import (
 )
 from fvla_drake.data.quaternion import quat_mul
 from fvla_drake.data.episode import WRENCH_RESOLUTION, quantize_wrench
+from fvla_drake.data.lerobot_v3 import LeRobotV3Writer
 from fvla_drake.data.reader import LeRobotV3Dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -251,6 +252,29 @@ def test_recycled_workers_write_the_same_dataset(reference, tmp_path, monkeypatc
     assert tree(out) == ref_tree
 
 
+def test_ray_backend_writes_the_same_dataset_and_resumes_to_it(reference, tmp_path):
+    """`--backend ray` (a local Ray with 2 CPUs: each episode a Ray task whose files come back in
+    memory, committed by the driver) writes byte for byte the process pool's dataset; a dataset
+    with one episode forgotten resumes on Ray to the same bytes."""
+    pytest.importorskip("ray")
+    ref_root, ref_tree = reference
+    out = tmp_path / "ray"
+    proc = subprocess.run(cli(out, "--backend", "ray", workers=2), env=env(), cwd=REPO, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["backend"] == "ray" and summary["generated"] == EPISODES
+    assert tree(out) == ref_tree
+
+    LeRobotV3Writer(out).uncommit(1)
+    proc = subprocess.run(cli(out, "--resume", "--backend", "ray", workers=1), env=env(), cwd=REPO,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["generated"] == 1 and summary["already_done"] == 1
+    assert tree(out) == ref_tree
+
+
 def _worker_pid(job):
     """A job for `_run_pool`'s own test: which worker process ran it."""
     return {"job": job, "pid": os.getpid(), "skipped": True}
@@ -317,6 +341,8 @@ def test_unknown_task_exits_2():
     (["--seed", str(EVALUATION_SEED_START - 5 * 2 + 1)], "evaluation seeds"),
     (["--action-noise", "-0.01"], "--action-noise must be"),
     (["--action-noise", "nan"], "--action-noise must be"),
+    (["--ray-address", "auto"], "--ray-address needs --backend ray"),
+    (["--backend", "spark"], "invalid choice: 'spark'"),
 ])
 def test_bad_arguments_exit_2(argv, message, tmp_path, capsys):
     base = {"--tasks": TASK, "--episodes-per-task": "2", "--out": str(tmp_path / "o")}

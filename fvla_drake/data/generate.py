@@ -90,6 +90,7 @@ from fvla_drake.data.lerobot_v3 import (
     DatasetSpec,
     LeRobotV3Writer,
     atomic_write_bytes,
+    build_episode_files,
     episode_index_for,
 )
 from fvla_drake.data.quaternion import orientation_canonical, quat_canonical, quat_conj, quat_mul, quat_normalize
@@ -474,15 +475,36 @@ def generate_episode(job: EpisodeJob) -> dict[str, Any]:
         GenerationError: the demonstrator failed on every seed, or the recording could not be
             converted; names the task, the episode and the seeds.
     """
+    wall0 = time.perf_counter()
+    writer = LeRobotV3Writer(Path(job.out_dir))
+    if writer.is_complete(job.episode_index):
+        return {"episode_index": job.episode_index, "skipped": True}
+    episode, out = _record_episode(job, writer.spec)
+    out["staged"] = writer.stage_episode(episode, job.episode_index)
+    out["wall_s"] = time.perf_counter() - wall0
+    return out
+
+
+def build_episode(job: EpisodeJob, spec_json: dict[str, Any]) -> dict[str, Any]:
+    """`generate_episode` for a worker that cannot see the dataset's disk (the Ray backend): the
+    episode's files are built in memory (`build_episode_files`) and returned (`"built"`); the
+    driver stages and commits them. Writes nothing anywhere, so a worker that dies (and the task
+    Ray retries) leaves nothing behind."""
+    wall0 = time.perf_counter()
+    spec = DatasetSpec.from_json(spec_json)
+    episode, out = _record_episode(job, spec)
+    out["built"] = build_episode_files(spec, episode, job.episode_index)
+    out["wall_s"] = time.perf_counter() - wall0
+    return out
+
+
+def _record_episode(job: EpisodeJob, spec: DatasetSpec) -> tuple[Episode, dict[str, Any]]:
+    """Record one episode (the demonstrator on the job's seeds until one succeeds) and convert
+    it: (the Episode, its result without files or total wall time)."""
     from fvla_drake.tasks import get_task
     from fvla_drake.tasks.runner import run_episode
 
-    wall0 = time.perf_counter()
-    root = Path(job.out_dir)
-    writer = LeRobotV3Writer(root)
     index = job.episode_index
-    if writer.is_complete(index):
-        return {"episode_index": index, "skipped": True}
     task = get_task(job.task_name)
     where = f"task {job.task_name}, episode {job.episode_in_task} (dataset episode {index})"
     attempts: list[dict[str, Any]] = []
@@ -512,7 +534,7 @@ def generate_episode(job: EpisodeJob) -> dict[str, Any]:
         **_scalar_metadata(attempts[-1]),
     }
     try:
-        episode = episode_from_recording(task, result, writer.spec, seed, metadata)
+        episode = episode_from_recording(task, result, spec, seed, metadata)
     except ValueError as exc:
         raise GenerationError(f"{where}, seed {seed}: {exc}") from exc
     entry = {
@@ -528,10 +550,9 @@ def generate_episode(job: EpisodeJob) -> dict[str, Any]:
                                                                       episode.subtask_index).items())],
         "attempts": attempts,
     }
-    staged = writer.stage_episode(episode, index)
-    return {"episode_index": index, "skipped": False, "task": job.task_name, "seed": seed,
-            "tries": len(tried_seeds), "frames": episode.length, "sim_wall_s": sim_wall,
-            "wall_s": time.perf_counter() - wall0, "staged": staged, "entry": entry}
+    return episode, {"episode_index": index, "skipped": False, "task": job.task_name, "seed": seed,
+                     "tries": len(tried_seeds), "frames": episode.length, "sim_wall_s": sim_wall,
+                     "entry": entry}
 
 
 def _noise_metadata(job: EpisodeJob, seed: int) -> dict[str, Any]:
@@ -550,7 +571,8 @@ def commit_episode(writer: LeRobotV3Writer, result: dict[str, Any]) -> None:
     """Commit what `generate_episode` staged (the parent's side): the generation-log entry first
     (atomically), then the episode's files and record (`LeRobotV3Writer.commit`, the commit point).
     A result without staged files (a skipped episode) commits nothing."""
-    staged = result.pop("staged", None)
+    built = result.pop("built", None)
+    staged = writer.stage_files(built) if built is not None else result.pop("staged", None)
     entry = result.pop("entry", None)
     if staged is None:
         return
@@ -648,10 +670,18 @@ def _write_generation_log(root: Path, n_episodes: int) -> list[dict[str, Any]]:
     return entries
 
 
+BACKENDS = ("processes", "ray")
+"""Where the episodes run: a pool of local worker processes (default), or Ray tasks on a cluster
+(`fvla_drake.utils.ray_backend`; same bytes for the same seeds)."""
+
+
 def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: int = 1,
                    resume: bool = False, max_tries: int = DEFAULT_MAX_TRIES,
-                   progress: bool = True) -> dict[str, Any]:
-    """Record every missing episode with `workers` processes, then finalize the dataset.
+                   progress: bool = True, backend: str = "processes",
+                   ray_address: str | None = None) -> dict[str, Any]:
+    """Record every missing episode with `workers` processes (or as Ray tasks: `backend="ray"`,
+    on the cluster at `ray_address`, else on a local Ray with `workers` CPUs), then finalize the
+    dataset.
 
     Returns:
         a summary: episodes, frames, how many were generated / already there, wall time,
@@ -664,6 +694,16 @@ def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: in
     """
     if workers < 1:
         raise GenerationUsageError(f"--workers must be >= 1, got {workers}")
+    if backend not in BACKENDS:
+        raise GenerationUsageError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if ray_address is not None and backend != "ray":
+        raise GenerationUsageError("--ray-address needs --backend ray")
+    if backend == "ray":
+        from fvla_drake.utils.ray_backend import RayUnavailableError, import_ray
+        try:
+            import_ray()
+        except RayUnavailableError as exc:
+            raise GenerationUsageError(str(exc)) from None
     if max_tries < 1:
         raise GenerationUsageError(f"--max-tries must be >= 1, got {max_tries}")
     check_seed_range(config.seed, config.episodes_per_task, max_tries)
@@ -675,13 +715,14 @@ def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: in
     except FolderLockedError as exc:
         raise GenerationUsageError(f"--out {exc}") from None
     try:
-        return _run_generation_locked(config, root, workers, resume, max_tries, progress)
+        return _run_generation_locked(config, root, workers, resume, max_tries, progress, backend, ray_address)
     finally:
         lock.release()
 
 
 def _run_generation_locked(config: GenerationConfig, root: Path, workers: int, resume: bool,
-                           max_tries: int, progress: bool) -> dict[str, Any]:
+                           max_tries: int, progress: bool, backend: str = "processes",
+                           ray_address: str | None = None) -> dict[str, Any]:
     wall0 = time.perf_counter()
     writer = _prepare_output(root, config, resume)
     done = set(writer.completed())
@@ -696,7 +737,9 @@ def _run_generation_locked(config: GenerationConfig, root: Path, workers: int, r
             for pos, name in enumerate(config.tasks) for k in range(config.episodes_per_task)]
     pending = [j for j in jobs if j.episode_index not in done]
     results: list[dict[str, Any]] = []
-    if pending:
+    if pending and backend == "ray":
+        results = _run_ray(pending, writer, workers, ray_address, total=len(jobs), progress=progress)
+    elif pending:
         results = _run_pool(pending, workers, total=len(jobs), progress=progress,
                             on_result=lambda r: commit_episode(writer, r))
     entries = _write_generation_log(root, config.total_episodes)
@@ -711,7 +754,8 @@ def _run_generation_locked(config: GenerationConfig, root: Path, workers: int, r
         "frames": info["total_frames"],
         "generated": len(generated),
         "already_done": len(jobs) - len(pending),
-        "workers": min(workers, max(1, len(pending))),
+        "workers": min(workers, max(1, len(pending))) if ray_address is None else None,
+        "backend": backend,
         "wall_s": round(wall, 3),
         "episodes_per_hour": round(len(generated) / wall * 3600.0, 1) if generated else None,
         "mean_trial_wall_s": (round(sum(r["sim_wall_s"] for r in generated) / len(generated), 3)
@@ -769,6 +813,38 @@ def _run_pool(jobs: list[EpisodeJob], workers: int, total: int, progress: bool,
             executor.shutdown(wait=True, cancel_futures=True)
             if error is not None:
                 break
+    finally:
+        bar.close()
+    if error is not None:
+        raise error
+    return results
+
+
+def _run_ray(jobs: list[EpisodeJob], writer: LeRobotV3Writer, workers: int, address: str | None,
+             total: int, progress: bool) -> list[dict[str, Any]]:
+    """The Ray backend of `_run_pool`: each job a Ray task running `build_episode` (its files come
+    back in memory), committed here by `commit_episode` as it arrives; the first failure stops
+    the rest. A Ray worker runs at most WORKER_MAX_EPISODES episodes, as a pool's worker does."""
+    from tqdm import tqdm
+
+    from fvla_drake.utils.ray_backend import RayUnavailableError, run_on_ray
+
+    def as_error(job: EpisodeJob, exc: BaseException) -> GenerationError:
+        if isinstance(exc, GenerationError):
+            return exc
+        err = GenerationError(f"task {job.task_name}, episode {job.episode_in_task}: {type(exc).__name__}: {exc}; "
+                              "the committed episodes are kept, rerun with --resume")
+        err.__cause__ = exc
+        return err
+
+    bar = tqdm(total=total, initial=total - len(jobs), desc="episodes", unit="ep",
+               disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    try:
+        results, error = run_on_ray(build_episode, jobs, args=(writer.spec.to_json(),), workers=workers,
+                                    address=address, max_calls=WORKER_MAX_EPISODES,
+                                    on_result=lambda r: commit_episode(writer, r), on_error=as_error, bar=bar)
+    except RayUnavailableError as exc:
+        raise GenerationUsageError(str(exc)) from None
     finally:
         bar.close()
     if error is not None:
@@ -877,6 +953,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--corrective-share", type=float, default=None, metavar="F",
                    help="with --action-noise: perturb only this share of the episodes (0..1), each trial's seed "
                         "deciding; every episode's metadata says whether it was (default: all)")
+    p.add_argument("--backend", choices=BACKENDS, default="processes",
+                   help="where episodes run: local worker processes (default) or Ray tasks "
+                        "(pip install 'fvla_drake[ray]'); the same bytes either way")
+    p.add_argument("--ray-address", default=None, metavar="ADDR",
+                   help="with --backend ray: a running cluster ('auto', 'ray://host:10001'); default: a "
+                        "local Ray with --workers CPUs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -900,7 +982,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_seed_range(config.seed, config.episodes_per_task, args.max_tries)
         _check_tasks_available(tasks)
         summary = run_generation(config, args.out, workers=args.workers, resume=args.resume,
-                                 max_tries=args.max_tries, progress=not args.no_progress)
+                                 max_tries=args.max_tries, progress=not args.no_progress,
+                                 backend=args.backend, ray_address=args.ray_address)
     except GenerationUsageError as exc:
         parser.error(str(exc))  # exit code 2
     except (GenerationError, DatasetError) as exc:

@@ -602,58 +602,27 @@ class LeRobotV3Writer:
         Raises:
             ValueError: the episode breaks the data contract (names the field).
         """
-        spec = self.spec
-        if episode_index < 0:
-            raise ValueError(f"episode_index {episode_index} < 0")
-        episode.validate(
-            fps=spec.fps,
-            cameras=spec.cameras,
-            image_shapes={c: spec.image_shape for c in spec.cameras},
-            environment_state_width=len(spec.environment_state_names),
-        )
-        prefix = f"{episode_index:06d}-"
+        return self.stage_files(build_episode_files(self.spec, episode, episode_index))
+
+    def stage_files(self, built: "EpisodeFiles") -> "StagedEpisode":
+        """Write an episode's files built elsewhere (`build_episode_files`, e.g. on another
+        machine) into the staging folder, for `commit`; nothing is published."""
+        if built.spec_json != self.spec.to_json():
+            raise ValueError(f"episode {built.episode_index} was built for another dataset spec "
+                             f"({built.spec_json}) than this dataset's ({self.spec.to_json()})")
+        prefix = f"{built.episode_index:06d}-"
         for stale in self.staging_dir.glob(prefix + "*"):
             shutil.rmtree(stale, ignore_errors=True)
         stage = self.staging_dir / f"{prefix}{os.getpid()}-{uuid.uuid4().hex[:8]}"
         stage.mkdir(parents=True)
         try:
-            videos: dict[str, dict] = {}
-            histograms: dict[str, list] = {}
-            files: list[tuple[str, str]] = []
-            for cam in spec.cameras:
-                key = image_key(cam)
-                frames = episode.images[cam]
-                data = encode_video(frames, spec.fps, spec.video)
-                rel = self.video_relpath(episode_index, key)
-                write_file_synced(stage / f"{cam}.mp4", data)
-                files.append((f"{cam}.mp4", rel))
-                videos[key] = {"path": rel, "sha256": _sha256(data), "bytes": len(data)}
-                histograms[key] = image_histogram(frames).tolist()
-            # dataset-wide columns are provisional until finalize(): index from 0, task_index -1
-            table = episode_table(episode, episode_index, first_index=0, task_index=-1, spec=spec)
-            data_rel = self.data_relpath(episode_index)
-            data_bytes = _table_bytes(table)
-            write_file_synced(stage / "data.parquet", data_bytes)
-            files.append(("data.parquet", data_rel))
-            record = {
-                "format": RECORD_FORMAT,
-                "episode_index": int(episode_index),
-                "length": episode.length,
-                "task": episode.task,
-                "task_name": episode.task_name,
-                "seed": int(episode.seed),
-                "success": bool(episode.success),
-                "metadata": dict(sorted(episode.metadata.items())),
-                "data_path": data_rel,
-                "data_sha256": _sha256(data_bytes),
-                "data_content_sha256": data_content_sha256(table, spec),
-                "videos": videos,
-                "image_histograms": histograms,
-            }
+            for name, _, data in built.files:
+                write_file_synced(stage / name, data)
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
             raise
-        return StagedEpisode(int(episode_index), str(stage), tuple(files), record)
+        return StagedEpisode(built.episode_index, str(stage), tuple((n, rel) for n, rel, _ in built.files),
+                             built.record)
 
     def commit(self, staged: "StagedEpisode", overwrite: bool = False) -> dict:
         """Publish a staged episode into the dataset layout and write its record (the commit).
@@ -926,6 +895,71 @@ def data_content_sha256(table: pa.Table, spec: "DatasetSpec | None" = None) -> s
             dtype, shape = numeric[name]
             h.update(np.ascontiguousarray(column_to_numpy(table.column(name), shape, dtype)).tobytes())
     return h.hexdigest()
+
+
+def build_episode_files(spec: DatasetSpec, episode: Episode, episode_index: int) -> "EpisodeFiles":
+    """Every file of one episode, in memory: its videos, its data parquet and its record (which
+    holds every file's SHA-256). A pure function of (spec, episode, index): the same bytes in any
+    process on any machine with the same PyAV/FFmpeg build.
+
+    Raises:
+        ValueError: the episode breaks the data contract (names the field).
+    """
+    if episode_index < 0:
+        raise ValueError(f"episode_index {episode_index} < 0")
+    episode.validate(
+        fps=spec.fps,
+        cameras=spec.cameras,
+        image_shapes={c: spec.image_shape for c in spec.cameras},
+        environment_state_width=len(spec.environment_state_names),
+    )
+    videos: dict[str, dict] = {}
+    histograms: dict[str, list] = {}
+    files: list[tuple[str, str, bytes]] = []
+    for cam in spec.cameras:
+        key = image_key(cam)
+        frames = episode.images[cam]
+        data = encode_video(frames, spec.fps, spec.video)
+        c, f = episode_location(episode_index, spec.chunks_size)
+        rel = VIDEO_PATH.format(video_key=key, chunk_index=c, file_index=f)
+        files.append((f"{cam}.mp4", rel, data))
+        videos[key] = {"path": rel, "sha256": _sha256(data), "bytes": len(data)}
+        histograms[key] = image_histogram(frames).tolist()
+    # dataset-wide columns are provisional until finalize(): index from 0, task_index -1
+    table = episode_table(episode, episode_index, first_index=0, task_index=-1, spec=spec)
+    c, f = episode_location(episode_index, spec.chunks_size)
+    data_rel = DATA_PATH.format(chunk_index=c, file_index=f)
+    data_bytes = _table_bytes(table)
+    files.append(("data.parquet", data_rel, data_bytes))
+    record = {
+        "format": RECORD_FORMAT,
+        "episode_index": int(episode_index),
+        "length": episode.length,
+        "task": episode.task,
+        "task_name": episode.task_name,
+        "seed": int(episode.seed),
+        "success": bool(episode.success),
+        "metadata": dict(sorted(episode.metadata.items())),
+        "data_path": data_rel,
+        "data_sha256": _sha256(data_bytes),
+        "data_content_sha256": data_content_sha256(table, spec),
+        "videos": videos,
+        "image_histograms": histograms,
+    }
+    return EpisodeFiles(int(episode_index), tuple(files), record, spec.to_json())
+
+
+@dataclass(frozen=True)
+class EpisodeFiles:
+    """An episode's files in memory (`build_episode_files`; picklable: a remote worker returns it)."""
+
+    episode_index: int
+    files: tuple[tuple[str, str, bytes], ...]
+    """(file name in the staging folder, path in the dataset, bytes) of every file."""
+    record: dict
+    """The episode's record (holds every file's SHA-256)."""
+    spec_json: dict
+    """The DatasetSpec it was built for (`DatasetSpec.to_json`)."""
 
 
 @dataclass(frozen=True)
