@@ -2,6 +2,7 @@
 
     python -m fvla_drake.eval --policy PATH_OR_NAME [--tasks all] [--trials 20]
         [--seed-start 1000000] [--perturb NAME] [--workers 2] [--html-failures] --out DIR
+        [--backend processes|ray [--ray-address ADDR]]
 
 Writes DIR/episodes.jsonl (one trial summary per line, appended as trials finish: `--resume`
 skips the finished ones), DIR/summary.json ({"per_task": {task: {"trials", "successes",
@@ -19,6 +20,11 @@ last line of episodes.jsonl (a run killed while appending) is dropped with a war
 trial runs again. The run holds DIR's lock (`fvla_drake.utils.lock`) throughout: a second run on
 DIR is refused (exit 2) naming the first. run.json, summary.json and table.md are written
 atomically. Exit codes: 0 done, 2 bad arguments or output folder.
+
+`--backend ray` runs each trial as a Ray task (`fvla_drake.utils.ray_backend`) on the cluster at
+`--ray-address`, or on a local Ray with `--workers` CPUs; a learned policy's checkpoint files go
+to the workers through Ray's object store, so the nodes need the package, not the checkpoint.
+The trials and their summaries are the process pool's (tests/test_ray_backend.py).
 """
 
 from __future__ import annotations
@@ -91,6 +97,51 @@ def _run_trial(job: tuple) -> dict:
     s["details"] = {k: (float(v) if isinstance(v, (int, float)) or hasattr(v, "__float__") else v)
                     for k, v in s.get("details", {}).items()}
     return s
+
+
+_RAY_WORKER_KEY = None
+
+
+def checkpoint_files(policy: str) -> dict[str, bytes] | None:
+    """The files of a learned policy's checkpoint directory ({relative path: bytes}), for Ray
+    workers on other machines; None for a scripted policy."""
+    if policy in ("expert", "expert_position_only"):
+        return None
+    root = resolve_checkpoint(policy)
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _ray_trial(job: tuple, policy: str, execution: dict, files: dict[str, bytes] | None) -> dict:
+    """One trial as a Ray task: the worker process loads the policy once (a learned one from the
+    checkpoint's files sent by the driver, written once per machine to a folder named by their
+    hash), then runs `_run_trial`. The summary names the policy as the driver's --policy."""
+    global _RAY_WORKER_KEY, _WORKER_POLICY
+    import dataclasses
+    import hashlib
+    import tempfile
+
+    key = (policy, json.dumps(execution, sort_keys=True))
+    if _RAY_WORKER_KEY != key:
+        if files is None:
+            _init_worker(policy, execution)
+        else:
+            digest = hashlib.sha256()
+            for rel in sorted(files):
+                digest.update(rel.encode() + b"\0" + hashlib.sha256(files[rel]).digest())
+            folder = Path(tempfile.gettempdir()) / f"fvla_ray_checkpoint_{digest.hexdigest()[:20]}"
+            if not folder.is_dir():
+                tmp = Path(tempfile.mkdtemp(prefix=folder.name + ".", dir=folder.parent))
+                for rel, data in files.items():
+                    (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+                    (tmp / rel).write_bytes(data)
+                try:
+                    os.replace(tmp, folder)          # atomic; another worker may have won the race
+                except OSError:
+                    shutil.rmtree(tmp, ignore_errors=True)
+            _init_worker(str(folder), execution)
+            _WORKER_POLICY = dataclasses.replace(_WORKER_POLICY, name=policy)
+        _RAY_WORKER_KEY = key
+    return _run_trial(job)
 
 
 def summarize(episodes: list[dict], tasks: list[str]) -> dict:
@@ -207,6 +258,26 @@ RESUME_KEYS_ADDED = ("tasks", "trials", "seed_start")
 """run.json keys added after its first version; an older run.json's trials are checked instead."""
 
 
+def _run_trials_on_ray(jobs: list[tuple], workers: int, address: str | None, policy: str, execution: dict,
+                       record) -> None:
+    """`_run_trials` with each trial a Ray task (`_ray_trial`), `record` taking each summary here as
+    it arrives; a trial that raised, or whose worker died after Ray's retries, stops the run
+    (TrialsInterrupted, exit 1: the recorded trials stay, `--resume` runs the rest)."""
+    from fvla_drake.utils.ray_backend import run_on_ray
+
+    def as_error(job: tuple, exc: BaseException) -> TrialsInterrupted:
+        return TrialsInterrupted(f"{job[0]} seed {job[1]}: {type(exc).__name__}: {exc}", 1)
+
+    try:
+        _, error = run_on_ray(_ray_trial, jobs, args=(policy, execution, checkpoint_files(policy)),
+                              workers=workers, address=address, max_calls=WORKER_MAX_TRIALS,
+                              on_result=record, on_error=as_error)
+    except KeyboardInterrupt:
+        raise TrialsInterrupted("interrupted", 130) from None
+    if error is not None:
+        raise error
+
+
 def _run_trials(jobs: list[tuple], workers: int, policy: str, execution: dict, record) -> None:
     """Run the trials, `record` (in this process) taking each summary as it arrives.
 
@@ -261,6 +332,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed-start", type=int, default=EVAL_SEED_START)
     p.add_argument("--perturb", default=None, help="a perturbation of the chosen task(s)")
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1))
+    p.add_argument("--backend", choices=("processes", "ray"), default="processes",
+                   help="where trials run: local worker processes (default) or Ray tasks (pip install "
+                        "'fvla_drake[ray]'); the same trials either way")
+    p.add_argument("--ray-address", default=None, metavar="ADDR",
+                   help="with --backend ray: a running cluster ('auto', 'ray://host:10001'); default: a local "
+                        "Ray with --workers CPUs")
     defaults = PolicyExecutionConfig()
     # Execution settings: PolicyExecutionConfig's defaults, then the checkpoint's execution.json,
     # then these flags where given (None: not given).
@@ -305,6 +382,14 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--time-limit must be > 0, got {args.time_limit}")
     if args.resume and args.overwrite:
         p.error("--resume continues the trials in OUT, --overwrite replaces them: pass one")
+    if args.ray_address is not None and args.backend != "ray":
+        p.error("--ray-address needs --backend ray")
+    if args.backend == "ray":
+        from fvla_drake.utils.ray_backend import RayUnavailableError, import_ray
+        try:
+            import_ray()
+        except RayUnavailableError as e:
+            p.error(str(e))
     scripted = args.policy in ("expert", "expert_position_only")
     if not scripted and args.seed_start < EVAL_SEED_START:
         p.error(f"--seed-start {args.seed_start} overlaps the dataset's seeds (< {EVAL_SEED_START}); "
@@ -372,7 +457,10 @@ def _run(args, tasks: list[str], seeds: range, execution: dict, settings: dict, 
             bar.set_postfix_str(f"{e['task']} {'ok' if e['success'] else e['failure']}")
 
         try:
-            _run_trials(jobs, args.workers, args.policy, execution, record)
+            if args.backend == "ray" and jobs:
+                _run_trials_on_ray(jobs, args.workers, args.ray_address, args.policy, execution, record)
+            else:
+                _run_trials(jobs, args.workers, args.policy, execution, record)
         except TrialsInterrupted as e:
             bar.close()
             print(f"error: {e}; the {len(done)} finished trials are in {log}: run the same command with "

@@ -197,7 +197,17 @@ class Sweep:
     """Generate `data` and `dev_data` first (the README's commands, resumably) when they are not
     complete, so a fresh clone runs the whole sweep with one command; off by default, so a
     mistyped path is an error instead of hours of generation."""
+    backend: str = "processes"
+    """Where the generation's episodes and the evaluations' trials run: "processes" or "ray"."""
+    ray_address: str | None = None
+    """With backend "ray": the cluster (None: a local Ray with `workers` CPUs)."""
     python: str = sys.executable
+
+    def backend_flags(self) -> list[str]:
+        """The `--backend` / `--ray-address` flags of a generation or evaluation command."""
+        if self.backend == "processes":
+            return []
+        return ["--backend", self.backend] + ([] if self.ray_address is None else ["--ray-address", self.ray_address])
 
     def steps(self, experiment: Experiment) -> int:
         return self.main_steps if experiment.budget == "main" else self.ablation_steps
@@ -226,6 +236,7 @@ class Sweep:
                "--workers", str(self.workers)]
         if which == "corrective":
             cmd += ["--action-noise", str(CORRECTIVE_NOISE_M)]
+        cmd += self.backend_flags()
         cmd.append("--no-progress")
         if out.is_dir() and any(out.iterdir()):
             cmd.append("--resume")
@@ -272,7 +283,7 @@ class Sweep:
                "--policy", str(self.run_dir(ev.variant, self.steps(experiment), experiment.data) / "final"),
                "--trials", str(self.trials), "--seed-start", str(EVAL_SEED_START),
                "--workers", str(self.workers), "--name", ROW_NAMES.get(ev.variant, ev.variant),
-               "--out", str(out), "--resume"]
+               "--out", str(out), "--resume"] + self.backend_flags()
         if ev.tasks:
             cmd += ["--tasks", ",".join(ev.tasks)]
         if ev.perturb:
@@ -708,6 +719,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ablation-steps", type=int, default=30_000)
     p.add_argument("--trials", type=int, default=20, help="trials per task (the paper's 20)")
     p.add_argument("--workers", type=int, default=2, help="evaluation worker processes")
+    p.add_argument("--backend", choices=("processes", "ray"), default="processes",
+                   help="generation and evaluation on local processes (default) or as Ray tasks")
+    p.add_argument("--ray-address", default=None, metavar="ADDR",
+                   help="with --backend ray: a running cluster (default: a local Ray with --workers CPUs)")
     p.add_argument("--threads", type=int, default=None, help="torch threads of a training run")
     p.add_argument("--readme", type=Path, default=Path("README.md"),
                    help="README whose main-table block the report rewrites (default README.md; "
@@ -728,6 +743,8 @@ def main(argv: list[str] | None = None) -> int:
                                                         and not (path / GENERATION_CONFIG_PATH).is_file())):
                 raise ExperimentError(f"{flag} {path}: exists and is neither a dataset nor an interrupted "
                                       "generation; --generate-data will not write into it")
+        if args.ray_address is not None and args.backend != "ray":
+            raise ExperimentError("--ray-address needs --backend ray")
         variants = None
         if args.variants is not None:
             variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
@@ -738,7 +755,8 @@ def main(argv: list[str] | None = None) -> int:
         sweep = Sweep(data=args.data, dev_data=args.dev_data, variants=variants, runs=args.runs, results=args.results,
                       corrective_data=args.corrective_data, main_steps=args.main_steps,
                       ablation_steps=args.ablation_steps, trials=args.trials, workers=args.workers,
-                      threads=args.threads, readme=args.readme, generate_data=args.generate_data)
+                      threads=args.threads, readme=args.readme, generate_data=args.generate_data,
+                      backend=args.backend, ray_address=args.ray_address)
         if args.action == "plan":
             for name, cmd in sweep.plan(names):
                 print(f"[{name}] {shlex.join(_portable(cmd))}")

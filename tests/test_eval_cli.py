@@ -148,3 +148,9 @@ def test_a_folder_in_use_is_refused(tmp_path, trials, capsys):
         _refused(capsys, BASE + ["--trials", "1", "--out", str(out)], "in use by pid")
     assert trials == []
     assert ev.main(BASE + ["--trials", "1", "--out", str(out)]) == 0       # released: free again
+
+
+def test_ray_address_without_the_ray_backend_is_refused(tmp_path, capsys):
+    out = tmp_path / "eval"
+    _refused(capsys, BASE + ["--ray-address", "auto", "--out", str(out)], "--ray-address needs --backend ray")
+    assert not out.exists()

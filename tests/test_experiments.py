@@ -398,3 +398,20 @@ def test_variants_that_reuse_the_forcevla2_run_come_from_the_variant_table():
     assert set(SAME_AS_FORCEVLA2) == {v for v in VARIANTS if v != "forcevla2" and network(v) == network("forcevla2")}
     assert SAME_AS_FORCEVLA2 == ("fp_me_cm", "moe_vm_fm", "inject_state_fusion")     # the paper's "= full" rows
     assert same_network_as("pi0") == ()
+
+
+def test_the_ray_backend_reaches_every_generation_and_evaluation(tmp_path, capsys):
+    """--backend ray [--ray-address] is passed to each dataset generation and each evaluation
+    (training scales out with torchrun, not Ray); an address without the backend is refused."""
+    s = sweep(tmp_path, main_steps=300, ablation_steps=100, backend="ray", ray_address="auto",
+              dev_data=tmp_path / "dev", generate_data=True)
+    plan = [c for _, c in s.plan(list(EXPERIMENTS))]
+    outer = [c for c in plan if "fvla_drake.eval" in c or "fvla_drake.data.generate" in c]
+    assert any("fvla_drake.data.generate" in c for c in outer) and any("fvla_drake.eval" in c for c in outer)
+    for c in outer:
+        i = c.index("--backend")
+        assert c[i:i + 4] == ["--backend", "ray", "--ray-address", "auto"], c
+    assert not any("--backend" in c for c in plan if "fvla_drake.train" in c)
+    assert not any("--backend" in c for _, c in sweep(tmp_path).plan(list(EXPERIMENTS)))
+    assert main(["plan", "--ray-address", "auto", "--runs", str(tmp_path / "r")]) == 2
+    assert "--ray-address needs --backend ray" in capsys.readouterr().err

@@ -4,6 +4,7 @@ every worker reported. The dataset written through it: tests/test_data_generate.
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -73,3 +74,24 @@ def test_a_dead_worker_is_retried_and_one_that_always_dies_is_reported(tmp_path)
                                 on_result=None, on_error=_named)
     assert results == []
     assert f"a Ray worker died running it {RAY_MAX_RETRIES + 1} times" in str(error) and "job 3" in str(error)
+
+
+def _trials(out: Path) -> list[dict]:
+    """episodes.jsonl without the trials' wall times (the only field that may differ)."""
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    for r in rows:
+        r.pop("wall_time_s", None)
+    return sorted(rows, key=lambda r: (r["task"], r["seed"]))
+
+
+@pytest.mark.parametrize("policy, limit", [("expert", "3"), ("forcevla2", "1.5")])
+def test_eval_on_ray_runs_the_trials_the_process_pool_runs(tmp_path, policy, limit):
+    """The scripted demonstrator and the shipped checkpoint (its files sent to the workers) on two
+    evaluation seeds, shortened: the same trial summaries on Ray as in-process."""
+    import fvla_drake.eval as ev
+
+    base = ["--policy", policy, "--tasks", "press_bottle", "--trials", "2", "--time-limit", limit]
+    assert ev.main(base + ["--workers", "1", "--out", str(tmp_path / "local")]) == 0
+    assert ev.main(base + ["--workers", "2", "--backend", "ray", "--out", str(tmp_path / "ray")]) == 0
+    assert _trials(tmp_path / "ray") == _trials(tmp_path / "local")
+    assert len(_trials(tmp_path / "ray")) == 2
