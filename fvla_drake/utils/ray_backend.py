@@ -46,7 +46,8 @@ def run_on_ray(fn: Callable[..., dict[str, Any]], jobs: Sequence[Any], *, args: 
 
     Args:
         workers: CPUs of the local Ray instance started when `address` is None.
-        address: a running cluster's address ("auto", "ray://host:10001", "host:6379"), or None.
+        address: a running cluster's address ("auto", "ray://host:10001", "host:6379"), or None:
+            $RAY_ADDRESS if set, else a local Ray started here.
         max_calls: tasks a Ray worker process runs before it is replaced (the memory bound of
             long runs, as the process pool's waves).
         bar: a tqdm bar to advance by one per finished job.
@@ -58,6 +59,7 @@ def run_on_ray(fn: Callable[..., dict[str, Any]], jobs: Sequence[Any], *, args: 
         RayUnavailableError: Ray is not installed or the cluster cannot be reached.
     """
     ray = import_ray()
+    address = address or os.environ.get("RAY_ADDRESS") or None   # Ray's own variable, as ray.init reads it
     started_here = not ray.is_initialized()
     if started_here:
         try:
