@@ -181,6 +181,12 @@ def checkpoint_of(train_dir: Path) -> Path:
     raise SystemExit(f"error: {train_dir} holds no trained policy (final/ or checkpoints/last); rerun the train stage")
 
 
+TRAIN_SAVE_EVERY = 250
+"""Steps between the train stage's checkpoints: a session that ends without warning (a kill, no
+SIGTERM checkpoint) loses at most this much of a 10,000-step arm; the weights do not depend on it
+(`--save-every` is not a trajectory setting of fvla_drake.train)."""
+
+
 def stage_train(args, out: Path) -> None:
     for arm in ("clean", "corrective"):
         folder = out / f"train_{arm}"
@@ -189,7 +195,7 @@ def stage_train(args, out: Path) -> None:
             continue
         cmd = [sys.executable, "-m", "fvla_drake.train", "--config", "forcevla2", "--data", str(out / f"data_{arm}"),
                "--out", str(folder), "--steps", str(args.train_steps), "--batch-size", str(args.batch_size),
-               "--seed", str(args.train_seed), "--save-every", str(args.train_steps), "--device", "cpu",
+               "--seed", str(args.train_seed), "--save-every", str(min(args.train_steps, TRAIN_SAVE_EVERY)), "--device", "cpu",
                "--threads", str(args.threads), "--no-progress", "--log-every", str(max(1, args.train_steps // 20))]
         if args.tiny:
             cmd.append("--tiny")
