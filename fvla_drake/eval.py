@@ -50,6 +50,7 @@ from fvla_drake.tasks import TASK_NAMES, get_task
 from fvla_drake.tasks.runner import run_episode
 from fvla_drake.utils.atomic import atomic_write_json, atomic_write_text
 from fvla_drake.utils.lock import LOCK_NAME, FolderLock, FolderLockedError
+from fvla_drake.utils.ray_backend import add_backend_arguments, backend_problem
 from fvla_drake.utils.workers import children_ignore_sigint, stop_workers, worker_init
 
 __all__ = ["DEV_SEED_START", "EVAL_SEED_START", "TASK_COLUMNS", "main", "markdown_table", "summarize"]
@@ -332,12 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed-start", type=int, default=EVAL_SEED_START)
     p.add_argument("--perturb", default=None, help="a perturbation of the chosen task(s)")
     p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1))
-    p.add_argument("--backend", choices=("processes", "ray"), default="processes",
-                   help="where trials run: local worker processes (default) or Ray tasks (pip install "
-                        "'fvla_drake[ray]'); the same trials either way")
-    p.add_argument("--ray-address", default=None, metavar="ADDR",
-                   help="with --backend ray: a running cluster ('auto', 'ray://host:10001'); default: a local "
-                        "Ray with --workers CPUs")
+    add_backend_arguments(p, "trials")
     defaults = PolicyExecutionConfig()
     # Execution settings: PolicyExecutionConfig's defaults, then the checkpoint's execution.json,
     # then these flags where given (None: not given).
@@ -382,14 +378,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--time-limit must be > 0, got {args.time_limit}")
     if args.resume and args.overwrite:
         p.error("--resume continues the trials in OUT, --overwrite replaces them: pass one")
-    if args.ray_address is not None and args.backend != "ray":
-        p.error("--ray-address needs --backend ray")
-    if args.backend == "ray":
-        from fvla_drake.utils.ray_backend import RayUnavailableError, import_ray
-        try:
-            import_ray()
-        except RayUnavailableError as e:
-            p.error(str(e))
+    problem = backend_problem(args.backend, args.ray_address)
+    if problem is not None:
+        p.error(problem)
     scripted = args.policy in ("expert", "expert_position_only")
     if not scripted and args.seed_start < EVAL_SEED_START:
         p.error(f"--seed-start {args.seed_start} overlaps the dataset's seeds (< {EVAL_SEED_START}); "

@@ -74,6 +74,7 @@ from pathlib import Path
 from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.data.generate import GENERATION_CONFIG_PATH, GENERATION_LOG_PATH
 from fvla_drake.eval import TASK_COLUMNS
+from fvla_drake.utils.ray_backend import add_backend_arguments, backend_problem
 from fvla_drake.policy.configuration import COND_GROUPS, TOKEN_GROUPS, VARIANTS, make_config, same_network_as
 from fvla_drake.policy_runtime import EXECUTION_FILE
 from fvla_drake.seeds import EVAL_SEED_START
@@ -719,10 +720,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ablation-steps", type=int, default=30_000)
     p.add_argument("--trials", type=int, default=20, help="trials per task (the paper's 20)")
     p.add_argument("--workers", type=int, default=2, help="evaluation worker processes")
-    p.add_argument("--backend", choices=("processes", "ray"), default="processes",
-                   help="generation and evaluation on local processes (default) or as Ray tasks")
-    p.add_argument("--ray-address", default=None, metavar="ADDR",
-                   help="with --backend ray: a running cluster (default: a local Ray with --workers CPUs)")
+    add_backend_arguments(p, "the generations' episodes and the evaluations' trials")
     p.add_argument("--threads", type=int, default=None, help="torch threads of a training run")
     p.add_argument("--readme", type=Path, default=Path("README.md"),
                    help="README whose main-table block the report rewrites (default README.md; "
@@ -743,8 +741,9 @@ def main(argv: list[str] | None = None) -> int:
                                                         and not (path / GENERATION_CONFIG_PATH).is_file())):
                 raise ExperimentError(f"{flag} {path}: exists and is neither a dataset nor an interrupted "
                                       "generation; --generate-data will not write into it")
-        if args.ray_address is not None and args.backend != "ray":
-            raise ExperimentError("--ray-address needs --backend ray")
+        problem = backend_problem(args.backend, args.ray_address)
+        if problem is not None:
+            raise ExperimentError(problem)
         variants = None
         if args.variants is not None:
             variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())

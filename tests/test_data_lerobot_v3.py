@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import shutil
 import signal
 import subprocess
@@ -32,7 +33,7 @@ from fvla_drake.data.lerobot_v3 import (
 from fvla_drake.data.quaternion import quat_canonical, quat_mul
 from fvla_drake.data.reader import LeRobotV3Dataset, collate_samples
 from fvla_drake.data.synthetic import make_synthetic_episode
-from fvla_drake.data.video import VideoConfig, decode_video, encode_video
+from fvla_drake.data.video import VideoConfig, cpu_has_x264_avx2, decode_video, encode_video
 
 REPO = Path(__file__).resolve().parents[1]
 TASKS = ("press_bottle", "clean_board", "assemble_gears")
@@ -491,9 +492,8 @@ print(hashlib.sha256(_encode_once(frames, 10.0, VideoConfig())).hexdigest())
 """
 
 
-@pytest.mark.skipif(not __import__("fvla_drake.data.video", fromlist=["x"]).cpu_has_x264_avx2(),
-                    reason="x264's AVX2 flag set needs AVX2, FMA3, BMI1/2 and LZCNT")
-@pytest.mark.skipif(__import__("platform").libc_ver()[0] != "glibc", reason="MALLOC_PERTURB_ is glibc's")
+@pytest.mark.skipif(not cpu_has_x264_avx2(), reason="x264's AVX2 flag set needs AVX2, FMA3, BMI1/2 and LZCNT")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="MALLOC_PERTURB_ is glibc's")
 def test_the_default_encoder_does_not_read_uninitialised_memory():
     """glibc's MALLOC_PERTURB_ fills fresh and freed heap memory with another byte in each run:
     the default VideoConfig (x264's AVX2 path) gives the same stream whatever it is. With
@@ -512,8 +512,6 @@ def test_the_default_encoder_does_not_read_uninitialised_memory():
 
 def test_x264_params_merge_and_bad_asm():
     """A user's x264-params follow the pin (theirs win); an unknown x264_asm is named."""
-    from fvla_drake.data.video import cpu_has_x264_avx2
-
     opts = VideoConfig(extra_options={"x264-params": "asm=0:ref=2"}).codec_options()
     assert opts["x264-params"] == ("asm=AVX2:asm=0:ref=2" if cpu_has_x264_avx2() else "asm=0:ref=2")
     assert "x264-params" not in VideoConfig(x264_asm="auto").codec_options()

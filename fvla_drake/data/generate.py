@@ -102,6 +102,7 @@ from fvla_drake.policy.labels import (  # the s_hat_t labelling of recorded subt
     subtask_transition_label,
 )
 from fvla_drake.tasks import TASK_NAMES
+from fvla_drake.utils.ray_backend import add_backend_arguments, backend_problem
 from fvla_drake.utils.workers import children_ignore_sigint as _children_ignore_sigint
 from fvla_drake.utils.workers import stop_workers as _stop_workers
 from fvla_drake.utils.workers import worker_init as _worker_init
@@ -670,11 +671,6 @@ def _write_generation_log(root: Path, n_episodes: int) -> list[dict[str, Any]]:
     return entries
 
 
-BACKENDS = ("processes", "ray")
-"""Where the episodes run: a pool of local worker processes (default), or Ray tasks on a cluster
-(`fvla_drake.utils.ray_backend`; same bytes for the same seeds)."""
-
-
 def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: int = 1,
                    resume: bool = False, max_tries: int = DEFAULT_MAX_TRIES,
                    progress: bool = True, backend: str = "processes",
@@ -694,16 +690,9 @@ def run_generation(config: GenerationConfig, out_dir: str | Path, *, workers: in
     """
     if workers < 1:
         raise GenerationUsageError(f"--workers must be >= 1, got {workers}")
-    if backend not in BACKENDS:
-        raise GenerationUsageError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    if ray_address is not None and backend != "ray":
-        raise GenerationUsageError("--ray-address needs --backend ray")
-    if backend == "ray":
-        from fvla_drake.utils.ray_backend import RayUnavailableError, import_ray
-        try:
-            import_ray()
-        except RayUnavailableError as exc:
-            raise GenerationUsageError(str(exc)) from None
+    problem = backend_problem(backend, ray_address)
+    if problem is not None:
+        raise GenerationUsageError(problem)
     if max_tries < 1:
         raise GenerationUsageError(f"--max-tries must be >= 1, got {max_tries}")
     check_seed_range(config.seed, config.episodes_per_task, max_tries)
@@ -953,12 +942,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--corrective-share", type=float, default=None, metavar="F",
                    help="with --action-noise: perturb only this share of the episodes (0..1), each trial's seed "
                         "deciding; every episode's metadata says whether it was (default: all)")
-    p.add_argument("--backend", choices=BACKENDS, default="processes",
-                   help="where episodes run: local worker processes (default) or Ray tasks "
-                        "(pip install 'fvla_drake[ray]'); the same bytes either way")
-    p.add_argument("--ray-address", default=None, metavar="ADDR",
-                   help="with --backend ray: a running cluster ('auto', 'ray://host:10001'); default: a "
-                        "local Ray with --workers CPUs")
+    add_backend_arguments(p, "episodes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 

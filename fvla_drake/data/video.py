@@ -31,6 +31,7 @@ standard-definition H.264; the streams are tagged so.
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import warnings
@@ -137,9 +138,11 @@ _X264_AVX2_FLAGS = ("avx2", "fma", "bmi1", "bmi2", "abm")
 """/proc/cpuinfo flags behind x264's "AVX2" set (abm: LZCNT)."""
 
 
+@functools.lru_cache(maxsize=1)
 def cpu_has_x264_avx2() -> bool:
     """Whether this CPU runs x264's "AVX2" flag set (AVX2, FMA3, BMI1, BMI2, LZCNT): from
-    /proc/cpuinfo on Linux, else numpy's CPU features (AVX2 and FMA3); False off x86."""
+    /proc/cpuinfo on Linux, else numpy's CPU features (AVX2 and FMA3); False off x86. Read once
+    per process (every encode asks)."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:

@@ -1,9 +1,10 @@
 """Run independent jobs as Ray tasks, the results handled in this process as they arrive.
 
-The `--backend ray` of `fvla_drake.data.generate`: each job (an episode) is one Ray task on the
-cluster at `--ray-address` (or on a local Ray instance started here with `--workers` CPUs). The
-task function must write nothing itself and return its whole result (the episode's files in
-memory): the driver (this process) is the one writer, so Ray's retries of a task whose worker
+The `--backend ray` of `fvla_drake.data.generate` and `fvla_drake.eval` (and, through them,
+`fvla_drake.experiments`): each job (an episode, a trial) is one Ray task on the cluster at
+`--ray-address` (or on a local Ray instance started here with `--workers` CPUs). The task
+function must write nothing itself and return its whole result (an episode's files in memory, a
+trial's summary): the driver (this process) is the one writer, so Ray's retries of a task whose worker
 died, or a task still running when the driver stops, cannot leave a half-written file. Jobs are
 pure functions of their seeds, so a retried task returns the bytes the first try would have.
 
@@ -24,6 +25,34 @@ stops with an error; a task that raised is not retried (its error is the job's).
 
 class RayUnavailableError(RuntimeError):
     """Ray is not installed, or no cluster is reachable at the address given."""
+
+
+BACKENDS = ("processes", "ray")
+"""Where the jobs run: a pool of local worker processes (the default), or Ray tasks."""
+
+
+def add_backend_arguments(parser, what: str) -> None:
+    """The `--backend` and `--ray-address` options of a command whose jobs are `what`."""
+    parser.add_argument("--backend", choices=BACKENDS, default="processes",
+                        help=f"where {what} run: local worker processes (default) or Ray tasks "
+                             "(pip install 'fvla_drake[ray]'); the same results either way")
+    parser.add_argument("--ray-address", default=None, metavar="ADDR",
+                        help="with --backend ray: a running cluster ('auto', 'ray://host:10001'); default: "
+                             "$RAY_ADDRESS, else a local Ray with --workers CPUs")
+
+
+def backend_problem(backend: str, address: str | None) -> str | None:
+    """What is wrong with a `--backend` / `--ray-address` pair (a message naming the fix), or None."""
+    if backend not in BACKENDS:
+        return f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}"
+    if address is not None and backend != "ray":
+        return "--ray-address needs --backend ray"
+    if backend == "ray":
+        try:
+            import_ray()
+        except RayUnavailableError as exc:
+            return str(exc)
+    return None
 
 
 def import_ray():
@@ -90,24 +119,9 @@ def run_on_ray(fn: Callable[..., dict[str, Any]], jobs: Sequence[Any], *, args: 
                     on_result(r)
             except ray.exceptions.TaskCancelledError:
                 continue
-            except ray.exceptions.RayTaskError as exc:  # the task raised: its own exception
+            except Exception as exc:  # noqa: BLE001 - the first failure is reported, the rest cancelled
                 if error is None:
-                    cause = exc.cause if getattr(exc, "cause", None) is not None else exc
-                    error = on_error(job, cause)
-                    for other in pending:
-                        ray.cancel(other, force=True)
-                continue
-            except ray.exceptions.RayError as exc:  # its worker died RAY_MAX_RETRIES + 1 times
-                if error is None:
-                    error = on_error(job, RuntimeError(
-                        f"a Ray worker died running it {RAY_MAX_RETRIES + 1} times ({type(exc).__name__}: "
-                        f"{str(exc).splitlines()[0] if str(exc) else ''})"))
-                    for other in pending:
-                        ray.cancel(other, force=True)
-                continue
-            except Exception as exc:  # noqa: BLE001 - on_result failed: reported once
-                if error is None:
-                    error = on_error(job, exc)
+                    error = on_error(job, _job_failure(ray, exc))
                     for other in pending:
                         ray.cancel(other, force=True)
                 continue
@@ -124,13 +138,16 @@ def run_on_ray(fn: Callable[..., dict[str, Any]], jobs: Sequence[Any], *, args: 
     return results, error
 
 
-def ray_available() -> bool:
-    """Whether `import ray` works here."""
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        return False
-    return True
+def _job_failure(ray, exc: BaseException) -> BaseException:
+    """The exception a failed job stands for: the task's own (it raised), the death of its worker
+    after Ray's retries, or what `on_result` raised here."""
+    if isinstance(exc, ray.exceptions.RayTaskError):
+        return exc.cause if getattr(exc, "cause", None) is not None else exc
+    if isinstance(exc, ray.exceptions.RayError):
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        return RuntimeError(f"a Ray worker died running it {RAY_MAX_RETRIES + 1} times ({type(exc).__name__}: {first})")
+    return exc
 
 
-__all__ = ["RAY_MAX_RETRIES", "RayUnavailableError", "import_ray", "ray_available", "run_on_ray"]
+__all__ = ["BACKENDS", "RAY_MAX_RETRIES", "RayUnavailableError", "add_backend_arguments", "backend_problem",
+           "import_ray", "run_on_ray"]
