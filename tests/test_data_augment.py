@@ -88,3 +88,28 @@ def test_batch_draws_differ_per_image():
     y = augment_images(x, torch.Generator().manual_seed(3))
     assert not torch.equal(y[0], y[1])
     assert math.isfinite(float(y.float().mean()))
+
+
+def test_a_batch_is_augmented_as_its_samples_one_by_one():
+    aug = ImageAugmentation()
+    g = torch.Generator().manual_seed(4)
+    samples = [{f"observation.images.{c}": torch.randint(0, 256, (3, 24, 32), generator=g, dtype=torch.uint8)
+                for c in ("left", "right", "wrist")} | {"task": "t"} for _ in range(6)]
+    one_by_one = [aug(s, generator=torch.Generator().manual_seed(i)) for i, s in enumerate(samples)]
+    batched = aug.batch(samples, [torch.Generator().manual_seed(i) for i in range(6)])
+    for a, b in zip(one_by_one, batched):
+        for k in ("left", "right", "wrist"):
+            assert torch.equal(a[f"observation.images.{k}"], b[f"observation.images.{k}"])
+        assert b["task"] == "t"
+    # a sample without one camera, or of another size, takes the one-by-one path: same answer
+    mixed = [dict(samples[0]), {k: v for k, v in samples[1].items() if "right" not in k}, samples[2]]
+    mixed[2] = {**samples[2], "observation.images.left": torch.zeros(3, 16, 16, dtype=torch.uint8)}
+    ref = [aug(s, generator=torch.Generator().manual_seed(10 + i)) for i, s in enumerate(mixed)]
+    got = aug.batch(mixed, [torch.Generator().manual_seed(10 + i) for i in range(3)])
+    for a, b in zip(ref, got):
+        assert a.keys() == b.keys()
+        for k in a:
+            if k.startswith("observation.images."):
+                assert torch.equal(a[k], b[k])
+    with pytest.raises(ValueError, match="generators"):
+        aug.batch(samples, [g])

@@ -293,6 +293,22 @@ def test_transform_is_seeded_per_index(reference):
     assert not torch.equal(a["observation.images.left"], c["observation.images.left"])
 
 
+def test_batched_fetch_gives_the_samples_one_by_one(reference):
+    """The DataLoader's __getitems__ augments a batch at once: the same bytes as sample by sample."""
+    from fvla_drake.data.augment import ImageAugmentation
+
+    ds = LeRobotV3Dataset(reference, frame_cache="lru", transform=ImageAugmentation(), seed=3)
+    ds.set_epoch(2)
+    idx = [4, 0, 7, 4, 2]
+    one_by_one, batched = [ds[i] for i in idx], ds.__getitems__(idx)
+    for a, b in zip(one_by_one, batched):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert torch.equal(a[k], b[k]) if torch.is_tensor(a[k]) else a[k] == b[k]
+    plain = LeRobotV3Dataset(reference, frame_cache="lru", seed=3)      # no transform: unchanged
+    assert torch.equal(plain.__getitems__([4])[0]["observation.images.left"], plain[4]["observation.images.left"])
+
+
 def test_action_chunk_stats_cover_valid_steps(dataset):
     s = dataset.action_chunk_stats()
     n_valid = sum(sum(min(CHUNK_SIZE, e.length - t) for t in range(e.length)) for e in dataset.episodes)

@@ -488,3 +488,82 @@ def test_transition_head_reads_the_proprioceptive_tokens(variant, tokens):
     both = policy.predict_transition(batch)["transition"]
     alone = policy.predict_transition({k: v[:1] for k, v in batch.items()})["transition"]
     torch.testing.assert_close(both[:1], alone, rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------ the visual front end
+def test_keypoint_readout_gives_k_tokens_per_view_and_learns():
+    policy, batch = make_policy("forcevla2", vision_readout="keypoints", vision_keypoints=3)
+    cfg = policy.config
+    assert cfg.num_vision_tokens == 3 * len(cfg.camera_names)
+    images = torch.rand(4, 3, cfg.image_size, cfg.image_size) * 2 - 1
+    tokens = policy.model.vision(images)
+    assert tokens.shape == (4, 3, cfg.vlm_width)
+    kp = policy.model.vision.keypoints(images)
+    assert kp.shape == (4, 3, 2) and bool((kp.abs() <= 1).all())
+    loss, _ = policy(batch)
+    loss.backward()
+    for name in ("heat.weight", "proj.weight", "log_temperature", "features.0.weight"):
+        grad = dict(policy.model.vision.named_parameters())[name].grad
+        assert grad is not None and float(grad.abs().sum()) > 0, name
+
+
+def test_a_keypoint_follows_what_its_heat_map_responds_to():
+    """Spatial softmax: a keypoint whose heat map reads brightness sits on a bright spot, wherever it is."""
+    from fvla_drake.policy.layers import KeypointVisionEncoder
+
+    enc = KeypointVisionEncoder((4,), patch=4, width=8, keypoints=1)
+    with torch.no_grad():
+        enc.features[0].weight.fill_(1.0 / 48)          # the 4x4 stem averages brightness
+        enc.features[0].bias.zero_()
+        enc.features[1].weight.fill_(1.0)               # GroupNorm keeps the bright cell brightest
+        enc.features[1].bias.zero_()
+        enc.heat.weight.fill_(1.0)
+        enc.heat.bias.zero_()
+        enc.log_temperature.fill_(3.0)
+    for row, col in ((2, 3), (5, 1)):                   # cell (row, col) of the 8 x 8 map of a 32 px image
+        img = -torch.ones(1, 3, 32, 32)
+        img[..., 4 * row:4 * row + 4, 4 * col:4 * col + 4] = 1.0
+        x, y = enc.keypoints(img)[0, 0].tolist()
+        assert x == pytest.approx((col + 0.5) / 4 - 1, abs=0.05) and y == pytest.approx((row + 0.5) / 4 - 1, abs=0.05)
+
+
+def test_gelu_form_is_a_config_field_and_older_checkpoints_keep_tanh(tmp_path):
+    import json
+
+    from fvla_drake.policy import load_pretrained
+    from fvla_drake.policy.layers import MLP
+
+    policy, batch = make_policy("forcevla2")
+    assert policy.config.gelu_approximate == "none"
+    assert {m.approximate for m in policy.modules() if isinstance(m, (MLP, torch.nn.GELU))} == {"none"}
+    tanh, _ = make_policy("forcevla2", gelu_approximate="tanh")
+    assert {m.approximate for m in tanh.modules() if isinstance(m, (MLP, torch.nn.GELU))} == {"tanh"}
+    tanh.eval().save_pretrained(tmp_path / "old")
+    doc = json.loads((tmp_path / "old/config.json").read_text())
+    del doc["config"]["gelu_approximate"]
+    (tmp_path / "old/config.json").write_text(json.dumps(doc))
+    old = load_pretrained(tmp_path / "old")
+    assert old.config.gelu_approximate == "tanh"
+    with torch.no_grad():
+        torch.testing.assert_close(tanh.predict_transition(batch)["transition"],
+                                   old.predict_transition(batch)["transition"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="gelu_approximate"):
+        tiny_config("forcevla2", gelu_approximate="erf")
+
+
+def test_optimizer_is_torch_fused_adamw_on_the_cpu():
+    policy, _ = make_policy("forcevla2")
+    opt = policy.make_optimizer()
+    assert isinstance(opt, torch.optim.AdamW) and opt.defaults["fused"] is True
+
+
+@pytest.mark.parametrize("variant", ALL_VARIANTS)
+def test_every_variant_runs_on_keypoint_tokens(variant):
+    policy, batch = make_policy(variant, vision_readout="keypoints", vision_keypoints=4)
+    loss, _ = policy(batch)
+    assert torch.isfinite(loss)
+    out = policy.eval().predict_action_chunk({k: v for k, v in batch.items() if k not in ("action", "action_is_pad")},
+                                             generator=torch.Generator().manual_seed(0))
+    assert all(torch.isfinite(v).all() for v in out.values() if torch.is_tensor(v))
+    with pytest.raises(ValueError, match="vision_keypoints"):
+        tiny_config(variant, vision_readout="keypoints", vision_keypoints=0)

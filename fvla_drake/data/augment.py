@@ -52,22 +52,147 @@ class ImageAugmentation:
 
     def __call__(self, sample: dict, generator: torch.Generator | None = None) -> dict:
         g = generator if generator is not None else self._generator
-        out = dict(sample)
-        for cam in self.cameras:
-            key = f"observation.images.{cam}"
-            if key in sample:
-                out[key] = augment_images(
-                    sample[key], g, geometric=cam not in self.wrist_cameras,
-                    crop_fraction=self.crop_fraction, max_rotation_deg=self.max_rotation_deg,
-                    brightness=self.brightness, contrast=self.contrast,
-                    saturation=self.saturation,
-                )
-        return out
+        return self.batch([sample], [g])[0]
+
+    def _draw(self, image: torch.Tensor, cam: str, g: torch.Generator) -> dict[str, torch.Tensor]:
+        n = 1 if image.dim() == 3 else image.shape[0]
+        return draw_parameters(g, n, tuple(image.shape[-2:]), geometric=cam not in self.wrist_cameras,
+                               crop_fraction=self.crop_fraction, max_rotation_deg=self.max_rotation_deg,
+                               brightness=self.brightness, contrast=self.contrast, saturation=self.saturation)
+
+    def _draw_batch(self, samples: list[dict], generators: list[torch.Generator]) -> dict | None:
+        """{camera: {parameter: [N]}}: the draws of `_draw` for every sample, when every sample
+        holds the same cameras as [3, H, W] images of one size: one `torch.rand` call per sample
+        (a CPU generator's n draws at once are its n draws one by one), the arithmetic once per
+        parameter over the batch. None when the samples do not fit that pattern."""
+        keys = [(cam, f"observation.images.{cam}") for cam in self.cameras if f"observation.images.{cam}" in samples[0]]
+        first = samples[0]
+        if not keys or any(any(k not in s or s[k].dim() != 3 or s[k].shape != first[k].shape
+                               or s[k].dtype != first[k].dtype for _, k in keys)
+                           or sum(k.startswith("observation.images.") and k.removeprefix("observation.images.")
+                                  in self.cameras for k in s) != len(keys) for s in samples):
+            return None
+        s_ = self.crop_fraction
+        layout: list[tuple[str, list[tuple[str, float, float]]]] = []
+        for cam, key in keys:
+            H, W = first[key].shape[-2:]
+            ranges = []
+            if cam not in self.wrist_cameras:
+                ranges += [("theta", -self.max_rotation_deg, self.max_rotation_deg),
+                           ("cx", -(1 - s_) * W / 2, (1 - s_) * W / 2), ("cy", -(1 - s_) * H / 2, (1 - s_) * H / 2)]
+            ranges += [("brightness", max(0.0, 1 - self.brightness), 1 + self.brightness),
+                       ("contrast", max(0.0, 1 - self.contrast), 1 + self.contrast),
+                       ("saturation", max(0.0, 1 - self.saturation), 1 + self.saturation)]
+            layout.append((cam, ranges))
+        columns = sum(len(r) for _, r in layout)
+        u = torch.stack([torch.rand(columns, generator=g) for g in generators])        # [N, columns]
+        drawn: dict[str, dict[str, torch.Tensor]] = {}
+        c = 0
+        for cam, ranges in layout:
+            drawn[cam] = {}
+            for name, lo, hi in ranges:
+                v = lo + (hi - lo) * u[:, c]
+                drawn[cam][name] = v * (math.pi / 180.0) if name == "theta" else v
+                c += 1
+        return drawn
+
+    def batch(self, samples: list[dict], generators: list[torch.Generator]) -> list[dict]:
+        """`[self(s, generator=g) for s, g in zip(samples, generators)]`, the same bytes, with the
+        image operations run once per camera on the stacked images (several times faster for a
+        training batch than sample by sample). Samples of other cameras, sizes or ranks are
+        augmented one by one."""
+        if len(samples) != len(generators):
+            raise ValueError(f"ImageAugmentation.batch: {len(samples)} samples but {len(generators)} generators")
+        if not samples:
+            return []
+        outs = [dict(s) for s in samples]
+        drawn = self._draw_batch(samples, generators)
+        if drawn is not None:
+            for cam, params in drawn.items():
+                key = f"observation.images.{cam}"
+                y = apply_parameters(torch.stack([s[key] for s in samples]), params, self.crop_fraction)
+                for i, out in enumerate(outs):
+                    out[key] = y[i]
+            return outs
+        for s, g, out in zip(samples, generators, outs):      # the draws camera by camera, as they come
+            for cam in self.cameras:
+                key = f"observation.images.{cam}"
+                if key in s:
+                    im = s[key]
+                    y = apply_parameters(im[None] if im.dim() == 3 else im, self._draw(im, cam, g), self.crop_fraction)
+                    out[key] = y[0] if im.dim() == 3 else y
+        return outs
 
 
 def _grey(x: torch.Tensor) -> torch.Tensor:
     w = torch.tensor(_GREY, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
     return (x * w).sum(dim=1, keepdim=True)
+
+
+def draw_parameters(
+    generator: torch.Generator,
+    batch: int,
+    size: tuple[int, int],
+    *,
+    geometric: bool = True,
+    crop_fraction: float = 0.95,
+    max_rotation_deg: float = 5.0,
+    brightness: float = 0.3,
+    contrast: float = 0.4,
+    saturation: float = 0.5,
+) -> dict[str, torch.Tensor]:
+    """The random parameters of `augment_images` for `batch` images, [batch] each, drawn from
+    `generator` in a fixed order (rotation, crop centre x, y; brightness, contrast, saturation).
+    `size` is the images' (H, W): the crop centre's offset is drawn in pixels."""
+    def draw(lo: float, hi: float) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(batch, generator=generator)
+
+    params: dict[str, torch.Tensor] = {}
+    if geometric:
+        s = crop_fraction
+        params["theta"] = draw(-max_rotation_deg, max_rotation_deg) * (math.pi / 180.0)
+        H, W = size
+        # crop centre offset, pixels, so that the crop stays inside the image
+        params["cx"] = draw(-(1 - s) * W / 2, (1 - s) * W / 2)
+        params["cy"] = draw(-(1 - s) * H / 2, (1 - s) * H / 2)
+    params["brightness"] = draw(max(0.0, 1 - brightness), 1 + brightness)
+    params["contrast"] = draw(max(0.0, 1 - contrast), 1 + contrast)
+    params["saturation"] = draw(max(0.0, 1 - saturation), 1 + saturation)
+    return params
+
+
+def apply_parameters(images: torch.Tensor, params: dict[str, torch.Tensor], crop_fraction: float = 0.95) -> torch.Tensor:
+    """Augment [B, 3, H, W] images (uint8 or float in [0, 1]) with drawn `params` ([B] each, from
+    `draw_parameters`; the geometric step runs when they hold "theta"). Every image is
+    processed on its own, so a batch gives the bytes of its images augmented one by one."""
+    x = images
+    if x.dim() != 4 or x.shape[1] != 3:
+        raise ValueError(f"augment_images: expected [3, H, W] or [B, 3, H, W], got {list(images.shape)}")
+    is_uint8 = x.dtype == torch.uint8
+    x = x.float() / 255.0 if is_uint8 else x.float()
+    B, _, H, W = x.shape
+    dev = x.device
+    p = {k: v.to(dev) for k, v in params.items()}
+    if "theta" in p:
+        s = crop_fraction
+        cos, sin = torch.cos(p["theta"]), torch.sin(p["theta"])
+        cx, cy = p["cx"], p["cy"]
+        # output normalised (u, v) -> input normalised, via pixel units about the centre
+        mat = torch.stack([
+            torch.stack([s * cos, -s * sin * (H / W), 2 * cx / W], dim=-1),
+            torch.stack([s * sin * (W / H), s * cos, 2 * cy / H], dim=-1),
+        ], dim=1)
+        grid = F.affine_grid(mat, [B, 3, H, W], align_corners=False)
+        x = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    x = (x * p["brightness"].view(B, 1, 1, 1)).clamp(0.0, 1.0)
+    c = p["contrast"].view(B, 1, 1, 1)
+    mean = _grey(x).mean(dim=(1, 2, 3), keepdim=True)
+    x = (c * x + (1 - c) * mean).clamp(0.0, 1.0)
+    sat = p["saturation"].view(B, 1, 1, 1)
+    x = (sat * x + (1 - sat) * _grey(x)).clamp(0.0, 1.0)
+    if is_uint8:
+        return (x * 255.0).round().to(torch.uint8)
+    return x.to(images.dtype)
 
 
 def augment_images(
@@ -93,39 +218,8 @@ def augment_images(
     x = images[None] if single else images
     if x.dim() != 4 or x.shape[1] != 3:
         raise ValueError(f"augment_images: expected [3, H, W] or [B, 3, H, W], got {list(images.shape)}")
-    is_uint8 = x.dtype == torch.uint8
-    x = x.float() / 255.0 if is_uint8 else x.float()
-    B, _, H, W = x.shape
-    dev = x.device
-
-    def draw(lo: float, hi: float) -> torch.Tensor:
-        return (lo + (hi - lo) * torch.rand(B, generator=generator)).to(dev)
-
-    if geometric:
-        s = crop_fraction
-        theta = draw(-max_rotation_deg, max_rotation_deg) * (math.pi / 180.0)
-        # crop centre offset, pixels, so that the crop stays inside the image
-        cx = draw(-(1 - s) * W / 2, (1 - s) * W / 2)
-        cy = draw(-(1 - s) * H / 2, (1 - s) * H / 2)
-        cos, sin = torch.cos(theta), torch.sin(theta)
-        # output normalised (u, v) -> input normalised, via pixel units about the centre
-        mat = torch.stack([
-            torch.stack([s * cos, -s * sin * (H / W), 2 * cx / W], dim=-1),
-            torch.stack([s * sin * (W / H), s * cos, 2 * cy / H], dim=-1),
-        ], dim=1)
-        grid = F.affine_grid(mat, [B, 3, H, W], align_corners=False)
-        x = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-
-    b = draw(max(0.0, 1 - brightness), 1 + brightness).view(B, 1, 1, 1)
-    x = (x * b).clamp(0.0, 1.0)
-    c = draw(max(0.0, 1 - contrast), 1 + contrast).view(B, 1, 1, 1)
-    mean = _grey(x).mean(dim=(1, 2, 3), keepdim=True)
-    x = (c * x + (1 - c) * mean).clamp(0.0, 1.0)
-    sat = draw(max(0.0, 1 - saturation), 1 + saturation).view(B, 1, 1, 1)
-    x = (sat * x + (1 - sat) * _grey(x)).clamp(0.0, 1.0)
-
-    if is_uint8:
-        x = (x * 255.0).round().to(torch.uint8)
-    else:
-        x = x.to(images.dtype)
+    params = draw_parameters(generator, x.shape[0], tuple(x.shape[-2:]), geometric=geometric, crop_fraction=crop_fraction,
+                             max_rotation_deg=max_rotation_deg, brightness=brightness, contrast=contrast,
+                             saturation=saturation)
+    x = apply_parameters(x, params, crop_fraction)
     return x[0] if single else x

@@ -651,10 +651,27 @@ class LeRobotV3Dataset(Dataset):
             "timestamp": torch.tensor(float(d["timestamp"][index]), dtype=torch.float32),
         })
         if self.transform is not None:
-            seq = np.random.SeedSequence([self.seed, self.epoch, index])
-            g = torch.Generator().manual_seed(int(seq.generate_state(1, dtype=np.uint64)[0] >> 1))
-            sample = self.transform(sample, generator=g)
+            sample = self.transform(sample, generator=self._generator(index))
         return sample
+
+    def _generator(self, index: int) -> torch.Generator:
+        """The transform's generator of frame `index` in the current epoch."""
+        seq = np.random.SeedSequence([self.seed, self.epoch, index])
+        return torch.Generator().manual_seed(int(seq.generate_state(1, dtype=np.uint64)[0] >> 1))
+
+    def __getitems__(self, indices: list[int]) -> list[dict[str, Any]]:
+        """`[self[i] for i in indices]` (torch's DataLoader fetches a batch with it): the same
+        samples, with a transform that has a ``batch(samples, generators)`` method (as
+        `ImageAugmentation`) applied once to the whole batch."""
+        batch_fn = getattr(self.transform, "batch", None)
+        if batch_fn is None:
+            return [self[i] for i in indices]
+        transform, self.transform = self.transform, None
+        try:
+            samples = [self[i] for i in indices]
+        finally:
+            self.transform = transform
+        return batch_fn(samples, [self._generator(int(i)) for i in indices])
 
     def __getstate__(self) -> dict:
         # DataLoader workers reopen the memmaps and start with an empty LRU cache

@@ -154,6 +154,12 @@ class PolicyConfig:
     """Conv encoder: a 4x4/4 patchify stem to channels[0], then one 3x3/2 conv per further
     entry. 96 px -> 24 -> 12 -> 6: a 6 x 6 grid of tokens per view (16 px patches)."""
     vision_stem_patch: int = 4
+    vision_readout: Literal["grid", "keypoints"] = "grid"
+    """How a view's feature map becomes tokens: ``"grid"``, one token per cell (96 px, channels
+    (32, 64, 128): 36 per view); ``"keypoints"``, `vision_keypoints` spatial-softmax keypoints,
+    each a token of its position and descriptor (`layers.KeypointVisionEncoder`)."""
+    vision_keypoints: int = 16
+    """Keypoints (= tokens) per view with ``vision_readout="keypoints"``."""
     vlm_width: int = 128
     """D_model of the VLM expert and of the multimodal encoder / MoE tokens."""
     vlm_depth: int = 4
@@ -171,6 +177,10 @@ class PolicyConfig:
     """Kind of every pre-norm (and of pi0.5's adaptive norm). openpi's Gemma uses RMSNorm;
     LayerNorm is the default because torch fuses it on the CPU (layers.make_norm)."""
     norm_eps: float = 1e-6
+    gelu_approximate: Literal["tanh", "none"] = "none"
+    """Form of every GELU: ``"none"``, the exact erf form (the default: torch's CPU backward of
+    the tanh form is several times slower, docs/performance.md), or ``"tanh"`` (openpi's Gemma;
+    checkpoints before this field)."""
 
     # --- cross-scale MoE (eq. 6) --------------------------------------------------------
     moe_gating: Literal["softmax", "topk"] = "topk"
@@ -279,8 +289,13 @@ class PolicyConfig:
         return self.image_size // (self.vision_stem_patch * 2 ** (len(self.vision_channels) - 1))
 
     @property
+    def vision_tokens_per_view(self) -> int:
+        """Tokens each view contributes: its grid's cells, or its keypoints."""
+        return self.vision_keypoints if self.vision_readout == "keypoints" else self.vision_grid**2
+
+    @property
     def num_vision_tokens(self) -> int:
-        return len(self.camera_names) * self.vision_grid**2
+        return len(self.camera_names) * self.vision_tokens_per_view
 
     @property
     def uses_force_signal(self) -> bool:
@@ -352,6 +367,8 @@ class PolicyConfig:
         down = self.vision_stem_patch * 2 ** (len(self.vision_channels) - 1)
         if self.image_size % down or self.vision_grid < 1:
             errors.append(f"image_size {self.image_size} is not a multiple of the encoder stride {down}")
+        if self.vision_readout == "keypoints" and self.vision_keypoints < 1:
+            errors.append(f"vision_keypoints must be >= 1 with vision_readout='keypoints', got {self.vision_keypoints}")
         for name, width, heads in (
             ("vlm", self.vlm_width, self.vlm_heads),
             ("expert", self.expert_width, self.expert_heads),
@@ -376,7 +393,7 @@ class PolicyConfig:
         if self.force_fusion == "limoe":
             if self.cross_moe:
                 errors.append("force_fusion='limoe' (ForceVLA) and cross_moe exclude each other")
-            if self.vision_grid**2 * len(self.camera_names) + self.max_text_tokens + 1 < self.chunk_size:
+            if self.num_vision_tokens + self.max_text_tokens + 1 < self.chunk_size:
                 errors.append("ForceVLA's fusion reads the last chunk_size tokens: prefix too short")
         if self.vlm_force_tokens < 0 or self.vlm_force_tokens > max(1, self.force_history_len):
             errors.append(f"vlm_force_tokens must be in [0, {self.force_history_len}]")
@@ -456,6 +473,9 @@ ADDED_FIELDS: dict[str, Any] = {
     "transition_head_input": "pooled",
     "moe_output": "normed",
     "moe_phase_gate": False,
+    "vision_readout": "grid",
+    "gelu_approximate": "tanh",
+    "vision_keypoints": 16,
 }
 """Fields added after CONFIG_FORMAT_VERSION 1 was first written, with the value that an older
 config.json (which lacks them) was trained with."""

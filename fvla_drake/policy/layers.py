@@ -56,15 +56,26 @@ def sinusoidal_embedding(t: Tensor, dim: int, min_period: float, max_period: flo
 
 
 class MLP(nn.Module):
-    """Linear -> GELU (tanh) -> Linear."""
+    """Linear -> GELU -> Linear. `approximate` is torch's GELU form: "tanh" (openpi's Gemma) or
+    "none" (the exact erf form); `set_gelu_approximate` sets it for a whole network."""
 
-    def __init__(self, dim: int, hidden: int, out_dim: int | None = None):
+    def __init__(self, dim: int, hidden: int, out_dim: int | None = None, approximate: str = "tanh"):
         super().__init__()
         self.fc1 = nn.Linear(dim, hidden)
         self.fc2 = nn.Linear(hidden, out_dim or dim)
+        self.approximate = approximate
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+        return self.fc2(F.gelu(self.fc1(x), approximate=self.approximate))
+
+
+def set_gelu_approximate(module: nn.Module, approximate: str) -> None:
+    """Give every GELU in `module` (`MLP`s and `nn.GELU`s) the form `approximate` ("tanh" | "none")."""
+    if approximate not in ("tanh", "none"):
+        raise ValueError(f"GELU approximate must be 'tanh' or 'none', got {approximate!r}")
+    for m in module.modules():
+        if isinstance(m, (MLP, nn.GELU)):
+            m.approximate = approximate
 
 
 class SelfAttention(nn.Module):
@@ -231,6 +242,60 @@ class ConvVisionEncoder(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         return self.proj(self.features(images)).flatten(2).transpose(1, 2)
+
+
+class KeypointVisionEncoder(nn.Module):
+    """Convolutional encoder read out as spatial-softmax keypoints, one token per keypoint.
+
+    The conv stack of `ConvVisionEncoder` (a `patch` x `patch` stem, then one 3x3 stride-2 conv
+    per further channel count) ends in a C-channel feature map of G x G cells; a 1x1 conv gives
+    K heat maps, each normalised by a softmax over the cells with a learned temperature (Levine
+    et al. 2016, "End-to-end training of deep visuomotor policies"; Diffusion Policy's vision
+    encoder). Keypoint k's token reads where and what: its expected image position (x_k, y_k)
+    in [-1, 1] (cell centres, x to the right, y down; sub-cell precision) and its descriptor,
+    the heat-weighted mean of the feature map, as ``Linear([descriptor; x; y]) -> width``. The
+    view's K tokens replace its G^2 grid tokens: fewer tokens for the transformers behind it,
+    and an explicit, trainable read-out of position. Input [B, 3, S, S] in [-1, 1]; output
+    [B, K, width]; `keypoints(images)` returns the positions [B, K, 2] alone.
+    """
+
+    def __init__(self, channels: tuple[int, ...], patch: int, width: int, keypoints: int, groups: int = 8):
+        super().__init__()
+        layers: list[nn.Module] = []
+        in_ch = 3
+        for i, ch in enumerate(channels):
+            if i == 0:
+                layers.append(nn.Conv2d(in_ch, ch, kernel_size=patch, stride=patch))
+            else:
+                layers.append(nn.Conv2d(in_ch, ch, kernel_size=3, stride=2, padding=1))
+            layers.append(nn.GroupNorm(math.gcd(groups, ch), ch))
+            layers.append(nn.GELU(approximate="tanh"))
+            in_ch = ch
+        self.features = nn.Sequential(*layers)
+        self.heat = nn.Conv2d(in_ch, keypoints, kernel_size=1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        """The softmax's inverse temperature is exp(log_temperature), learned (starts at 1)."""
+        self.proj = nn.Linear(in_ch + 2, width)
+
+    def _attention(self, images: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(feature map [B, C, G*G], heat-map softmax [B, K, G*G], cell centres [G*G, 2])."""
+        f = self.features(images)
+        g_h, g_w = f.shape[-2:]
+        ys = (torch.arange(g_h, device=f.device, dtype=f.dtype) + 0.5) * (2.0 / g_h) - 1.0
+        xs = (torch.arange(g_w, device=f.device, dtype=f.dtype) + 0.5) * (2.0 / g_w) - 1.0
+        grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), dim=-1).reshape(-1, 2)   # [G*G, (x, y)]
+        attn = (self.heat(f).flatten(2) * self.log_temperature.exp()).softmax(dim=-1)
+        return f.flatten(2), attn, grid
+
+    def keypoints(self, images: Tensor) -> Tensor:
+        """Expected positions [B, K, (x, y)] in [-1, 1] of the K keypoints."""
+        _, attn, grid = self._attention(images)
+        return attn @ grid
+
+    def forward(self, images: Tensor) -> Tensor:
+        f, attn, grid = self._attention(images)
+        desc = attn @ f.transpose(1, 2)                             # [B, K, C]
+        return self.proj(torch.cat([desc, attn @ grid], dim=-1))
 
 
 class CrossScaleMoE(nn.Module):

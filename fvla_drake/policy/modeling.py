@@ -53,11 +53,13 @@ from fvla_drake.policy.layers import (
     ActionExpertBlock,
     AdaptiveNorm,
     ConvVisionEncoder,
+    KeypointVisionEncoder,
     CrossAttentionBlock,
     CrossScaleMoE,
     ForceVLAFusion,
     TransformerBlock,
     make_norm,
+    set_gelu_approximate,
     sinusoidal_embedding,
 )
 from fvla_drake.policy.normalize import Stats
@@ -102,11 +104,14 @@ class FlowMatchingVLA(nn.Module):
         if cfg.vocab_size < 1:
             raise ValueError("config.vocab_size is not set: build the policy with its tokenizer")
         d, w = cfg.vlm_width, cfg.expert_width
-        n_views, grid = len(cfg.camera_names), cfg.vision_grid
+        n_views = len(cfg.camera_names)
 
         # VLM expert (eq. 1)
-        self.vision = ConvVisionEncoder(cfg.vision_channels, cfg.vision_stem_patch, d)
-        self.vision_pos = nn.Parameter(torch.randn(1, grid * grid, d) * INIT_STD)
+        if cfg.vision_readout == "keypoints":
+            self.vision = KeypointVisionEncoder(cfg.vision_channels, cfg.vision_stem_patch, d, cfg.vision_keypoints)
+        else:
+            self.vision = ConvVisionEncoder(cfg.vision_channels, cfg.vision_stem_patch, d)
+        self.vision_pos = nn.Parameter(torch.randn(1, cfg.vision_tokens_per_view, d) * INIT_STD)
         self.camera_embed = nn.Parameter(torch.randn(n_views, 1, d) * INIT_STD)
         self.text_embed = nn.Embedding(cfg.vocab_size, d)
         nn.init.normal_(self.text_embed.weight, std=INIT_STD)
@@ -192,6 +197,7 @@ class FlowMatchingVLA(nn.Module):
         else:
             self.expert_norm = make_norm(w, cfg.norm_eps, cfg.norm_type)
         self.action_out = nn.Linear(w, a_dim)
+        set_gelu_approximate(self, cfg.gelu_approximate)
 
     # --- conditioning (once per inference) -------------------------------------------------
     def embed_prefix(self, inputs: PolicyInputs) -> tuple[Tensor, Tensor]:
@@ -526,9 +532,13 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         ]
 
     def make_optimizer(self) -> torch.optim.Optimizer:
-        """AdamW with the config's lr, betas and weight decay."""
+        """AdamW with the config's lr, betas and weight decay; torch's fused kernel where the
+        parameters' device has one (CPU, CUDA: one pass over all tensors, ~5x faster than the
+        per-tensor loop on the CPU for this model's ~200 tensors, docs/performance.md)."""
         cfg = self.config
-        return torch.optim.AdamW(self.get_optim_params(), lr=cfg.optimizer_lr, betas=cfg.optimizer_betas)
+        fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in self.parameters())
+        return torch.optim.AdamW(self.get_optim_params(), lr=cfg.optimizer_lr, betas=cfg.optimizer_betas,
+                                 fused=fused or None)
 
 
 def build_policy(
