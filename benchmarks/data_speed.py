@@ -37,6 +37,8 @@ from fvla_drake.data.lerobot_v3 import DatasetSpec, LeRobotV3Writer
 from fvla_drake.data.reader import LeRobotV3Dataset
 from fvla_drake.data.synthetic import make_synthetic_episode
 
+from common import REPO, cpu_name, ensure_baseline, env_for
+
 
 def _rss_mb() -> dict[str, float]:
     """This process's anonymous and file-backed resident memory, MB (Linux /proc)."""
@@ -51,54 +53,8 @@ def _rss_mb() -> dict[str, float]:
     return out
 
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def cpu_model() -> str:
-    """lscpu's 'Model name' (the CPU every timing here belongs to), or platform's guess."""
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            key, _, val = line.partition(":")
-            if key.strip() == "Model name":
-                return val.strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor() or platform.machine()
-
-
-def default_baseline_dir() -> Path:
-    from fvla_drake.benchmark import V1_COMMIT
-    return REPO.parent / f"{REPO.name}-v1-{V1_COMMIT[:7]}"
-
-
-def ensure_baseline(path: Path | None) -> Path:
-    """The v1 checkout to time against: `path` if given (it must hold fvla_drake), else the
-    default folder, made with `git worktree add --detach` at V1_COMMIT when absent."""
-    from fvla_drake.benchmark import V1_COMMIT
-    if path is not None:
-        if not (path / "fvla_drake" / "data" / "generate.py").is_file():
-            raise SystemExit(f"--baseline-code {path}: no fvla_drake/data/generate.py there; pass a "
-                             f"checkout of commit {V1_COMMIT} (git worktree add DIR {V1_COMMIT[:7]}) "
-                             "or --no-baseline")
-        return path
-    path = default_baseline_dir()
-    if (path / "fvla_drake" / "data" / "generate.py").is_file():
-        return path
-    proc = subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), V1_COMMIT],
-                          capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"cannot make the v1 checkout {path} (git worktree add at {V1_COMMIT[:7]}): "
-                         f"{proc.stderr.strip()[-500:]}\npass --baseline-code DIR (a checkout of that "
-                         "commit) or --no-baseline")
-    return path
-
-
-def _env_for(code: Path) -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(code)
-    env.setdefault("OMP_NUM_THREADS", "1")
-    return env
+cpu_model = cpu_name
+_env_for = env_for
 
 
 def _warm_up(code: Path) -> None:

@@ -15,21 +15,35 @@ the model), `--sdpa math|flash` (the attention kernel), `--channels-last` (the i
 layout for the convolutions). Prints a human-readable summary, then one JSON object on the
 last line naming the CPU (lscpu's model name).
 
+Issue 21's figures against the v1 code in the same run: `--baseline-code DIR` (a checkout of
+`fvla_drake.benchmark.V1_COMMIT`; default: a worktree beside this repository, made when absent)
+runs v1's own `benchmarks/policy_speed.py` in a subprocess, alternating with this code's
+measurement for `--rounds` rounds; each side's best round is kept (the machine's speed drifts
+over minutes) and the speed-ups are their ratios. With `--data DIR` (a dataset of this code) it
+also times the real training loop, `python -m fvla_drake.train` for `--real-steps` steps with
+its loader and augmentation, and the v1 code's on a v1 dataset of the same task and seeds
+(`--baseline-data`, else recorded by the v1 code into a temporary folder).
+
 Usage:
-    python benchmarks/policy_speed.py [--variant forcevla2] [--repeats 20] [--train-repeats 5]
-        [--compile] [--sdpa default|math|flash] [--channels-last]
+    python benchmarks/policy_speed.py [--variant forcevla2] [--set KEY=JSON ...] [--repeats 30]
+        [--train-repeats 10] [--compile] [--sdpa default|math|flash] [--channels-last]
+        [--baseline-code DIR | --no-baseline] [--rounds 2] [--data DIR [--baseline-data DIR]]
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import csv
 import json
-import platform
+import shutil
 import statistics
 import subprocess
+import sys
+import tempfile
 import time
 import warnings
+from pathlib import Path
 
 import torch
 
@@ -37,24 +51,14 @@ from fvla_drake.policy.configuration import DEFAULT_VARIANT, make_config
 from fvla_drake.policy.modeling import build_policy
 from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
 
+from common import REPO, cpu_name, ensure_baseline, env_for
+
 THREADS = 2
 """CPU threads (the project's machines have 2 cores)."""
 TRAIN_BATCH = 32
 """Training batch size (paper appendix C and openpi: 32)."""
 TARGET_CHUNK_S = 0.030
 TARGET_TRAIN_STEP_S = 0.4
-
-def cpu_name() -> str:
-    """lscpu's model name (platform.processor() says only x86_64 on Linux)."""
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return platform.processor() or platform.machine()
-
 
 def matmul_gflops(n: int = 1024, repeats: int = 20) -> float:
     """This machine's fp32 matmul rate on torch's current threads, GFLOP/s (best of `repeats`)."""
@@ -77,22 +81,12 @@ def sdpa_context(kind: str):
     return sdpa_kernel({"math": SDPBackend.MATH, "flash": SDPBackend.FLASH_ATTENTION}[kind])
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--variant", default=DEFAULT_VARIANT)
-    parser.add_argument("--repeats", type=int, default=30, help="timed chunk inferences")
-    parser.add_argument("--train-repeats", type=int, default=10, help="timed training steps")
-    parser.add_argument("--warmup", type=int, default=4, help="untimed runs first (page faults)")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the model (the compile is untimed)")
-    parser.add_argument("--sdpa", choices=("default", "math", "flash"), default="default",
-                        help="the attention kernel (default: torch's choice)")
-    parser.add_argument("--channels-last", action="store_true", help="images in channels-last memory layout")
-    args = parser.parse_args()
-
+def measure(args: argparse.Namespace, overrides: dict) -> dict:
+    """This code's chunk latency and training step on synthetic data of the data contract."""
     torch.set_num_threads(THREADS)
     torch.manual_seed(0)
     warnings.simplefilter("ignore")  # the fallback-normalisation warnings of a stats-less policy
-    cfg = make_config(args.variant)
+    cfg = make_config(args.variant, **overrides)
     policy = build_policy(cfg, list(SYNTHETIC_PROMPTS))
     gen = torch.Generator().manual_seed(0)
 
@@ -138,12 +132,15 @@ def main() -> None:
 
     chunk_ms = 1e3 * statistics.median(chunk_times)
     step_s = statistics.median(step_times)
-    result = {
+    return {
         "variant": cfg.variant,
+        "overrides": overrides,
         "params": policy.num_parameters(),
         "threads": THREADS,
         "image_size": cfg.image_size,
         "views": len(cfg.camera_names),
+        "vision_readout": cfg.vision_readout,
+        "vision_tokens": cfg.num_vision_tokens,
         "chunk_size": cfg.chunk_size,
         "flow_steps": cfg.num_inference_steps,
         "vlm": f"{cfg.vlm_width}x{cfg.vlm_depth}",
@@ -159,15 +156,149 @@ def main() -> None:
         "matmul_fp32_gflops_per_s": round(peak, 1),
         "fraction_of_matmul_peak": round(step_flops / 1e9 / step_s / peak, 3),
         "levers": {"compile": args.compile, "sdpa": args.sdpa, "channels_last": args.channels_last},
-        "torch": torch.__version__,
-        "cpu": cpu_name(),
     }
-    print(f"{cfg.variant}: {result['params'] / 1e6:.2f} M parameters")
-    print(f"chunk inference (batch 1, {cfg.num_inference_steps} steps): {chunk_ms:.1f} ms median (target <= 30)")
-    print(f"training step (batch {TRAIN_BATCH}): {step_s * 1e3:.0f} ms median (target <= 400); "
+
+
+def baseline_synthetic(code: Path, args: argparse.Namespace) -> dict:
+    """The v1 code's own policy_speed.py (its default variant and sizes), in a subprocess."""
+    cmd = [sys.executable, str(code / "benchmarks" / "policy_speed.py"), "--repeats", str(args.repeats),
+           "--train-repeats", str(args.train_repeats)]
+    proc = subprocess.run(cmd, cwd=code, env=env_for(code), capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"the baseline's policy_speed.py failed ({proc.returncode}): {proc.stderr.strip()[-1500:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def record_v1_dataset(code: Path, out: Path) -> Path:
+    """A small v1 dataset (assemble_gears, 4 episodes from development data seed 500,000) recorded
+    by the v1 code, for its training loop."""
+    cmd = [sys.executable, "-m", "fvla_drake.data.generate", "--tasks", "assemble_gears", "--episodes-per-task", "4",
+           "--seed", "500000", "--workers", "2", "--out", str(out), "--no-progress"]
+    proc = subprocess.run(cmd, cwd=code, env=env_for(code), capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"recording the v1 dataset failed ({proc.returncode}): {proc.stderr.strip()[-1500:]}")
+    return out
+
+
+def real_training(code: Path, data: Path, steps: int, overrides: dict) -> dict:
+    """`python -m fvla_drake.train` of `code` on `data` for `steps` steps at batch 32 on THREADS
+    threads (one loader worker, augmentation on): the median of loss.csv's step_s over its windows
+    after the first (start-up, first batches)."""
+    out = Path(tempfile.mkdtemp(prefix="fvla_policy_speed_")) / "run"
+    window = max(1, steps // 4)
+    cmd = [sys.executable, "-m", "fvla_drake.train", "--config", "forcevla2", "--data", str(data), "--out", str(out),
+           "--steps", str(steps), "--batch-size", str(TRAIN_BATCH), "--seed", "42", "--save-every", str(10 * steps),
+           "--device", "cpu", "--threads", str(THREADS), "--no-progress", "--log-every", str(window)]
+    for k, v in overrides.items():
+        cmd += ["--set", f"{k}={json.dumps(v)}"]
+    try:
+        proc = subprocess.run(cmd, cwd=code, env=env_for(code), capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise SystemExit(f"training with {code} on {data} failed ({proc.returncode}): {proc.stderr.strip()[-1500:]}")
+        rows = list(csv.DictReader((out / "loss.csv").open()))
+    finally:
+        shutil.rmtree(out.parent, ignore_errors=True)
+    later = rows[1:] or rows
+    return {"code": str(code), "data": str(data), "steps": steps,
+            "step_s": round(statistics.median(float(r["step_s"]) for r in later), 4),
+            "data_wait_s": round(statistics.median(float(r["data_s"]) for r in later), 4)}
+
+
+def _override(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--set {text!r}: expected KEY=VALUE (VALUE in JSON, e.g. vision_keypoints=8)")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--variant", default=DEFAULT_VARIANT)
+    parser.add_argument("--set", dest="overrides", action="append", type=_override, default=[], metavar="KEY=VALUE",
+                        help="override a PolicyConfig field of this code's policy (JSON value), repeatable")
+    parser.add_argument("--repeats", type=int, default=30, help="timed chunk inferences")
+    parser.add_argument("--train-repeats", type=int, default=10, help="timed training steps")
+    parser.add_argument("--warmup", type=int, default=4, help="untimed runs first (page faults)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the model (the compile is untimed)")
+    parser.add_argument("--sdpa", choices=("default", "math", "flash"), default="default",
+                        help="the attention kernel (default: torch's choice)")
+    parser.add_argument("--channels-last", action="store_true", help="images in channels-last memory layout")
+    parser.add_argument("--baseline-code", type=Path, default=None, metavar="DIR",
+                        help="checkout of the v1 commit to time against (default: a worktree beside the repo)")
+    parser.add_argument("--no-baseline", action="store_true", help="do not time the v1 code")
+    parser.add_argument("--rounds", type=int, default=2, help="alternating rounds of this code and the baseline")
+    parser.add_argument("--data", type=Path, default=None, help="a dataset of this code: also time the real training loop")
+    parser.add_argument("--baseline-data", type=Path, default=None, help="a v1 dataset for the v1 code's training loop")
+    parser.add_argument("--real-steps", type=int, default=40, help="steps of each real training-loop run")
+    args = parser.parse_args()
+    if args.baseline_code is not None and args.no_baseline:
+        parser.error("--baseline-code and --no-baseline exclude each other")
+    if args.rounds < 1 or args.real_steps < 2:
+        parser.error("--rounds must be >= 1 and --real-steps >= 2")
+    if args.data is not None and not (args.data / "meta" / "info.json").is_file():
+        parser.error(f"--data {args.data}: no meta/info.json there (a dataset of fvla_drake.data.generate)")
+    overrides = dict(args.overrides)
+    try:
+        make_config(args.variant, **overrides)
+    except (TypeError, ValueError) as e:
+        parser.error(f"--set: {e}")
+    baseline = None if args.no_baseline else ensure_baseline(args.baseline_code, "benchmarks/policy_speed.py")
+
+    ours, theirs = [], []
+    for _ in range(args.rounds):
+        ours.append(measure(args, overrides))
+        if baseline is not None:
+            theirs.append(baseline_synthetic(baseline, args))
+    result = min(ours, key=lambda r: r["train_step_s"])
+    result["chunk_latency_ms"] = min(r["chunk_latency_ms"] for r in ours)
+    result["rounds"] = args.rounds
+    if baseline is not None:
+        result["baseline_code"] = str(baseline)
+        result["baseline_train_step_s"] = min(r["train_step_s"] for r in theirs)
+        result["baseline_chunk_latency_ms"] = min(r["chunk_latency_ms"] for r in theirs)
+        result["train_step_speedup_vs_v1"] = round(result["baseline_train_step_s"] / result["train_step_s"], 3)
+        result["chunk_speedup_vs_v1"] = round(result["baseline_chunk_latency_ms"] / result["chunk_latency_ms"], 3)
+    if args.data is not None:
+        real = [real_training(REPO, args.data, args.real_steps, overrides) for _ in range(args.rounds)]
+        result["real_train_step_s"] = min(r["step_s"] for r in real)
+        result["real_runs"] = real
+        if baseline is not None:
+            tmp = None
+            bdata = args.baseline_data
+            if bdata is None:
+                tmp = Path(tempfile.mkdtemp(prefix="fvla_v1_data_"))
+                bdata = record_v1_dataset(baseline, tmp / "ds")
+            try:
+                breal = [real_training(baseline, bdata, args.real_steps, {}) for _ in range(args.rounds)]
+            finally:
+                if tmp is not None:
+                    shutil.rmtree(tmp, ignore_errors=True)
+            result["baseline_real_train_step_s"] = min(r["step_s"] for r in breal)
+            result["baseline_real_runs"] = breal
+            result["real_train_step_speedup_vs_v1"] = round(result["baseline_real_train_step_s"] / result["real_train_step_s"], 3)
+    result["torch"] = torch.__version__
+    result["cpu"] = cpu_name()
+
+    print(f"{result['variant']} {overrides or ''}: {result['params'] / 1e6:.2f} M parameters, {result['vision_tokens']} vision tokens")
+    print(f"chunk inference (batch 1, {result['flow_steps']} steps): {result['chunk_latency_ms']:.1f} ms (best round)")
+    print(f"training step (batch {TRAIN_BATCH}): {result['train_step_s'] * 1e3:.0f} ms; "
           f"{result['train_step_gflop']} GFLOP, {result['train_step_gflops_per_s']} GFLOP/s = "
           f"{100 * result['fraction_of_matmul_peak']:.0f} % of this machine's fp32 matmul "
           f"({result['matmul_fp32_gflops_per_s']} GFLOP/s, {THREADS} threads)")
+    if baseline is not None:
+        print(f"v1 code ({baseline}): chunk {result['baseline_chunk_latency_ms']:.1f} ms, step "
+              f"{result['baseline_train_step_s'] * 1e3:.0f} ms -> speed-up {result['chunk_speedup_vs_v1']}x chunk, "
+              f"{result['train_step_speedup_vs_v1']}x training step")
+    if "real_train_step_s" in result:
+        line = f"real training loop ({args.real_steps} steps, loader + augmentation): {result['real_train_step_s'] * 1e3:.0f} ms a step"
+        if "baseline_real_train_step_s" in result:
+            line += (f"; v1 code {result['baseline_real_train_step_s'] * 1e3:.0f} ms -> "
+                     f"{result['real_train_step_speedup_vs_v1']}x")
+        print(line)
+    print(f"CPU: {result['cpu']}")
     print(json.dumps(result))
 
 

@@ -168,6 +168,9 @@ class TrainConfig:
     frame_cache: str = "memmap"
     cache_dir: Path | None = None
     progress: bool = True
+    compile: bool = False
+    """Run the network through `torch.compile` (`ForceVLA2Policy.compile_network`): the first
+    step compiles (about a minute or two on the CPU); numerically close to eager, not bit-equal."""
 
     def __post_init__(self) -> None:
         self.data = Path(self.data)
@@ -514,6 +517,8 @@ class _Run:
                 logger.warning("resuming a %d-process run with %d processes: same samples per step, but the "
                                "gradient averaging differs, so the result is not bit-identical",
                                int(state["world_size"]), info.world_size)
+        if cfg.compile:
+            policy.compile_network()
         model: nn.Module = policy
         if info.enabled:
             # find_unused_parameters: the sparse top-1 MoE may leave an expert without tokens in
@@ -750,6 +755,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-cache", default="memmap", choices=("memmap", "lru"), help="the reader's frame cache")
     p.add_argument("--cache-dir", type=Path, default=None, help="memmap cache folder (default DATA/.cache/frames)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="log lines instead of a progress bar")
+    p.add_argument("--compile", action="store_true", help="torch.compile the network (the first step compiles)")
     return p
 
 
@@ -760,7 +766,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         seed=args.seed, save_every=args.save_every, log_every=args.log_every, keep_last=args.keep_last,
         num_workers=args.num_workers, device=args.device, threads=args.threads, resume=args.resume,
         stop_after=args.stop_after, tiny=args.tiny, overrides=dict(args.overrides), augment=args.augment,
-        frame_cache=args.frame_cache, cache_dir=args.cache_dir, progress=args.progress,
+        frame_cache=args.frame_cache, cache_dir=args.cache_dir, progress=args.progress, compile=args.compile,
     )
 
 

@@ -371,8 +371,12 @@ def dispatch_experts(h: Tensor, weights: Tensor, experts: nn.ModuleList) -> Tens
 
     Returns:
         [B, N, D_out]. Equal to the dense sum; an expert that no token selected still takes
-        part (on no rows), so every expert keeps a (zero) gradient.
+        part (on no rows), so every expert keeps a (zero) gradient. Under `torch.compile` the
+        dense sum itself (the row selection's shapes depend on the data, which a compiled
+        graph cannot hold).
     """
+    if torch.compiler.is_compiling():
+        return sum(weights[..., e:e + 1] * expert(h) for e, expert in enumerate(experts))
     flat = h.reshape(-1, h.shape[-1])
     w = weights.reshape(-1, weights.shape[-1])
     out = None

@@ -95,6 +95,13 @@ class Conditioning:
     group (NaN where a sample has no token of the group), None without CM."""
 
 
+def _text_all_valid(inputs: PolicyInputs) -> bool:
+    """No text token of the batch is padding (PolicyInputs.text_all_valid, else read from the mask)."""
+    if inputs.text_all_valid is not None:
+        return inputs.text_all_valid
+    return bool(inputs.text_valid.all())
+
+
 class FlowMatchingVLA(nn.Module):
     """The network of one variant; see the module docstring for the data flow."""
 
@@ -218,7 +225,7 @@ class FlowMatchingVLA(nn.Module):
     def run_vlm(self, inputs: PolicyInputs) -> tuple[Tensor, Tensor]:
         """E = VLM(E_in) [B, N, D] and its validity [B, N] (eq. 1)."""
         x, valid = self.embed_prefix(inputs)
-        mask = None if bool(valid.all()) else valid[:, None, None, :]
+        mask = None if _text_all_valid(inputs) else valid[:, None, None, :]
         for block in self.vlm:
             x = block(x, mask)
         return self.vlm_norm(x), valid
@@ -228,40 +235,47 @@ class FlowMatchingVLA(nn.Module):
         cfg = self.config
         E, valid = self.run_vlm(inputs)
         bsz = E.shape[0]
+        all_valid = _text_all_valid(inputs)          # E's validity: its text tokens' (a Python bool)
+        e_report = self._prefix_report_groups(E.shape[1])
         groups_of = {name: i for i, name in enumerate(COND_GROUPS)}
-        parts, part_valid, part_groups = [], [], []
+        parts, part_valid, part_groups, report = [], [], [], []
         head_tokens = []  # the proprioceptive tokens the s_t head reads beside the pooled E_cond
         if self.uses_encoder:
             e_f = self.phi_F(inputs.force)[:, None, :] if hasattr(self, "phi_F") else None
             for name in cfg.cond_tokens:
                 if name == "visual":
                     tokens, tok_valid = E, valid
+                    report += e_report
                 elif name == "state":
                     e_p = self.phi_P(inputs.state)[:, None, :]
                     e_state = torch.cat([e_p, e_f], dim=1) if cfg.force_in_encoder_state else e_p
-                    mask = None if bool(valid.all()) else valid[:, None, None, :]
+                    mask = None if all_valid else valid[:, None, None, :]
                     for block in self.encoder:
                         e_state = block(e_state, E, mask)
                     tokens, tok_valid = e_state, torch.ones(e_state.shape[:2], dtype=torch.bool, device=E.device)
                     head_tokens.append(e_state)
+                    report += [TOKEN_GROUPS.index("state")] * e_state.shape[1]
                 else:
                     tokens, tok_valid = e_f, torch.ones(bsz, 1, dtype=torch.bool, device=E.device)
                     head_tokens.append(e_f)
+                    report += [TOKEN_GROUPS.index("force")]
                 parts.append(tokens)
                 part_valid.append(tok_valid)
                 part_groups.append(torch.full((tokens.shape[1],), groups_of[name], dtype=torch.long, device=E.device))
             cond, cond_valid = torch.cat(parts, dim=1), torch.cat(part_valid, dim=1)
             groups = torch.cat(part_groups)
+            cond_all_valid = all_valid or "visual" not in cfg.cond_tokens
         else:
             cond, cond_valid = E, valid
             groups = torch.zeros(E.shape[1], dtype=torch.long, device=E.device)
+            cond_all_valid, report = all_valid, e_report
 
         gates = aux = group_gates = None
         if cfg.cross_moe:
             cond, weights, aux = self.moe(cond, groups, cond_valid)
             vw = cond_valid.to(weights.dtype)[..., None]
             gates = (weights * vw).sum(1) / vw.sum(1).clamp_min(1.0)
-            group_gates = self._group_gates(weights, cond_valid, groups)
+            group_gates = self._group_gates(weights, cond_valid, report)
         cond = self.cond_proj(cond)
 
         state_token = self.state_in(inputs.state)[:, None, :] if cfg.state_encoding == "suffix_token" else None
@@ -279,20 +293,23 @@ class FlowMatchingVLA(nn.Module):
         if cfg.force_fusion == "limoe":
             fused_add, limoe_load, aux = self.limoe(E, valid, inputs.force, cfg.chunk_size, train)
 
-        cond_mask = None if bool(cond_valid.all()) else cond_valid[:, None, None, :]
+        cond_mask = None if cond_all_valid else cond_valid[:, None, None, :]
         kv = [block.cross_attn.project_kv(cond) for block in self.expert]
         return Conditioning(kv, cond_mask, state_token, fused_add, transition_logit, gates, aux, limoe_load,
                             group_gates)
 
-    def _group_gates(self, weights: Tensor, valid: Tensor, groups: Tensor) -> Tensor:
-        """[B, 4, 3] routing weights averaged per TOKEN_GROUPS group (see Conditioning)."""
-        report = groups.clone()                         # cond groups: 0 E, 1 E'_state, 2 E_F
-        report[groups == 1], report[groups == 2] = 2, 3
-        in_e = torch.nonzero(groups == 0, as_tuple=True)[0]
+    def _prefix_report_groups(self, n: int) -> list[int]:
+        """The TOKEN_GROUPS index of each of E's `n` tokens: [images; text; VLM force tokens]."""
         n_img, n_txt = self.config.num_vision_tokens, self.config.max_text_tokens
-        report[in_e[n_img:n_img + n_txt]] = 1                   # E = [images; text; VLM force tokens]
-        report[in_e[n_img + n_txt:]] = 3
-        onehot = torch.nn.functional.one_hot(report, len(TOKEN_GROUPS)).to(weights.dtype)   # [N, 4]
+        g = TOKEN_GROUPS.index
+        return ([g("visual")] * min(n_img, n) + [g("text")] * max(0, min(n_txt, n - n_img))
+                + [g("force")] * max(0, n - n_img - n_txt))
+
+    def _group_gates(self, weights: Tensor, valid: Tensor, report: list[int]) -> Tensor:
+        """[B, 4, 3] routing weights averaged per TOKEN_GROUPS group (see Conditioning);
+        `report` is each conditioning token's group."""
+        groups = torch.tensor(report, dtype=torch.long, device=weights.device)
+        onehot = torch.nn.functional.one_hot(groups, len(TOKEN_GROUPS)).to(weights.dtype)   # [N, 4]
         mask = onehot[None] * valid.to(weights.dtype)[..., None]                           # [B, N, 4]
         total = torch.einsum("bng,bne->bge", mask, weights)
         count = mask.sum(1)[..., None]
@@ -396,23 +413,45 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         cfg = self.config
         inputs = self.processor.prepare_inputs(batch)
         target, valid = self.processor.prepare_targets(batch)
-        cond = self.model.encode(inputs, train=self.training)
         bsz = target.shape[0]
         if noise is None:
             noise = torch.randn_like(target)
         if time is None:
             time = self.sample_time(bsz)
-        t = time.to(target)[:, None, None]
+        label = self.processor.transition_target(batch) if cfg.predict_transition else None
+        terms = self._terms_fn(inputs, target, valid, noise, time.to(target), label)
+        loss = terms["loss"]
+        info: dict[str, float] = {"flow_loss": float(terms["flow_loss"].detach())}
+        if "transition_loss" in terms:
+            info["transition_loss"] = float(terms["transition_loss"].detach())
+            info["transition_mae"] = float(terms["transition_mae"].detach())
+        if "moe_aux_loss" in terms:
+            info["moe_aux_loss"] = float(terms["moe_aux_loss"].detach())
+        if "gates" in terms:
+            mean_gates = terms["gates"].detach().mean(0)
+            for name, value in zip(GATE_NAMES, mean_gates.tolist()):
+                info[f"gate_{name}"] = value
+        if "limoe_load" in terms:
+            for i, value in enumerate(terms["limoe_load"].detach().tolist()):
+                info[f"limoe_load_{i}"] = value
+        info["loss"] = float(loss.detach())
+        return loss, info
+
+    def _loss_terms(self, inputs: PolicyInputs, target: Tensor, valid: Tensor, noise: Tensor, time: Tensor,
+                    label: Tensor | None) -> dict[str, Tensor]:
+        """The loss and its parts as tensors (no Python numbers: `compile` compiles this whole)."""
+        cfg = self.config
+        cond = self.model.encode(inputs, train=self.training)
+        t = time[:, None, None]
         x_t = t * noise + (1.0 - t) * target
         u = noise - target
-        v = self.model.velocity(x_t, time.to(target), cond)
+        v = self.model.velocity(x_t, time, cond)
         err = (v - u).square().mean(-1)
         vw = valid.to(err.dtype)
         flow_loss = (err * vw).sum() / vw.sum().clamp_min(1.0)
         loss = flow_loss
-        info: dict[str, float] = {"flow_loss": float(flow_loss.detach())}
+        terms: dict[str, Tensor] = {"flow_loss": flow_loss}
         if cfg.predict_transition:
-            label = self.processor.transition_target(batch)
             logit = cond.transition_logit
             if cfg.transition_loss == "bce":
                 bce = F.binary_cross_entropy_with_logits(logit, label, reduction="none")
@@ -422,21 +461,35 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
             else:
                 tr_loss = F.mse_loss(torch.sigmoid(logit), label)
             loss = loss + cfg.transition_loss_weight * tr_loss
-            info["transition_loss"] = float(tr_loss.detach())
-            info["transition_mae"] = float((torch.sigmoid(logit) - label).abs().mean().detach())
+            terms["transition_loss"] = tr_loss
+            terms["transition_mae"] = (torch.sigmoid(logit) - label).abs().mean()
         if cond.aux_loss is not None:
-            info["moe_aux_loss"] = float(cond.aux_loss.detach())
+            terms["moe_aux_loss"] = cond.aux_loss
             if cfg.cross_moe and cfg.moe_aux_loss_weight > 0:
                 loss = loss + cfg.moe_aux_loss_weight * cond.aux_loss
         if cond.gates is not None:
-            mean_gates = cond.gates.detach().mean(0)
-            for name, value in zip(GATE_NAMES, mean_gates.tolist()):
-                info[f"gate_{name}"] = value
+            terms["gates"] = cond.gates
         if cond.limoe_load is not None:
-            for i, value in enumerate(cond.limoe_load.detach().tolist()):
-                info[f"limoe_load_{i}"] = value
-        info["loss"] = float(loss.detach())
-        return loss, info
+            terms["limoe_load"] = cond.limoe_load
+        terms["loss"] = loss
+        return terms
+
+    @property
+    def _terms_fn(self):
+        return self.__dict__.get("_compiled_terms") or self._loss_terms
+
+    def compile_network(self, **options: Any) -> "ForceVLA2Policy":
+        """Run the training loss's network part (`_loss_terms`: encode, flow, heads) and the flow
+        steps of inference through `torch.compile(..., dynamic=False, **options)`; the
+        processor (tokenising, normalising) stays eager. One compile per input shape (the
+        first batch takes tens of seconds to minutes on a CPU). Returns self."""
+        self.__dict__["_compiled_terms"] = torch.compile(self._loss_terms, dynamic=False, **options)
+        self.__dict__["_compiled_velocity"] = torch.compile(self.model.velocity, dynamic=False, **options)
+        return self
+
+    @property
+    def _velocity_fn(self):
+        return self.__dict__.get("_compiled_velocity") or self.model.velocity
 
     # --- inference ------------------------------------------------------------------------
     @torch.no_grad()
@@ -477,7 +530,7 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         dt = -1.0 / steps
         for k in range(steps):
             t = torch.full((bsz,), 1.0 - k / steps, device=device)
-            x = x + dt * self.model.velocity(x, t, cond)
+            x = x + dt * self._velocity_fn(x, t, cond)
         out = self.processor.postprocess_actions(x)
         out.update(self._heads(cond, bsz, device))
         return out

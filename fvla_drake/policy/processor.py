@@ -90,6 +90,10 @@ class PolicyInputs:
     """[B, 6] normalised wrench, None when the variant has no force input."""
     force_history: Tensor | None
     """[B, vlm_force_tokens, 6] normalised wrench history (ACP), else None."""
+    text_all_valid: bool | None = None
+    """True when no text token of the batch is padding (the network then builds no attention
+    mask); None: read from `text_valid`. Known before the network runs, so that a compiled
+    network does not branch on tensor data."""
 
 
 def _require(batch: Mapping[str, Any], key: str, why: str) -> Any:
@@ -293,7 +297,7 @@ class PolicyProcessor(nn.Module):
             why = f"variant {cfg.variant!r} reads the time since the force prompt started"
             t_p = self._tensor(_require(batch, PROMPT_TIME_KEY, why), PROMPT_TIME_KEY, ()).reshape(bsz)
             state_in = torch.cat([state_in, self.prompt_time_features(t_p)], dim=-1)
-        return PolicyInputs(images, tokens, valid, state_in, force_norm, history)
+        return PolicyInputs(images, tokens, valid, state_in, force_norm, history, bool(valid.all()))
 
     # --- targets ------------------------------------------------------------------------------
     def prepare_targets(self, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor]:

@@ -1,0 +1,60 @@
+"""Helpers shared by the benchmark scripts: the CPU's name and the v1 checkout to time against.
+
+The scripts run as ``python benchmarks/NAME.py`` (this folder is then on sys.path).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def cpu_name() -> str:
+    """lscpu's model name (platform.processor() says only x86_64 on Linux)."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in out.splitlines():
+            key, _, val = line.partition(":")
+            if key.strip() == "Model name":
+                return val.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return platform.processor() or platform.machine()
+
+
+def default_baseline_dir() -> Path:
+    from fvla_drake.benchmark import V1_COMMIT
+    return REPO.parent / f"{REPO.name}-v1-{V1_COMMIT[:7]}"
+
+
+def ensure_baseline(path: Path | None, marker: str = "fvla_drake/data/generate.py") -> Path:
+    """The v1 checkout to time against: `path` if given (it must hold `marker`), else the
+    default folder, made with `git worktree add --detach` at V1_COMMIT when absent."""
+    from fvla_drake.benchmark import V1_COMMIT
+    if path is not None:
+        if not (path / marker).is_file():
+            raise SystemExit(f"--baseline-code {path}: no {marker} there; pass a checkout of commit "
+                             f"{V1_COMMIT} (git worktree add DIR {V1_COMMIT[:7]}) or --no-baseline")
+        return path
+    path = default_baseline_dir()
+    if (path / marker).is_file():
+        return path
+    proc = subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), V1_COMMIT],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"cannot make the v1 checkout {path} (git worktree add at {V1_COMMIT[:7]}): "
+                         f"{proc.stderr.strip()[-500:]}\npass --baseline-code DIR (a checkout of that "
+                         "commit) or --no-baseline")
+    return path
+
+
+def env_for(code: Path) -> dict:
+    """The environment of a subprocess that runs `code`'s fvla_drake."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(code)
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env
