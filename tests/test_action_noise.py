@@ -208,3 +208,42 @@ def test_a_sensed_contact_force_releases_the_offset(config):
     np.testing.assert_array_equal(light, free)                 # below the threshold: unchanged
     pushed, inp = run(moving, config, duration=8.0, wrench=[0.0, 3.0 * config.release_force_N, 0.0, 0, 0, 0])
     assert np.abs(pushed[:, :2] - inp[:, :2]).max() < 1e-9     # touching all along: never offset
+
+
+@pytest.mark.parametrize("config", [HELD, CFG], ids=["held", "ou"])
+def test_the_demonstrator_can_forbid_the_noise(config):
+    """The `perturbable` input: 1 changes nothing, 0 (a search through a medium) means no offset."""
+    def run_flag(flag):
+        b = DiagramBuilder()
+        src = b.AddSystem(ScriptedAction(moving))
+        noise = b.AddSystem(ActionNoise(config))
+        b.Connect(src.get_output_port(), noise.GetInputPort("action"))
+        b.ExportInput(noise.GetInputPort("perturbable"), "perturbable")
+        diagram = b.Build()
+        sim = Simulator(diagram)
+        diagram.get_input_port(0).FixValue(sim.get_mutable_context(), [flag])
+        nctx = noise.GetMyContextFromRoot(sim.get_context())
+        out = []
+        for k in range(1, 81):
+            sim.AdvanceTo(0.1 * k + 0.005)
+            out.append(np.array(noise.GetOutputPort("action").Eval(nctx)))
+        return np.array(out)
+    free, inp = run(moving, config, duration=8.0)
+    assert np.abs(free[:, :2] - inp[:, :2]).max() > 1e-3
+    np.testing.assert_array_equal(run_flag(1.0), free)
+    np.testing.assert_array_equal(run_flag(0.0), inp)
+
+
+def test_retrieve_plates_search_in_the_sand_is_not_perturbable():
+    """Only the approach in the air may be perturbed: a held offset in the sand shifts a sweep
+    lane past the plate (seed 900,001 failed that way, results/corrective_pilot)."""
+    from fvla_drake.tasks import get_task
+    from fvla_drake.tasks.retrieve_plate.expert import NominalGraspPlan, PlateSearchPlan
+
+    task = get_task("retrieve_plate")
+    params = task.sample(900001).params
+    first = PlateSearchPlan(task, params).first_phase().steps
+    assert first[0].perturbable and not any(s.perturbable for s in first[1:])
+    nominal = NominalGraspPlan(task, params).steps()
+    moves = [s for s in nominal[1:] if s.label not in ("open", "close")]      # gripper steps do not move
+    assert nominal[0].perturbable and moves and not any(s.perturbable for s in moves)

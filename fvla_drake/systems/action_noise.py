@@ -23,6 +23,8 @@ class ActionNoise(LeafSystem):
                  (6, N and Nm), gripper opening (1, m)], from the demonstrator)
     - contact_wrench (6: the F/T sensor's contact wrench in S, N and Nm; optional: unconnected,
                  no sensed contact)
+    - perturbable (1: the demonstrator's say, 1 = its current motion may be perturbed, 0 = not,
+                 e.g. a search through a medium; optional: unconnected, always 1)
     output_ports:
     - action    (14: the same, with p_WE[0:2] + offset (m); the other 12 values passed on)
     - offset    (2: the current offset, m, for logs and tests)
@@ -33,7 +35,7 @@ class ActionNoise(LeafSystem):
     plus the held offset (direct feedthrough). The offset is active while the action is a
     free-space transfer (no force axis: every |target force| below the controller's axis
     threshold; the commanded position moving horizontally at least `min_speed_m_s`; the gripper
-    command unchanged; the sensed contact force at most `release_force_N`). Mode "held" also counts a fast vertical move (a descent or a lift at
+    command unchanged; the sensed contact force at most `release_force_N`; the demonstrator's `perturbable` flag set). Mode "held" also counts a fast vertical move (a descent or a lift at
     `min_speed_m_s` or more, 3-D; the guarded approaches are slower) as a move, whose holds last
     at most `descent_hold_max_s`: a move's first step draws an offset (norm uniform in
     `hold_norm_range` x `sigma_m`, direction uniform) and a hold time; the offset stays constant
@@ -57,6 +59,7 @@ class ActionNoise(LeafSystem):
         self._force_threshold = float(force_threshold_N)
         self._in = self.DeclareVectorInputPort("action", 14)
         self._wrench = self.DeclareVectorInputPort("contact_wrench", 6)
+        self._perturbable = self.DeclareVectorInputPort("perturbable", 1)
         # [offset x, offset y, previous commanded p (3), previous gripper, have previous,
         #  hold time left (s), active at the previous step]
         self._state = self.DeclareDiscreteState(np.zeros(9))
@@ -90,6 +93,8 @@ class ActionNoise(LeafSystem):
         delta = x[:2]
         touching = self._wrench.HasValue(context) and \
             float(np.linalg.norm(np.asarray(self._wrench.Eval(context))[:3])) > c.release_force_N
+        if self._perturbable.HasValue(context) and float(self._perturbable.Eval(context)[0]) < 0.5:
+            touching = True                               # the demonstrator forbids it: as in contact
         active = bool(x[6] > 0 and c.sigma_m > 0 and not touching and self.active(action, x[2:5], x[5]))
         k = int(round(context.get_time() / self._dt))
         if c.mode == "ou":

@@ -265,6 +265,10 @@ class Step:
     subtask: int
     make: Callable[[Obs, "ExpertMemory"], Primitive]
     label: str = ""
+    perturbable: bool = True
+    """Whether data generation's action noise (`systems.action_noise`) may perturb this step's
+    motion: False for motions whose outcome depends on the exact path through a medium (the
+    sand search of retrieve_plate), where an offset changes what the demonstration finds."""
 
 
 @dataclass
@@ -299,6 +303,8 @@ class ExpertMemory:
     subtask_goal: np.ndarray | None = None
     found: Any = None
     """What a task's demonstrator has found so far (its own typed record; None for a fixed plan)."""
+    perturbable: bool = True
+    """The running step's `Step.perturbable`."""
 
 
 class _Decision(Primitive):
@@ -328,6 +334,7 @@ class ScriptedExpert(LeafSystem):
     - transition       (1: 1.0 at the step a subtask completes, else 0: drives the supervisor)
     - label            (10: [subtask goal p (3), q (4), n, m, dwell fraction]: for s_hat_t)
     - done             (1: 1 once the plan has finished)
+    - perturbable      (1: the running step's `Step.perturbable`, for the action noise)
     @endsystem
 
     Rate: an unrestricted periodic update at the action rate (10 Hz) with offset
@@ -349,7 +356,7 @@ class ScriptedExpert(LeafSystem):
         self._grip = self.DeclareVectorInputPort("gripper_opening", 1)
         self._poses = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
         pose0 = np.asarray(initial_pose, dtype=float)
-        out0 = np.concatenate([pose0, np.zeros(6), [initial_gripper], [0.0], pose0, [0.0, 1.0, 0.0], [0.0]])
+        out0 = np.concatenate([pose0, np.zeros(6), [initial_gripper], [0.0], pose0, [0.0, 1.0, 0.0], [0.0], [1.0]])
         self._out = self.DeclareDiscreteState(out0)
         self._memory = self.DeclareAbstractState(AbstractValue.Make(
             ExpertMemory(phase=phase, target=pose0.copy(), gripper=initial_gripper, found=found)))
@@ -360,6 +367,8 @@ class ScriptedExpert(LeafSystem):
         self.DeclareVectorOutputPort("label", 10, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[15:25]),
                                      {self.discrete_state_ticket(self._out)})
         self.DeclareVectorOutputPort("done", 1, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[25:26]),
+                                     {self.discrete_state_ticket(self._out)})
+        self.DeclareVectorOutputPort("perturbable", 1, lambda c, o: o.SetFromVector(c.get_discrete_state(self._out).get_value()[26:27]),
                                      {self.discrete_state_ticket(self._out)})
         self.DeclarePeriodicUnrestrictedUpdateEvent(self._dt, EXPERT_OFFSET_S, self._update)
 
@@ -405,6 +414,7 @@ class ScriptedExpert(LeafSystem):
                     mem.subtask_goal = None
                 mem.primitive = step.make(obs, mem)
                 mem.primitive.start(obs, mem.target)
+                mem.perturbable = step.perturbable
             command, finished = mem.primitive.step(obs, mem.target, self._dt)
             if finished:
                 finished_hold = finished_hold or isinstance(mem.primitive, PressHold)
@@ -452,6 +462,7 @@ class ScriptedExpert(LeafSystem):
         out[22:24] = sub.force_range_N
         out[24] = dwell
         out[25] = 1.0 if mem.done else 0.0
+        out[26] = 1.0 if mem.perturbable else 0.0
 
 
 class SurfacePath(Primitive):

@@ -238,6 +238,8 @@ def make_episode_sim(task_name: str, seed: int, policy: str | Any = "expert", pe
         noise = builder.AddNamedSystem("action_noise", ActionNoise(action_noise))
         builder.Connect(agent.GetOutputPort("action"), noise.GetInputPort("action"))
         builder.Connect(st.GetOutputPort("contact_wrench"), noise.GetInputPort("contact_wrench"))
+        if agent.HasOutputPort("perturbable"):
+            builder.Connect(agent.GetOutputPort("perturbable"), noise.GetInputPort("perturbable"))
         builder.Connect(noise.GetOutputPort("action"), interp.get_input_port())
     else:
         builder.Connect(agent.GetOutputPort("action"), interp.get_input_port())

@@ -253,9 +253,10 @@ class _PlanBase:
 
     def move(self, subtask: int, pose: np.ndarray, label: str, speed: float, tol: float, timeout_s: float,
              gripper: float | None = None, settle_s: float = 0.0) -> Step:
-        """A TimedMove step (see TimedMove)."""
+        """A TimedMove step (see TimedMove). Not perturbable: every move after the approach starts
+        in or at the sand, where a held offset shifts a lane and the search finds another plate."""
         return Step(subtask, lambda o, m: TimedMove(pose, timeout_s, speed=speed, tol=tol, gripper=gripper,
-                                                    settle_s=settle_s), label)
+                                                    settle_s=settle_s), label, perturbable=False)
 
     def approach(self, xy: np.ndarray, label: str) -> Step:
         c = self.cfg
@@ -352,7 +353,7 @@ class PlateSearchPlan(_PlanBase):
         c = self.cfg
         return Step(subtask, lambda o, m: SandProbe(direction, speed, max_travel, pose=pose, record=m.found,
                                                     settle_tol=c.probe_settle_tol_m, settle_s=c.probe_settle_s,
-                                                    **criteria), label)
+                                                    **criteria), label, perturbable=False)
 
     def lateral_probe(self, subtask: int, direction, speed: float, max_travel: float, label: str) -> Step:
         """Closed fingers swept at constant depth: contact beyond the learned sand drag."""
