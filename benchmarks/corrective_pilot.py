@@ -3,7 +3,7 @@
     python benchmarks/corrective_pilot.py --out results/corrective_pilot/run [--resume]
         [--episodes-per-task 20] [--sigma 0.012] [--share 0.5] [--train-steps 3000]
         [--noise-seeds 10] [--clean-seeds 3] [--grasp-trials 10] [--probe-episodes 6] [--workers 2] [--tiny]
-        [--stages noise,data,frames,train,eval]
+        [--stages noise,data,frames,train,eval,correction]
 
 Development seeds only (fvla_drake/seeds.py): demonstrations from DEV_DATA_SEED_START, the closed
 loop from DEV_SEED_START. Stages, each resumable (`--resume` skips what OUT already holds):
@@ -18,7 +18,9 @@ loop from DEV_SEED_START. Stages, each resumable (`--resume` skips what OUT alre
 2. `data`: `fvla_drake.data.generate` twice on the same seeds and budget (`--episodes-per-task`
    per task from DEV_DATA_SEED_START): OUT/data_clean (no noise) and OUT/data_corrective
    (`--action-noise SIGMA --corrective-share SHARE`). A third, OUT/data_probe, from the seeds
-   after both (`--probe-episodes` per task, clean), is the probe set of the image-swap check.
+   after both (`--probe-episodes` per task, clean), is the probe set of the image-swap check;
+   OUT/data_probe_corrective, the same probe seeds with every episode perturbed, that of the
+   correction check.
    `frames`: from both datasets' recorded frames, per episode, the largest horizontal |action
    dp| (clean target minus measured TCP) over the approach and the frames more than 5 mm off,
    by the episode's `corrective` flag (OUT/frames.json).
@@ -27,6 +29,10 @@ loop from DEV_SEED_START. Stages, each resumable (`--resume` skips what OUT alre
 4. `eval`: for each checkpoint, `benchmarks/grasp_check.py` (`--grasp-trials` trials from
    DEV_SEED_START: lifts, grasp xy error) and `benchmarks/visual_grounding.py` on OUT/data_probe
    (assemble_gears: swap slope and error per lead). OUT/eval_{clean,corrective}_{grasp,grounding}.json.
+5. `correction` (offline, no simulation): on OUT/data_probe_corrective's approach frames where the
+   arm is > 5 mm off a still clean target, each checkpoint's first predicted action against the
+   clean label: the gain of the correction (1: back by the whole offset, 0: ignored) and the
+   error, mm (`correction_check`). OUT/correction_{clean,corrective}.json.
 
 Logs of every command in OUT/logs/. Progress on stderr; the last stdout line is one JSON object
 (the two arms side by side, and the noise check's totals).
@@ -161,9 +167,12 @@ def stage_data(args, out: Path) -> None:
     arms = {"clean": ["--episodes-per-task", str(n), "--seed", str(DEV_DATA_SEED_START)],
             "corrective": ["--episodes-per-task", str(n), "--seed", str(DEV_DATA_SEED_START),
                            "--action-noise", str(args.sigma), "--corrective-share", str(args.share)],
-            "probe": ["--episodes-per-task", str(args.probe_episodes), "--seed", str(probe_seed)]}
+            "probe": ["--episodes-per-task", str(args.probe_episodes), "--seed", str(probe_seed)],
+            # the same probe scenes, every one perturbed: the frames the correction check reads
+            "probe_corrective": ["--episodes-per-task", str(args.probe_episodes), "--seed", str(probe_seed),
+                                 "--action-noise", str(args.sigma), "--corrective-share", "1.0"]}
     if args.probe_episodes == 0:
-        del arms["probe"]                                   # smoke runs: the clean set is probed
+        del arms["probe"], arms["probe_corrective"]         # smoke runs: the clean set is probed
     for arm, extra in arms.items():
         folder = out / f"data_{arm}"
         if (folder / "meta" / "fvla_checksums.json").exists():
@@ -226,6 +235,93 @@ def stage_eval(args, out: Path) -> dict:
             grounding.write_text(json.dumps(last_json(logf), indent=1) + "\n")
         res["grounding"] = json.loads(grounding.read_text())
         results[arm] = res
+    return results
+
+
+CORRECTION_OFF_MM = 5.0
+"""A probe frame is 'off' when the clean target stands still and the TCP is more than this far
+from it horizontally (mm): the states only perturbed demonstrations visit."""
+
+
+def correction_check(checkpoint: Path, folder: Path, threads: int, seed: int = 0) -> dict:
+    """Does a policy move back to where the demonstrator would be? On the perturbed probe
+    episodes' approach frames that are off a still target (`frame_mask`), one chunk per frame
+    (seeded flow noise); the first action's horizontal dp against the clean label's:
+    `gain` = (dp_pred . dp_label) / |dp_label|^2 (1: back by the whole offset, 0: ignores it),
+    `error_mm` = |dp_pred - dp_label|. Medians over the frames, with the frames' count."""
+    import torch
+
+    from fvla_drake.data.reader import LeRobotV3Dataset, collate_samples
+    from fvla_drake.policy import load_pretrained
+    torch.set_num_threads(threads)
+    policy = load_pretrained(checkpoint).eval()
+    ds = LeRobotV3Dataset(folder, chunk_size=policy.config.chunk_size, verify=False)
+    frames = [i for ep in frame_masks(ds) for i in ep]
+    obs_keys = None
+    gains, errors, labels = [], [], []
+    gen = torch.Generator().manual_seed(seed)
+    for k in range(0, len(frames), 16):
+        samples = [ds[i] for i in frames[k:k + 16]]
+        batch = collate_samples(samples)
+        obs_keys = obs_keys or [key for key in batch if key not in ("action", "action_is_pad", "transition")]
+        with torch.no_grad():
+            pred = policy.predict_action_chunk({key: batch[key] for key in obs_keys}, generator=gen)["action"]
+        dp_pred = pred[:, 0, :2].double().numpy()
+        dp_label = batch["action"][:, 0, :2].double().numpy()
+        norm2 = (dp_label ** 2).sum(1)
+        gains += list((dp_pred * dp_label).sum(1) / norm2)
+        errors += list(np.linalg.norm(dp_pred - dp_label, axis=1) * 1e3)
+        labels += list(np.sqrt(norm2) * 1e3)
+    if not frames:
+        return {"frames": 0}
+    return {"checkpoint": str(checkpoint), "data": str(folder), "frames": len(frames),
+            "label_mm_median": round(float(np.median(labels)), 2),
+            "gain_median": round(float(np.median(gains)), 3), "gain_p25": round(float(np.percentile(gains, 25)), 3),
+            "gain_p75": round(float(np.percentile(gains, 75)), 3),
+            "error_mm_median": round(float(np.median(errors)), 2)}
+
+
+def frame_masks(ds) -> list[list[int]]:
+    """Per episode, its approach frames (before the first target event) whose clean target stands
+    still horizontally while the TCP is more than CORRECTION_OFF_MM from it."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from visual_grounding import EVENTS
+
+    from fvla_drake.tasks.runner import CONTACT_FORCE_N
+    d = ds.data
+    out = []
+    for ep in ds.episodes:
+        lo, n = ep.from_index, ep.length
+        action = np.asarray(d["action"][lo:lo + n])
+        event = n
+        if ep.task_name in EVENTS:
+            if EVENTS[ep.task_name] == "grasp":
+                grip = action[:, 13]
+                hits = np.flatnonzero(grip < 0.5 * grip[0]) if grip[0] > 0 else np.array([], int)
+            else:
+                force = np.asarray(d["observation.force"][lo:lo + n])[:, :3]
+                hits = np.flatnonzero(np.linalg.norm(force, axis=1) > CONTACT_FORCE_N)
+            event = int(hits[0]) if hits.size else n
+        state = np.asarray(d["observation.state"][lo:lo + event])[:, :2]
+        target = state + action[:event, :2]
+        still = np.r_[False, np.linalg.norm(np.diff(target, axis=0), axis=1) / 0.1 < 0.01]
+        off = np.linalg.norm(action[:event, :2], axis=1) * 1e3 > CORRECTION_OFF_MM
+        out.append([lo + int(i) for i in np.flatnonzero(still & off)])
+    return out
+
+
+def stage_correction(args, out: Path) -> dict:
+    results = {}
+    folder = out / "data_probe_corrective"
+    if not (folder / "meta" / "fvla_checksums.json").exists():
+        raise SystemExit(f"error: {folder} is missing: run the data stage first (--stages data)")
+    for arm in ("clean", "corrective"):
+        path = out / f"correction_{arm}.json"
+        if not path.exists():
+            res = correction_check(checkpoint_of(out / f"train_{arm}"), folder, args.threads)
+            path.write_text(json.dumps(res, indent=1) + "\n")
+            log(f"correction {arm}: {res}")
+        results[arm] = json.loads(path.read_text())
     return results
 
 
@@ -319,7 +415,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     args.tasks = tuple(t for t in args.tasks.split(","))
     stages = args.stages.split(",")
-    bad = [s for s in stages if s not in ("noise", "data", "frames", "train", "eval")] + [t for t in args.tasks if t not in TASK_ORDER]
+    bad = [s for s in stages if s not in ("noise", "data", "frames", "train", "eval", "correction")] + [t for t in args.tasks if t not in TASK_ORDER]
     if bad or not (args.sigma > 0 and 0 <= args.share <= 1 and args.episodes_per_task >= 1):
         p.error(f"unknown stage/task {bad}" if bad else "--sigma must be > 0, --share in [0, 1], --episodes-per-task >= 1")
     out = args.out
@@ -345,6 +441,8 @@ def main(argv=None) -> int:
     if "eval" in stages:
         results = stage_eval(args, out)
         summary["arms"] = {arm: arm_figures(res) for arm, res in results.items()}
+    if "correction" in stages:
+        summary["correction"] = stage_correction(args, out)
     summary["wall_s"] = round(time.perf_counter() - t0, 1)
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps(summary))

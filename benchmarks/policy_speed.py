@@ -11,7 +11,7 @@ Targets (issue 4): <= 30 ms per chunk, <= 0.4 s per training step. Also: the tra
 floating-point operations (torch's FlopCounterMode: matmuls, convolutions and attention, forward
 and backward), this machine's measured fp32 matmul rate on the same threads, and the fraction of
 it the step reaches (issue 21). Levers to measure, off by default: `--compile` (torch.compile of
-the model), `--sdpa math|flash` (the attention kernel), `--channels-last` (the images' memory
+the network, `ForceVLA2Policy.compile_network`), `--sdpa math|flash` (the attention kernel), `--channels-last` (the images' memory
 layout for the convolutions). Prints a human-readable summary, then one JSON object on the
 last line naming the CPU (lscpu's model name).
 
@@ -89,6 +89,8 @@ def measure(args: argparse.Namespace, overrides: dict) -> dict:
     cfg = make_config(args.variant, **overrides)
     policy = build_policy(cfg, list(SYNTHETIC_PROMPTS))
     gen = torch.Generator().manual_seed(0)
+    if args.compile:
+        policy.compile_network()         # the network compiles at its first call (in the warm-up)
 
     policy.eval()
     obs = synthetic_batch(cfg, 1, gen)
@@ -107,11 +109,10 @@ def measure(args: argparse.Namespace, overrides: dict) -> dict:
         policy = policy.to(memory_format=torch.channels_last)
         batch = {k: (v.contiguous(memory_format=torch.channels_last) if torch.is_tensor(v) and v.dim() == 4 else v)
                  for k, v in batch.items()}
-    model = torch.compile(policy) if args.compile else policy
 
     def train_step():
         opt.zero_grad(set_to_none=True)
-        loss, _ = model(batch)
+        loss, _ = policy(batch)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm)
         opt.step()
@@ -121,6 +122,8 @@ def measure(args: argparse.Namespace, overrides: dict) -> dict:
         counter = FlopCounterMode(display=False)
         with counter:
             train_step()                                  # (also the compile, when asked: untimed)
+        if args.compile:
+            train_step()                                  # (eval -> train: the backward's compile)
         step_flops = counter.get_total_flops()
         step_times = []
         for i in range(args.warmup + args.train_repeats):
@@ -222,7 +225,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=30, help="timed chunk inferences")
     parser.add_argument("--train-repeats", type=int, default=10, help="timed training steps")
     parser.add_argument("--warmup", type=int, default=4, help="untimed runs first (page faults)")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the model (the compile is untimed)")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the network (ForceVLA2Policy.compile_network; the compile is untimed)")
     parser.add_argument("--sdpa", choices=("default", "math", "flash"), default="default",
                         help="the attention kernel (default: torch's choice)")
     parser.add_argument("--channels-last", action="store_true", help="images in channels-last memory layout")

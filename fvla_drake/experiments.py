@@ -157,8 +157,12 @@ the learned policy's own grasp errors (median 14 mm at the gear, results/diagnos
 gear's ~10 mm finger clearance; the demonstrator succeeded in 10 of 10 trials (two per task)
 and grasped the gear within 0.5 mm in 4 of 4 under it (benchmarks/grasp_check.py expert
 --action-noise 0.01)."""
-REFERENCE_GENERATION = {"tasks": "all", "episodes_per_task": 200, "seed": 0}
-"""The reference dataset's generation arguments (README), which the corrective one repeats."""
+REFERENCE_GENERATION = {"tasks": "all", "episodes_per_task": 200, "seed": 0,
+                        "action_noise": 0.012, "corrective_share": 0.5}
+"""The reference dataset's generation arguments (README; benchmark v2): half the episodes
+corrective, under the held 6-18 mm offsets (`--action-noise 0.012 --corrective-share 0.5`, the
+choice and its pilot in results/corrective_pilot/README.md). The corrective experiment repeats
+the tasks, episodes and seed."""
 DEV_GENERATION = {"tasks": "all", "episodes_per_task": 10, "seed": 500_000}
 """The development dataset's (`--dev-data`, for `fvla_drake.calibrate`; README): seeds 500,000+,
 apart from the training seeds and the evaluation seeds (1,000,000+)."""
@@ -237,6 +241,8 @@ class Sweep:
                "--workers", str(self.workers)]
         if which == "corrective":
             cmd += ["--action-noise", str(CORRECTIVE_NOISE_M)]
+        elif "action_noise" in g:
+            cmd += ["--action-noise", str(g["action_noise"]), "--corrective-share", str(g["corrective_share"])]
         cmd += self.backend_flags()
         cmd.append("--no-progress")
         if out.is_dir() and any(out.iterdir()):

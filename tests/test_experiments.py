@@ -336,7 +336,11 @@ def test_generate_data_makes_missing_datasets_first_and_only_when_asked(tmp_path
     assert [c[c.index("--out") + 1] for c in gens] == [str(tmp_path / "ds"), str(dev)]
     assert [c[c.index("--episodes-per-task") + 1] for c in gens] == ["200", "10"]
     assert [c[c.index("--seed") + 1] for c in gens] == ["0", "500000"]
-    assert not any("--action-noise" in c or "--resume" in c for c in gens)
+    assert not any("--resume" in c for c in gens)
+    # benchmark v2: the training set is half corrective, the development set clean
+    ref, dev_cmd = gens
+    assert ref[ref.index("--action-noise") + 1] == "0.012" and ref[ref.index("--corrective-share") + 1] == "0.5"
+    assert "--action-noise" not in dev_cmd
     assert "fvla_drake.train" in plan[2]
     # an interrupted generation resumes; a complete one is skipped
     (tmp_path / "ds" / "meta").mkdir(parents=True)
