@@ -68,6 +68,7 @@ from fvla_drake.data.lerobot_v3 import DatasetError
 from fvla_drake.data.reader import LeRobotV3Dataset
 from fvla_drake.policy.checkpoint import CheckpointError, read_config
 from fvla_drake.policy.configuration import PolicyConfig, make_config, tiny_config, VARIANTS
+from fvla_drake.policy.labels import MEASURED_FORCE_CHUNK_KEY
 from fvla_drake.policy.modeling import ForceVLA2Policy, build_policy, load_pretrained
 from fvla_drake.policy.normalize import (
     ACP_TARGET_KEY,
@@ -302,8 +303,10 @@ def dataset_stats(ds: LeRobotV3Dataset, config: PolicyConfig) -> Stats:
     stats: Stats = {STATE_KEY: meta[STATE_KEY], FORCE_KEY: meta[FORCE_KEY], ACTION_KEY: ds.action_chunk_stats()}
     if config.action_space == "acp":
         stride = max(1, math.ceil(len(ds) / ACP_STATS_MAX_CHUNKS))
-        chunks = [ds.action_chunk(i) for i in range(0, len(ds), stride)]
-        source = {ACTION_KEY: np.stack([a for a, _ in chunks]), ACTION_PAD_KEY: np.stack([p for _, p in chunks])}
+        starts = range(0, len(ds), stride)
+        chunks = [ds.action_chunk(i) for i in starts]
+        source = {ACTION_KEY: np.stack([a for a, _ in chunks]), ACTION_PAD_KEY: np.stack([p for _, p in chunks]),
+                  MEASURED_FORCE_CHUNK_KEY: np.stack([ds.measured_force_chunk(i) for i in starts])}
         stats[ACP_TARGET_KEY] = compute_stats(source, keys=(ACTION_KEY,), config=config)[ACP_TARGET_KEY]
     try:
         return validate_stats(stats)

@@ -309,6 +309,16 @@ def test_batched_fetch_gives_the_samples_one_by_one(reference):
     assert torch.equal(plain.__getitems__([4])[0]["observation.images.left"], plain[4]["observation.images.left"])
 
 
+def test_a_sample_carries_the_wrench_measured_along_its_chunk(dataset):
+    ep = dataset.episodes[0]
+    i = ep.from_index + ep.length - 3                       # the chunk runs past the episode's end
+    got = dataset[i]["measured_force_chunk"].numpy()
+    force = np.asarray(dataset.data["observation.force"])
+    assert got.shape == (CHUNK_SIZE, 6)
+    np.testing.assert_array_equal(got[:3], force[i:i + 3])
+    np.testing.assert_array_equal(got[3:], np.repeat(force[i + 2:i + 3], CHUNK_SIZE - 3, axis=0))
+
+
 def test_action_chunk_stats_cover_valid_steps(dataset):
     s = dataset.action_chunk_stats()
     n_valid = sum(sum(min(CHUNK_SIZE, e.length - t) for t in range(e.length)) for e in dataset.episodes)

@@ -108,7 +108,20 @@ def test_acp_targets_and_command():
     np.testing.assert_allclose(targets[1, 7:11], [0.0, 0.0, 0.0, 5000.0])  # free space: k_max, no offset
     assert targets[1, 11] == pytest.approx(0.05)
 
-    np.testing.assert_array_equal(acp_labels_from_batch({"action": action[None]}, cfg)[0], targets)
+    # ACP learns from the measured wrench: the same numbers when it equals the command ...
+    np.testing.assert_array_equal(acp_labels_from_batch({"action": action[None], "measured_force_chunk":
+                                                         action[None, :, 7:13]}, cfg)[0], targets)
+    # ... and the measured one when they differ (the command asked 10 N, the sensor read 4 N)
+    measured = action[:, 7:13].copy()
+    measured[0, 2] = -4.0
+    got = acp_labels_from_batch({"action": action[None], "measured_force_chunk": measured[None]}, cfg)[0]
+    k = acp_stiffness_label(4.0, cfg.acp_k_min, cfg.acp_k_max, cfg.acp_f_low, cfg.acp_f_high)
+    np.testing.assert_allclose(got[0, 7:11], [0.0, 0.0, 4.0 / k, k])
+    with pytest.raises(KeyError, match="measured_force_chunk"):
+        acp_labels_from_batch({"action": action[None]}, cfg)
+    with pytest.raises(ValueError, match="measured_force"):
+        acp_targets_from_actions(action, cfg.acp_k_min, cfg.acp_k_max, cfg.acp_f_low, cfg.acp_f_high,
+                                 measured_force=np.zeros((3, 6)))
 
     state = np.concatenate([[0.4, 0.0, 0.2], TOOL_DOWN, [0.08]])
     cmd = acp_command(targets, state)

@@ -152,6 +152,7 @@ class LeRobotV3Dataset(Dataset):
     | observation.prompt_time | [] | float32 (s since the current force prompt started) |
     | action | [H_chunk, 14] | float32, relative to the state at t |
     | action_is_pad | [H_chunk] | bool |
+    | measured_force_chunk | [H_chunk, 6] | float32 (N, Nm): observation.force at the chunk's frames (the last frame repeated past the episode's end): a label (ACP's), never a policy input |
     | transition | [] | float32 |
     | subtask_index, episode_index, frame_index, index, task_index | [] | int64 |
     | timestamp | [] | float32 (s) |
@@ -622,6 +623,14 @@ class LeRobotV3Dataset(Dataset):
                                      self.data["observation.state"][index])
         return act, pad
 
+    def measured_force_chunk(self, index: int) -> np.ndarray:
+        """observation.force [H, 6] at the frames of the chunk starting at `index` (the episode's
+        last frame repeated past its end, as `action_chunk` pads)."""
+        ep = self.episode_of(index)
+        start, T = int(self._ep_from[ep]), int(self._ep_len[ep])
+        rows = start + np.minimum(index - start + np.arange(self.chunk_size), T - 1)
+        return np.asarray(self.data["observation.force"][rows], dtype=np.float32)
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         index = int(index)
         if not 0 <= index < self.num_frames:
@@ -643,6 +652,7 @@ class LeRobotV3Dataset(Dataset):
             "subtask_index": torch.tensor(int(d["subtask_index"][index]), dtype=torch.int64),
             "action": torch.from_numpy(action),
             "action_is_pad": torch.from_numpy(pad),
+            "measured_force_chunk": torch.from_numpy(self.measured_force_chunk(index)),
             "transition": torch.tensor(float(d["transition"][index]), dtype=torch.float32),
             "episode_index": torch.tensor(ep, dtype=torch.int64),
             "frame_index": torch.tensor(int(d["frame_index"][index]), dtype=torch.int64),

@@ -261,13 +261,16 @@ def acp_stiffness_label(
 
 
 def acp_targets_from_actions(
-    action: ArrayLike, k_min: float, k_max: float, f_low: float, f_high: float
+    action: ArrayLike, k_min: float, k_max: float, f_low: float, f_high: float,
+    measured_force: ArrayLike | None = None,
 ) -> np.ndarray:
     """ACP's per-step target [ref dp (7); offset p_S (3, m); stiffness (1, N/m); gripper (1, m)].
 
-    The action chunk of the data contract [..., 14] = [dp (7); f (6); gripper (1)] carries the
-    recorded contact wrench f of every step, in S, in the sensor's convention (the wrench that
-    the tool exerts on the sensor). ACP's labels per step:
+    ACP learns from the wrench the demonstration *measured*: `measured_force` [..., 6] (or
+    [..., 3]) is the F/T sensor's contact wrench at each step of the chunk, in S, in the
+    sensor's convention (the wrench that the tool exerts on the sensor); None reads the action's
+    commanded wrench (action[..., 7:10]) in its place, as the code before the measured one did.
+    ACP's labels per step:
 
     - reference pose = the recorded motion dp (relative to the chunk's first state);
     - stiffness k from |f[0:3]| (`acp_stiffness_label`);
@@ -280,7 +283,9 @@ def acp_targets_from_actions(
         [..., 12] float64 (ACP_ACTION_DIM).
     """
     a = np.asarray(action, dtype=np.float64)
-    force_S = a[..., 7:10]
+    force_S = a[..., 7:10] if measured_force is None else np.asarray(measured_force, dtype=np.float64)[..., 0:3]
+    if force_S.shape != a[..., 7:10].shape:
+        raise ValueError(f"measured_force must be [..., H, 6] like the action chunk {a.shape}, got {np.shape(measured_force)}")
     k = acp_stiffness_label(np.linalg.norm(force_S, axis=-1), k_min, k_max, f_low, f_high)
     offset_S = -force_S / k[..., None]
     out = np.concatenate([a[..., 0:7], offset_S, k[..., None], a[..., 13:14]], axis=-1)
@@ -288,17 +293,30 @@ def acp_targets_from_actions(
     return out
 
 
+MEASURED_FORCE_CHUNK_KEY = "measured_force_chunk"
+"""A batch's measured contact wrench at every step of the action chunk, [B, H, 6] (the reader's
+`measured_force_chunk`): ACP's labels; no policy reads it as an input."""
+
+
 def acp_labels_from_batch(batch: Any, config: Any) -> np.ndarray:
-    """ACP's targets [B, H, 12] of a batch of the data contract (its ``action`` [B, H, 14]
-    carries the recorded contact wrench of every step), with the stiffness rule of `config`
-    (a PolicyConfig: acp_k_min, acp_k_max, acp_f_low, acp_f_high). Accepts arrays or CPU
-    tensors."""
+    """ACP's targets [B, H, 12] of a batch of the data contract: the ``action`` chunk [B, H, 14]
+    and the wrench measured at its steps, ``measured_force_chunk`` [B, H, 6], with the stiffness
+    rule of `config` (a PolicyConfig: acp_k_min, acp_k_max, acp_f_low, acp_f_high). Accepts
+    arrays or CPU tensors.
+
+    Raises:
+        KeyError: the batch has no ``measured_force_chunk`` (the dataset reader adds it).
+    """
+    if MEASURED_FORCE_CHUNK_KEY not in batch:
+        raise KeyError(f"ACP's labels need the batch's {MEASURED_FORCE_CHUNK_KEY!r} [B, H, 6] (the wrench measured at "
+                       "each step of the chunk; fvla_drake.data.LeRobotV3Dataset's samples carry it)")
     return acp_targets_from_actions(
         np.asarray(batch["action"], dtype=np.float64),
         config.acp_k_min,
         config.acp_k_max,
         config.acp_f_low,
         config.acp_f_high,
+        measured_force=np.asarray(batch[MEASURED_FORCE_CHUNK_KEY], dtype=np.float64),
     )
 
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from fvla_drake.config import FORCE_SCALE
 from fvla_drake.policy.configuration import PolicyConfig
-from fvla_drake.policy.labels import acp_targets_from_actions
+from fvla_drake.policy.labels import MEASURED_FORCE_CHUNK_KEY, acp_targets_from_actions
 
 STATS_FORMAT_VERSION = 1
 STATE_KEY = "observation.state"
@@ -105,12 +105,15 @@ def compute_stats(
     keys = tuple(keys)
     cfg = config or PolicyConfig()
     collected: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    measured: list[np.ndarray] = []       # the wrench measured along the chunks: ACP's labels
     if isinstance(source, Mapping):
         for key in keys:
             if key not in source:
                 continue
             if key == ACTION_KEY:
                 collected[key].append(_valid_action_rows(source[key], source.get(ACTION_PAD_KEY)))
+                if MEASURED_FORCE_CHUNK_KEY in source:
+                    measured.append(_valid_action_rows(source[MEASURED_FORCE_CHUNK_KEY], source.get(ACTION_PAD_KEY)))
             else:
                 collected[key].append(_rows(source[key], key))
     else:
@@ -124,6 +127,8 @@ def compute_stats(
                     continue
                 if key == ACTION_KEY:
                     collected[key].append(_valid_action_rows(item[key], item.get(ACTION_PAD_KEY)))
+                    if MEASURED_FORCE_CHUNK_KEY in item:
+                        measured.append(_valid_action_rows(item[MEASURED_FORCE_CHUNK_KEY], item.get(ACTION_PAD_KEY)))
                 else:
                     collected[key].append(_rows(item[key], key))
     stats: Stats = {}
@@ -131,12 +136,20 @@ def compute_stats(
         if parts:
             stats[key] = summarize(np.concatenate(parts, axis=0))
     if ACTION_KEY in collected and collected[ACTION_KEY]:
+        actions = np.concatenate(collected[ACTION_KEY], axis=0)
+        force = None
+        if measured:
+            force = np.concatenate(measured, axis=0)
+            if len(measured) != len(collected[ACTION_KEY]) or force.shape[0] != actions.shape[0]:
+                raise ValueError(f"stats: {MEASURED_FORCE_CHUNK_KEY!r} must come with every action chunk, "
+                                 f"got {force.shape[0]} rows for {actions.shape[0]}")
         acp = acp_targets_from_actions(
-            np.concatenate(collected[ACTION_KEY], axis=0),
+            actions,
             cfg.acp_k_min,
             cfg.acp_k_max,
             cfg.acp_f_low,
             cfg.acp_f_high,
+            measured_force=force,
         )
         stats[ACP_TARGET_KEY] = summarize(acp)
     if not stats:

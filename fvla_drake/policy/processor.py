@@ -42,7 +42,7 @@ from torch import Tensor, nn
 
 from fvla_drake.config import GRIPPER_MAX_OPENING_M
 from fvla_drake.policy.configuration import ACP_ACTION_DIM, ACTION_FORCE, PolicyConfig
-from fvla_drake.policy.labels import acp_labels_from_batch
+from fvla_drake.policy.labels import MEASURED_FORCE_CHUNK_KEY, acp_labels_from_batch
 from fvla_drake.policy.normalize import (
     ACP_TARGET_KEY,
     ACTION_KEY,
@@ -305,8 +305,12 @@ class PolicyProcessor(nn.Module):
         cfg = self.config
         action = self._tensor(_require(batch, ACTION_KEY, "training needs"), ACTION_KEY, (cfg.chunk_size, cfg.action_dim))
         if cfg.action_space == "acp":
+            why = "ACP's labels are the wrench measured at each step of the chunk"
+            measured = self._tensor(_require(batch, MEASURED_FORCE_CHUNK_KEY, why), MEASURED_FORCE_CHUNK_KEY,
+                                    (cfg.chunk_size, cfg.force_dim))
             target = torch.as_tensor(
-                acp_labels_from_batch({ACTION_KEY: action.cpu().numpy()}, cfg), dtype=torch.float32, device=self.device
+                acp_labels_from_batch({ACTION_KEY: action.cpu().numpy(), MEASURED_FORCE_CHUNK_KEY: measured.cpu().numpy()},
+                                      cfg), dtype=torch.float32, device=self.device
             )
         else:
             target = action[..., list(cfg.action_indices)]

@@ -70,6 +70,8 @@ def synthetic_batch(config: PolicyConfig, batch_size: int, generator: torch.Gene
     batch["action_is_pad"] = torch.zeros(b, h, dtype=torch.bool)
     batch["transition"] = torch.rand(b, generator=generator)
     batch["observation.prompt_time"] = 8.0 * torch.rand(b, generator=generator)
+    # the wrench measured along the chunk (ACP's labels): the commanded one plus sensor-like noise
+    batch["measured_force_chunk"] = batch["action"][..., 7:13] + 0.5 * torch.randn(b, h, config.force_dim, generator=generator)
     return batch
 
 
