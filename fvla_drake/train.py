@@ -169,6 +169,9 @@ class TrainConfig:
     frame_cache: str = "memmap"
     cache_dir: Path | None = None
     progress: bool = True
+    vision_init: Path | None = None
+    """A pretrained front end (`fvla_drake.policy.pretrain`'s OUT) to start the encoder from, in a
+    fresh run (a resumed one has its weights)."""
     compile: bool = False
     """Run the network through `torch.compile` (`ForceVLA2Policy.compile_network`): the first
     step compiles (about a minute or two on the CPU); numerically close to eager, not bit-equal."""
@@ -178,6 +181,8 @@ class TrainConfig:
         self.out = Path(self.out)
         if self.cache_dir is not None:
             self.cache_dir = Path(self.cache_dir)
+        if self.vision_init is not None:
+            self.vision_init = Path(self.vision_init)
         if self.variant not in VARIANTS:
             raise TrainingError(f"unknown --config {self.variant!r}; known: {', '.join(sorted(VARIANTS))}")
         checks = [
@@ -386,7 +391,14 @@ def _reduce_means(window: _Window, info: DistInfo, device: torch.device) -> dict
 def _build_fresh(cfg: TrainConfig, ds: LeRobotV3Dataset, wanted: PolicyConfig) -> ForceVLA2Policy:
     torch.manual_seed(cfg.seed)
     stats = dataset_stats(ds, wanted)
-    return build_policy(wanted, prompts=dataset_prompts(ds), stats=stats)
+    policy = build_policy(wanted, prompts=dataset_prompts(ds), stats=stats)
+    if cfg.vision_init is not None:
+        from fvla_drake.policy.pretrain import PretrainError, load_front_end
+        try:
+            load_front_end(policy, cfg.vision_init)
+        except PretrainError as exc:
+            raise TrainingError(str(exc)) from None
+    return policy
 
 
 class TrainingInterrupted(Exception):
@@ -759,6 +771,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", type=Path, default=None, help="memmap cache folder (default DATA/.cache/frames)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="log lines instead of a progress bar")
     p.add_argument("--compile", action="store_true", help="torch.compile the network (the first step compiles)")
+    p.add_argument("--vision-init", type=Path, default=None, metavar="DIR",
+                   help="start the encoder from a pretrained front end (python -m fvla_drake.policy.pretrain's --out); "
+                        "--set vision_frozen=true keeps it fixed")
     return p
 
 
@@ -770,6 +785,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         num_workers=args.num_workers, device=args.device, threads=args.threads, resume=args.resume,
         stop_after=args.stop_after, tiny=args.tiny, overrides=dict(args.overrides), augment=args.augment,
         frame_cache=args.frame_cache, cache_dir=args.cache_dir, progress=args.progress, compile=args.compile,
+        vision_init=args.vision_init,
     )
 
 

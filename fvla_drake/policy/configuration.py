@@ -160,6 +160,9 @@ class PolicyConfig:
     each a token of its position and descriptor (`layers.KeypointVisionEncoder`)."""
     vision_keypoints: int = 16
     """Keypoints (= tokens) per view with ``vision_readout="keypoints"``."""
+    vision_frozen: bool = False
+    """Keep the conv encoder's weights fixed in training (a front end pretrained with
+    `fvla_drake.policy.pretrain`, loaded by `fvla_drake.train --vision-init`)."""
     vlm_width: int = 128
     """D_model of the VLM expert and of the multimodal encoder / MoE tokens."""
     vlm_depth: int = 4
@@ -475,6 +478,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "moe_phase_gate": False,
     "vision_readout": "grid",
     "gelu_approximate": "tanh",
+    "vision_frozen": False,
     "vision_keypoints": 16,
 }
 """Fields added after CONFIG_FORMAT_VERSION 1 was first written, with the value that an older
