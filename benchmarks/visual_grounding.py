@@ -1,7 +1,7 @@
 """Does a checkpoint find its target in the images? An image-swap probe on recorded demonstrations.
 
     python benchmarks/visual_grounding.py [CHECKPOINT] [--task assemble_gears] [--data data/forcevla2_dev]
-        [--leads 25,20,10] [--threads 1] [--probe-data DIR]
+        [--leads 25,20,10] [--threads 1] [--probe-data DIR [--probe-test DIR]]
 
 Each task's first target is a place drawn per seed and seen by the three cameras: assemble_gears
 grasps the gear (the event: the gripper closes, the TCP over the gear's centre; the gear drawn in
@@ -27,7 +27,9 @@ With `--probe-data DIR` (e.g. the training set, 200 episodes per task) it also a
 target's position is in the visual features at all: a ridge regression, 5-fold cross-validated
 over episodes, from the first frame's features (the arm at its start pose) to the event position, for the CNN's tokens of all views, of the static views, of the wrist view,
 and for the VLM's visual outputs; `predict_the_mean_mm` is the error of guessing the average
-position. Prints one line per lead (and per feature set), then one JSON object.
+position. With `--probe-test DIR` (other scenes, e.g. the development set) the ridge fit on all of
+`--probe-data` is also tested there (`*_test_mm`): the figure that says whether the features
+generalise to scenes the encoder and the probe never saw. Prints one line per lead (and per feature set), then one JSON object.
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--probe-data", type=Path, default=None, help="dataset for the linear feature probe")
+    p.add_argument("--probe-test", type=Path, default=None,
+                   help="held-out scenes: the probe fit on all of --probe-data is also tested on these (`*_test_mm`)")
     args = p.parse_args(argv)
     try:
         leads = [int(x) for x in args.leads.split(",")]
@@ -119,7 +123,13 @@ def main(argv: list[str] | None = None) -> int:
         grasps = target_events(probe_ds, args.task)
         if len(grasps) < 10:
             p.error(f"{args.probe_data}: the feature probe needs at least 10 {args.task} episodes, found {len(grasps)}")
-        result["feature_probe"] = feature_probe(policy, probe_ds, grasps)
+        test = None
+        if args.probe_test is not None:
+            test_ds = LeRobotV3Dataset(args.probe_test, chunk_size=horizon, verify=False)
+            test = (test_ds, target_events(test_ds, args.task))
+            if not test[1]:
+                p.error(f"{args.probe_test}: no {args.task} episode with a {EVENTS[args.task]} to test the probe on")
+        result["feature_probe"] = feature_probe(policy, probe_ds, grasps, test=test)
         for name, mm in result["feature_probe"].items():
             print(f"feature probe {name}: {mm} mm", flush=True)
     print(json.dumps(result))
@@ -156,12 +166,12 @@ RIDGE_LAMBDAS = (1e1, 1e2, 1e3, 1e4, 1e5)
 """Ridge penalties tried (on standardised features); the best cross-validated one is reported."""
 
 
-def feature_probe(policy, ds, grasps, folds: int = 5, batch: int = 25) -> dict:
-    """Median cross-validated error (mm) of a ridge regression from first-frame features to the event position."""
+def first_frame_features(policy, ds, grasps, batch: int = 25) -> dict[str, np.ndarray]:
+    """The first frame's features of each episode in `grasps`: the CNN's tokens of all views, of
+    the static views, of the wrist view, and the VLM's visual outputs, [episodes, features] each."""
     import torch
 
     from fvla_drake.data.reader import collate_samples
-    y = np.array([g for *_, g in grasps])
     feats: dict[str, list] = {"cnn_all_views": [], "cnn_static_views": [], "cnn_wrist_view": [], "vlm_visual": []}
     names = list(policy.config.camera_names)
     wrist = [i for i, n in enumerate(names) if n == "wrist"]
@@ -177,24 +187,46 @@ def feature_probe(policy, ds, grasps, folds: int = 5, batch: int = 25) -> dict:
         feats["cnn_static_views"].append(z[:, static].flatten(1).numpy())
         feats["cnn_wrist_view"].append(z[:, wrist].flatten(1).numpy())
         feats["vlm_visual"].append(e[:, : v * z.shape[2]].flatten(1).numpy())
+    return {name: np.concatenate(parts) for name, parts in feats.items()}
+
+
+def feature_probe(policy, ds, grasps, folds: int = 5, batch: int = 25, test=None) -> dict:
+    """Median cross-validated error (mm) of a ridge regression from first-frame features to the
+    event position (`NAME_mm`, folds over `ds`'s episodes). With `test` = (dataset, its events),
+    also the error on those held-out scenes of the ridge fit on all of `ds` with the penalty the
+    cross-validation chose (`NAME_test_mm`, and `predict_the_mean_test_mm`)."""
+    y = np.array([g for *_, g in grasps])
+    feats = first_frame_features(policy, ds, grasps, batch)
+    test_feats = y_test = None
+    if test is not None:
+        test_feats = first_frame_features(policy, test[0], test[1], batch)
+        y_test = np.array([g for *_, g in test[1]])
     perm = np.random.default_rng(0).permutation(len(y))
     splits = np.array_split(perm, folds)
     out = {"predict_the_mean_mm": round(float(np.median(np.linalg.norm(y - y.mean(0), axis=1))) * 1e3, 1)}
-    for name, parts in feats.items():
-        x = np.concatenate(parts)
+    if y_test is not None:
+        out["predict_the_mean_test_mm"] = round(float(np.median(np.linalg.norm(y_test - y.mean(0), axis=1))) * 1e3, 1)
+    for name, x in feats.items():
         if x.shape[1] == 0:
             continue
-        x = (x - x.mean(0)) / (x.std(0) + 1e-6)
-        best = np.inf
+        mean, std = x.mean(0), x.std(0) + 1e-6
+        x = (x - mean) / std
+        best, best_lam = np.inf, RIDGE_LAMBDAS[0]
         for lam in RIDGE_LAMBDAS:
             err = []
-            for test in splits:
-                train = np.setdiff1d(perm, test)
+            for held in splits:
+                train = np.setdiff1d(perm, held)
                 mu = y[train].mean(0)
                 alpha = np.linalg.solve(x[train] @ x[train].T + lam * np.eye(len(train)), y[train] - mu)  # dual ridge
-                err += list(np.linalg.norm(x[test] @ (x[train].T @ alpha) + mu - y[test], axis=1))
-            best = min(best, float(np.median(err)))
+                err += list(np.linalg.norm(x[held] @ (x[train].T @ alpha) + mu - y[held], axis=1))
+            if float(np.median(err)) < best:
+                best, best_lam = float(np.median(err)), lam
         out[name + "_mm"] = round(best * 1e3, 1)
+        if test_feats is not None:
+            xt = (test_feats[name] - mean) / std
+            mu = y.mean(0)
+            alpha = np.linalg.solve(x @ x.T + best_lam * np.eye(len(y)), y - mu)
+            out[name + "_test_mm"] = round(float(np.median(np.linalg.norm(xt @ (x.T @ alpha) + mu - y_test, axis=1))) * 1e3, 1)
     return out
 
 

@@ -44,6 +44,23 @@ def test_probe_reports_each_lead(checkpoint_and_data, capsys):
         assert row["travel_mm"] >= 0 and isinstance(row["swap_slope"], float)
 
 
+def test_the_feature_probe_can_be_tested_on_held_out_scenes(checkpoint_and_data, capsys):
+    import numpy as np
+
+    from fvla_drake.data.reader import LeRobotV3Dataset
+    from fvla_drake.policy import load_pretrained
+    ckpt, data = checkpoint_and_data
+    assert vg.main([str(ckpt), "--data", str(data), "--leads", "2", "--probe-data", str(data),
+                    "--probe-test", str(data)]) == 0
+    probe = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["feature_probe"]
+    assert {"cnn_all_views_test_mm", "vlm_visual_test_mm", "predict_the_mean_test_mm"} <= set(probe)
+    # the held-out figure is the ridge's error on those scenes: here the training scenes, so at most the CV's
+    assert probe["cnn_all_views_test_mm"] <= probe["cnn_all_views_mm"] + 1e-9
+    ds = LeRobotV3Dataset(data, verify=False)
+    feats = vg.first_frame_features(load_pretrained(ckpt).eval(), ds, vg.target_events(ds, "assemble_gears"))
+    assert feats["cnn_all_views"].shape[0] == 10 and np.isfinite(feats["cnn_all_views"]).all()
+
+
 def test_contact_tasks_probe_the_first_touch(tmp_path, capsys):
     writer = LeRobotV3Writer(tmp_path / "ds", DatasetSpec(image_shape=IMAGE))
     for i in range(2):         # synthetic episodes press with 12-20 N in their middle phase
