@@ -238,6 +238,26 @@ def stage_eval(args, out: Path) -> dict:
     return results
 
 
+def approach_end(ep, d) -> int:
+    """The episode's approach: its frames before the task's first target event (the gear's
+    grasp: the gripper closing; a contact task's first touch), as an index within the episode
+    (its length when the task has no such event or it never comes)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from visual_grounding import EVENTS
+
+    from fvla_drake.tasks.runner import CONTACT_FORCE_N
+    lo, n = ep.from_index, ep.length
+    if ep.task_name not in EVENTS:
+        return n
+    if EVENTS[ep.task_name] == "grasp":
+        grip = np.asarray(d["action"][lo:lo + n])[:, 13]
+        hits = np.flatnonzero(grip < 0.5 * grip[0]) if grip[0] > 0 else np.array([], int)
+    else:
+        force = np.asarray(d["observation.force"][lo:lo + n])[:, :3]
+        hits = np.flatnonzero(np.linalg.norm(force, axis=1) > CONTACT_FORCE_N)
+    return int(hits[0]) if hits.size else n
+
+
 CORRECTION_OFF_MM = 5.0
 """A probe frame is 'off' when the clean target stands still and the TCP is more than this far
 from it horizontally (mm): the states only perturbed demonstrations visit."""
@@ -284,24 +304,12 @@ def correction_check(checkpoint: Path, folder: Path, threads: int, seed: int = 0
 def frame_masks(ds) -> list[list[int]]:
     """Per episode, its approach frames (before the first target event) whose clean target stands
     still horizontally while the TCP is more than CORRECTION_OFF_MM from it."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from visual_grounding import EVENTS
-
-    from fvla_drake.tasks.runner import CONTACT_FORCE_N
     d = ds.data
     out = []
     for ep in ds.episodes:
         lo, n = ep.from_index, ep.length
         action = np.asarray(d["action"][lo:lo + n])
-        event = n
-        if ep.task_name in EVENTS:
-            if EVENTS[ep.task_name] == "grasp":
-                grip = action[:, 13]
-                hits = np.flatnonzero(grip < 0.5 * grip[0]) if grip[0] > 0 else np.array([], int)
-            else:
-                force = np.asarray(d["observation.force"][lo:lo + n])[:, :3]
-                hits = np.flatnonzero(np.linalg.norm(force, axis=1) > CONTACT_FORCE_N)
-            event = int(hits[0]) if hits.size else n
+        event = approach_end(ep, d)
         state = np.asarray(d["observation.state"][lo:lo + event])[:, :2]
         target = state + action[:event, :2]
         still = np.r_[False, np.linalg.norm(np.diff(target, axis=0), axis=1) / 0.1 < 0.01]
@@ -330,26 +338,14 @@ def frame_corrections(folder: Path) -> dict:
     clean target minus the measured TCP, mm) over the approach (the frames before the task's first
     target event: the gear's grasp, the first contact), and how many approach frames are more than
     5 mm off, split by the episode's `corrective` flag."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from visual_grounding import EVENTS
-
     from fvla_drake.data.reader import LeRobotV3Dataset
-    from fvla_drake.tasks.runner import CONTACT_FORCE_N
     ds = LeRobotV3Dataset(folder, chunk_size=30, verify=False)
     d = ds.data
     rows = []
     for ep in ds.episodes:
         lo, n = ep.from_index, ep.length
         action = np.asarray(d["action"][lo:lo + n])
-        event = n
-        if ep.task_name in EVENTS:
-            if EVENTS[ep.task_name] == "grasp":
-                grip = action[:, 13]
-                hits = np.flatnonzero(grip < 0.5 * grip[0]) if grip[0] > 0 else np.array([], int)
-            else:
-                force = np.asarray(d["observation.force"][lo:lo + n])[:, :3]
-                hits = np.flatnonzero(np.linalg.norm(force, axis=1) > CONTACT_FORCE_N)
-            event = int(hits[0]) if hits.size else n
+        event = approach_end(ep, d)
         dp = np.linalg.norm(action[:event, :2], axis=1) * 1e3
         # the commanded target (state + dp) standing still horizontally: descents and settles, where
         # a clean demonstration's tracking lag is ~0 and dp is the arm being off its target

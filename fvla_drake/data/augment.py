@@ -72,18 +72,10 @@ class ImageAugmentation:
                            or sum(k.startswith("observation.images.") and k.removeprefix("observation.images.")
                                   in self.cameras for k in s) != len(keys) for s in samples):
             return None
-        s_ = self.crop_fraction
-        layout: list[tuple[str, list[tuple[str, float, float]]]] = []
-        for cam, key in keys:
-            H, W = first[key].shape[-2:]
-            ranges = []
-            if cam not in self.wrist_cameras:
-                ranges += [("theta", -self.max_rotation_deg, self.max_rotation_deg),
-                           ("cx", -(1 - s_) * W / 2, (1 - s_) * W / 2), ("cy", -(1 - s_) * H / 2, (1 - s_) * H / 2)]
-            ranges += [("brightness", max(0.0, 1 - self.brightness), 1 + self.brightness),
-                       ("contrast", max(0.0, 1 - self.contrast), 1 + self.contrast),
-                       ("saturation", max(0.0, 1 - self.saturation), 1 + self.saturation)]
-            layout.append((cam, ranges))
+        layout = [(cam, parameter_ranges(tuple(first[key].shape[-2:]), geometric=cam not in self.wrist_cameras,
+                                         crop_fraction=self.crop_fraction, max_rotation_deg=self.max_rotation_deg,
+                                         brightness=self.brightness, contrast=self.contrast,
+                                         saturation=self.saturation)) for cam, key in keys]
         columns = sum(len(r) for _, r in layout)
         u = torch.stack([torch.rand(columns, generator=g) for g in generators])        # [N, columns]
         drawn: dict[str, dict[str, torch.Tensor]] = {}
@@ -91,8 +83,7 @@ class ImageAugmentation:
         for cam, ranges in layout:
             drawn[cam] = {}
             for name, lo, hi in ranges:
-                v = lo + (hi - lo) * u[:, c]
-                drawn[cam][name] = v * (math.pi / 180.0) if name == "theta" else v
+                drawn[cam][name] = _from_uniform(u[:, c], lo, hi, name)
                 c += 1
         return drawn
 
@@ -129,6 +120,28 @@ def _grey(x: torch.Tensor) -> torch.Tensor:
     return (x * w).sum(dim=1, keepdim=True)
 
 
+def parameter_ranges(size: tuple[int, int], *, geometric: bool = True, crop_fraction: float = 0.95,
+                     max_rotation_deg: float = 5.0, brightness: float = 0.3, contrast: float = 0.4,
+                     saturation: float = 0.5) -> list[tuple[str, float, float]]:
+    """(name, low, high) of each random parameter of `augment_images`, in the order drawn:
+    rotation (deg), crop centre offset x, y (pixels, so that the crop stays inside the image;
+    `size` = (H, W)); brightness, contrast, saturation factors."""
+    H, W = size
+    s = crop_fraction
+    ranges = []
+    if geometric:
+        ranges += [("theta", -max_rotation_deg, max_rotation_deg),
+                   ("cx", -(1 - s) * W / 2, (1 - s) * W / 2), ("cy", -(1 - s) * H / 2, (1 - s) * H / 2)]
+    return ranges + [("brightness", max(0.0, 1 - brightness), 1 + brightness),
+                     ("contrast", max(0.0, 1 - contrast), 1 + contrast),
+                     ("saturation", max(0.0, 1 - saturation), 1 + saturation)]
+
+
+def _from_uniform(u: torch.Tensor, lo: float, hi: float, name: str) -> torch.Tensor:
+    v = lo + (hi - lo) * u
+    return v * (math.pi / 180.0) if name == "theta" else v
+
+
 def draw_parameters(
     generator: torch.Generator,
     batch: int,
@@ -142,23 +155,10 @@ def draw_parameters(
     saturation: float = 0.5,
 ) -> dict[str, torch.Tensor]:
     """The random parameters of `augment_images` for `batch` images, [batch] each, drawn from
-    `generator` in a fixed order (rotation, crop centre x, y; brightness, contrast, saturation).
-    `size` is the images' (H, W): the crop centre's offset is drawn in pixels."""
-    def draw(lo: float, hi: float) -> torch.Tensor:
-        return lo + (hi - lo) * torch.rand(batch, generator=generator)
-
-    params: dict[str, torch.Tensor] = {}
-    if geometric:
-        s = crop_fraction
-        params["theta"] = draw(-max_rotation_deg, max_rotation_deg) * (math.pi / 180.0)
-        H, W = size
-        # crop centre offset, pixels, so that the crop stays inside the image
-        params["cx"] = draw(-(1 - s) * W / 2, (1 - s) * W / 2)
-        params["cy"] = draw(-(1 - s) * H / 2, (1 - s) * H / 2)
-    params["brightness"] = draw(max(0.0, 1 - brightness), 1 + brightness)
-    params["contrast"] = draw(max(0.0, 1 - contrast), 1 + contrast)
-    params["saturation"] = draw(max(0.0, 1 - saturation), 1 + saturation)
-    return params
+    `generator` parameter by parameter in the order of `parameter_ranges` (theta in radians)."""
+    ranges = parameter_ranges(size, geometric=geometric, crop_fraction=crop_fraction, max_rotation_deg=max_rotation_deg,
+                              brightness=brightness, contrast=contrast, saturation=saturation)
+    return {name: _from_uniform(torch.rand(batch, generator=generator), lo, hi, name) for name, lo, hi in ranges}
 
 
 def apply_parameters(images: torch.Tensor, params: dict[str, torch.Tensor], crop_fraction: float = 0.95) -> torch.Tensor:

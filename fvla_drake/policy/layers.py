@@ -216,6 +216,22 @@ class ActionExpertBlock(nn.Module):
         return x + (y if g is None else y * g)
 
 
+def conv_stack(channels: tuple[int, ...], patch: int, groups: int = 8) -> nn.Sequential:
+    """The encoders' convolutions: a `patch` x `patch` stride-`patch` stem to channels[0], then
+    one 3x3 stride-2 conv per further channel count, each followed by GroupNorm and GELU."""
+    layers: list[nn.Module] = []
+    in_ch = 3
+    for i, ch in enumerate(channels):
+        if i == 0:
+            layers.append(nn.Conv2d(in_ch, ch, kernel_size=patch, stride=patch))
+        else:
+            layers.append(nn.Conv2d(in_ch, ch, kernel_size=3, stride=2, padding=1))
+        layers.append(nn.GroupNorm(math.gcd(groups, ch), ch))
+        layers.append(nn.GELU(approximate="tanh"))
+        in_ch = ch
+    return nn.Sequential(*layers)
+
+
 class ConvVisionEncoder(nn.Module):
     """Small convolutional encoder whose last feature map becomes the view's tokens.
 
@@ -227,18 +243,8 @@ class ConvVisionEncoder(nn.Module):
 
     def __init__(self, channels: tuple[int, ...], patch: int, width: int, groups: int = 8):
         super().__init__()
-        layers: list[nn.Module] = []
-        in_ch = 3
-        for i, ch in enumerate(channels):
-            if i == 0:
-                layers.append(nn.Conv2d(in_ch, ch, kernel_size=patch, stride=patch))
-            else:
-                layers.append(nn.Conv2d(in_ch, ch, kernel_size=3, stride=2, padding=1))
-            layers.append(nn.GroupNorm(math.gcd(groups, ch), ch))
-            layers.append(nn.GELU(approximate="tanh"))
-            in_ch = ch
-        self.features = nn.Sequential(*layers)
-        self.proj = nn.Conv2d(in_ch, width, kernel_size=1)
+        self.features = conv_stack(channels, patch, groups)
+        self.proj = nn.Conv2d(channels[-1], width, kernel_size=1)
 
     def forward(self, images: Tensor) -> Tensor:
         return self.proj(self.features(images)).flatten(2).transpose(1, 2)
@@ -261,17 +267,8 @@ class KeypointVisionEncoder(nn.Module):
 
     def __init__(self, channels: tuple[int, ...], patch: int, width: int, keypoints: int, groups: int = 8):
         super().__init__()
-        layers: list[nn.Module] = []
-        in_ch = 3
-        for i, ch in enumerate(channels):
-            if i == 0:
-                layers.append(nn.Conv2d(in_ch, ch, kernel_size=patch, stride=patch))
-            else:
-                layers.append(nn.Conv2d(in_ch, ch, kernel_size=3, stride=2, padding=1))
-            layers.append(nn.GroupNorm(math.gcd(groups, ch), ch))
-            layers.append(nn.GELU(approximate="tanh"))
-            in_ch = ch
-        self.features = nn.Sequential(*layers)
+        self.features = conv_stack(channels, patch, groups)
+        in_ch = channels[-1]
         self.heat = nn.Conv2d(in_ch, keypoints, kernel_size=1)
         self.log_temperature = nn.Parameter(torch.zeros(()))
         """The softmax's inverse temperature is exp(log_temperature), learned (starts at 1)."""
