@@ -242,7 +242,8 @@ def approach_end(ep, d) -> int:
     """The episode's approach: its frames before the task's first target event (the gear's
     grasp: the gripper closing; a contact task's first touch), as an index within the episode
     (its length when the task has no such event or it never comes)."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
+    if str(ROOT / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(ROOT / "benchmarks"))
     from visual_grounding import EVENTS
 
     from fvla_drake.tasks.runner import CONTACT_FORCE_N
@@ -256,6 +257,15 @@ def approach_end(ep, d) -> int:
         force = np.asarray(d["observation.force"][lo:lo + n])[:, :3]
         hits = np.flatnonzero(np.linalg.norm(force, axis=1) > CONTACT_FORCE_N)
     return int(hits[0]) if hits.size else n
+
+
+def target_still(d, lo: int, action: np.ndarray) -> np.ndarray:
+    """[frames] bool: the clean commanded target (state + action dp, horizontally) of the frames
+    from dataset index `lo` standing still (under 1 cm/s at 10 Hz): descents and settles, where a
+    clean demonstration's tracking lag is ~0 and dp is the arm being off its target."""
+    state = np.asarray(d["observation.state"][lo:lo + len(action)])[:, :2]
+    target = state + action[:, :2]
+    return np.r_[False, np.linalg.norm(np.diff(target, axis=0), axis=1) / 0.1 < 0.01]
 
 
 CORRECTION_OFF_MM = 5.0
@@ -310,9 +320,7 @@ def frame_masks(ds) -> list[list[int]]:
         lo, n = ep.from_index, ep.length
         action = np.asarray(d["action"][lo:lo + n])
         event = approach_end(ep, d)
-        state = np.asarray(d["observation.state"][lo:lo + event])[:, :2]
-        target = state + action[:event, :2]
-        still = np.r_[False, np.linalg.norm(np.diff(target, axis=0), axis=1) / 0.1 < 0.01]
+        still = target_still(d, lo, action[:event])
         off = np.linalg.norm(action[:event, :2], axis=1) * 1e3 > CORRECTION_OFF_MM
         out.append([lo + int(i) for i in np.flatnonzero(still & off)])
     return out
@@ -347,11 +355,7 @@ def frame_corrections(folder: Path) -> dict:
         action = np.asarray(d["action"][lo:lo + n])
         event = approach_end(ep, d)
         dp = np.linalg.norm(action[:event, :2], axis=1) * 1e3
-        # the commanded target (state + dp) standing still horizontally: descents and settles, where
-        # a clean demonstration's tracking lag is ~0 and dp is the arm being off its target
-        state = np.asarray(d["observation.state"][lo:lo + event])[:, :2]
-        target = state + action[:event, :2]
-        still = np.r_[False, np.linalg.norm(np.diff(target, axis=0), axis=1) / 0.1 < 0.01]
+        still = target_still(d, lo, action[:event])
         rows.append({"task": ep.task_name, "episode": ep.episode_index,
                      "corrective": ep.metadata.get("corrective", int(ep.metadata.get("action_noise_m", 0) > 0)),
                      "approach_frames": int(event), "max_dp_xy_mm": round(float(dp.max()), 2) if dp.size else None,
