@@ -6,8 +6,9 @@
 
 Writes DIR/episodes.jsonl (one trial summary per line, appended as trials finish: `--resume`
 skips the finished ones), DIR/summary.json ({"per_task": {task: {"trials", "successes",
-"success_rate", "failures": {class: count}}}, "average_success_rate": ...}) and DIR/table.md
-(the paper's layout: a row per policy, a column per task and Avg.). `--policy expert` (or
+"success_rate", "ci95", "failures": {class: count}}}, "average_success_rate", "average_ci95",
+...}; `ci95` is the rate's 95 % Wilson interval, `fvla_drake.utils.significance`) and DIR/table.md
+(the paper's layout: a row per policy, a column per task and Avg., each rate with its interval). `--policy expert` (or
 `expert_position_only`) evaluates the scripted demonstrators. Evaluation seeds start at
 EVAL_SEED_START: the dataset generator never uses those, and the command refuses seeds below it
 for a learned policy, so no trial repeats a training episode.
@@ -51,6 +52,7 @@ from fvla_drake.tasks.runner import run_episode
 from fvla_drake.utils.atomic import atomic_write_json, atomic_write_text
 from fvla_drake.utils.lock import LOCK_NAME, FolderLock, FolderLockedError
 from fvla_drake.utils.ray_backend import add_backend_arguments, backend_problem
+from fvla_drake.utils.significance import interval_text, rate_intervals
 from fvla_drake.utils.workers import children_ignore_sigint, stop_workers, worker_init
 
 __all__ = ["DEV_SEED_START", "EVAL_SEED_START", "TASK_COLUMNS", "main", "markdown_table", "summarize"]
@@ -159,23 +161,36 @@ def summarize(episodes: list[dict], tasks: list[str]) -> dict:
                           "failures": dict(sorted(fails.items()))}
     rates = [v["success_rate"] for v in per_task.values() if v["success_rate"] is not None]
     overload = sum(v["failures"].get("overload", 0) for v in per_task.values())
-    return {"per_task": per_task, "average_success_rate": round(sum(rates) / len(rates), 4) if rates else None,
-            "overload_failures": overload}
+    summary = {"per_task": per_task, "average_success_rate": round(sum(rates) / len(rates), 4) if rates else None,
+               "overload_failures": overload}
+    intervals = rate_intervals(summary)
+    for task, ci in intervals["per_task"].items():
+        per_task[task]["ci95"] = ci
+    summary["average_ci95"] = intervals["average"]
+    return summary
+
+
+def rate_cell(rate: float | None, ci95) -> str:
+    """A table's success cell: the rate in % and its 95 % Wilson interval, "90.0 [70–97]"."""
+    if rate is None:
+        return "-"
+    return f"{100 * rate:.1f}" + ("" if ci95 is None else f" [{interval_text(ci95)}]")
 
 
 def markdown_row(name: str, summary: dict, tasks: list[str]) -> str:
-    cells = []
-    for t in tasks:
-        r = summary["per_task"][t]["success_rate"]
-        cells.append("-" if r is None else f"{100 * r:.1f}")
-    avg = summary["average_success_rate"]
-    return f"| {name} | " + " | ".join(cells) + f" | {'-' if avg is None else f'{100 * avg:.1f}'} |"
+    """A row of success cells with their 95 % intervals (computed from the counts, so a summary
+    written before the intervals were stored gets them too)."""
+    ci = rate_intervals(summary)
+    cells = [rate_cell(summary["per_task"][t]["success_rate"], ci["per_task"].get(t)) for t in tasks]
+    avg = rate_cell(summary["average_success_rate"], ci["average"])
+    return f"| {name} | " + " | ".join(cells) + f" | {avg} |"
 
 
 def markdown_table(name: str, summary: dict, tasks: list[str]) -> str:
     head = "| Method | " + " | ".join(TASK_COLUMNS.get(t, t) for t in tasks) + " | Avg. |"
     sep = "|---|" + "---|" * (len(tasks) + 1)
-    return "\n".join([head, sep, markdown_row(name, summary, tasks)])
+    return "\n".join([head, sep, markdown_row(name, summary, tasks),
+                      "", "Success in %, with its 95 % Wilson interval in brackets."])
 
 
 RESULT_FILES = ("episodes.jsonl", "summary.json", "table.md", "run.json")

@@ -73,12 +73,13 @@ from pathlib import Path
 
 from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.data.generate import GENERATION_CONFIG_PATH, GENERATION_LOG_PATH
-from fvla_drake.eval import TASK_COLUMNS
+from fvla_drake.eval import TASK_COLUMNS, rate_cell
 from fvla_drake.utils.ray_backend import add_backend_arguments, backend_problem
 from fvla_drake.policy.configuration import COND_GROUPS, TOKEN_GROUPS, VARIANTS, make_config, same_network_as
 from fvla_drake.policy_runtime import EXECUTION_FILE
 from fvla_drake.seeds import EVAL_SEED_START
 from fvla_drake.traces import TASKS as TRACE_TASKS
+from fvla_drake.utils.significance import p_text, paired_comparison, rate_intervals
 
 PAPER_MAIN_TABLE_PER_TASK = {
     # ForceVLA2 paper, Table 1 (real robot, 20 trials per task), success rate in %:
@@ -395,14 +396,17 @@ class Sweep:
         out = {}
         for name in names:
             exp = EXPERIMENTS[name]
-            rows = []
+            rows, episodes = [], {}
             for ev in exp.evaluations:
                 path = self.eval_dir(exp, ev) / "summary.json"
                 if path.is_file():
                     rows.append((ev, json.loads(path.read_text())))
+                    log = path.parent / "episodes.jsonl"
+                    if log.is_file():
+                        episodes[ev.row] = read_trials(log)
             if not rows:
                 continue
-            out[name] = write_report(self.results / name, exp, rows, self.steps(exp), self.trials)
+            out[name] = write_report(self.results / name, exp, rows, self.steps(exp), self.trials, episodes)
             self.copy_configs(exp, [ev for ev, _ in rows])
         return out
 
@@ -447,9 +451,63 @@ def _portable(cmd: list[str]) -> list[str]:
     return ["python", *cmd[1:]] if cmd and cmd[0] == sys.executable else cmd
 
 
+def read_trials(log: Path) -> list[dict]:
+    """The trial summaries of an evaluation's episodes.jsonl (its complete lines)."""
+    out = []
+    for line in log.read_text().splitlines():
+        if line.strip():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue                     # a torn last line: that trial is not finished
+    return out
+
+
+def paired_against_reference(rows: list[tuple[Evaluation, dict]],
+                             episodes: dict[str, list[dict]]) -> dict[str, dict]:
+    """Each row against the experiment's full method (ForceVLA2, or the row that is its model)
+    under the same perturbation, paired on the trials both ran: {row: {"reference": row,
+    **significance.paired_comparison(reference, row)}}. Rows without logged trials are left out."""
+    refs = {ev.perturb: ev for ev, _ in rows
+            if Sweep.trained_variant(ev.variant) == "forcevla2" and ev.row in episodes}
+    out = {}
+    for ev, _ in rows:
+        ref = refs.get(ev.perturb)
+        if ref is None or ref.row == ev.row or ev.row not in episodes:
+            continue
+        try:
+            out[ev.row] = {"reference": ref.row, **paired_comparison(episodes[ref.row], episodes[ev.row])}
+        except ValueError:
+            continue                         # no shared trials: nothing to pair
+    return out
+
+
+def paired_lines(rows: list[tuple[Evaluation, dict]], paired: dict[str, dict], tasks: list[str]) -> list[str]:
+    """Markdown: per compared row and task, the trials only the reference solved (+), only the
+    row solved (−) and the exact sign test's p."""
+    if not paired:
+        return []
+    names = {ev.row: row_name(ev) for ev, _ in rows}
+
+    def cell(c: dict | None) -> str:
+        return "-" if c is None else f"+{c['a_only']} −{c['b_only']} (p {p_text(c['p'])})"
+
+    lines = ["", "## Paired on the same seeds", "",
+             "Trials the full method solved and the row did not (+), and the reverse (−), on the same task, "
+             "seed and perturbation; p is the exact two-sided sign (McNemar) test on those discordant "
+             "pairs (`fvla_drake.utils.significance`).", "",
+             "| Method | against | " + " | ".join(TASK_COLUMNS.get(t, t) for t in tasks) + " | all |",
+             "|---|---|" + "---|" * (len(tasks) + 1)]
+    for row, c in paired.items():
+        lines.append(f"| {names[row]} | {names[c['reference']]} | "
+                     + " | ".join(cell(c["per_task"].get(t)) for t in tasks) + f" | {cell(c['all'])} |")
+    return lines
+
+
 def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dict]], steps: int,
-                 trials: int) -> dict:
-    """table.md, summary.json and success.png of one experiment from its evaluations."""
+                 trials: int, episodes: dict[str, list[dict]] | None = None) -> dict:
+    """table.md, summary.json and success.png of one experiment from its evaluations (and, with
+    `episodes` {row: trial summaries}, the paired tests between its rows)."""
     tasks = [t for t in TASK_COLUMNS if any(t in s["per_task"] for _, s in rows)]
     main = exp.paper == "Tab. 1"          # the paper's real-robot numbers beside ours
     # an average only where the experiment defines rows over several tasks (the robustness rows
@@ -463,34 +521,38 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
     summary = {"experiment": exp.name, "paper": exp.paper, "benchmark_version": version, "steps": steps,
                "trials_per_task": trials, "rows": {}}
     for ev, s in rows:
-        cells = []
-        for t in tasks:
-            r = s["per_task"].get(t, {}).get("success_rate")
-            cells.append("-" if r is None else f"{100 * r:.1f}")
+        ci = rate_intervals(s)
+        cells = [rate_cell(s["per_task"].get(t, {}).get("success_rate"), ci["per_task"].get(t)) for t in tasks]
         avg = s.get("average_success_rate")
         name = row_name(ev)
         if with_avg:
-            cells.append("-" if avg is None else f"{100 * avg:.1f}")
+            cells.append(rate_cell(avg, ci["average"]))
         line = f"| {name} | " + " | ".join(cells) + f" | {s.get('overload_failures', 0)} |"
         if main:
             line += f" {PAPER_MAIN_TABLE.get(ev.variant, '-')} |"
         lines.append(line)
+        per_task = {t: {**r, "ci95": ci["per_task"].get(t)} for t, r in s["per_task"].items()}
         summary["rows"][ev.row] = {"variant": ev.variant, "perturb": ev.perturb,
-                                   "average_success_rate": avg, "per_task": s["per_task"],
-                                   "overload_failures": s.get("overload_failures", 0)}
+                                   "average_success_rate": avg, "average_ci95": ci["average"],
+                                   "per_task": per_task, "overload_failures": s.get("overload_failures", 0)}
     text = [f"# {exp.name} ({exp.paper}), simulation, benchmark v{version}", "",
             f"{steps} training steps per method, {trials} trials per task on held-out seeds from "
-            f"{EVAL_SEED_START}. Success rates in %; overload = trials ended by the arm-overload "
-            "guard.", ""] + lines
+            f"{EVAL_SEED_START}. Success rates in %, each with its 95 % Wilson interval in brackets "
+            "(18 of 20 is 70–97 %); overload = trials ended by the arm-overload guard.", ""] + lines
     if main:
         text += ["", "The last column is the paper's real-robot average (Tab. 1), for comparison only."]
     failures = failure_table(rows)
     if failures:
         text += failures
+    paired = paired_against_reference(rows, episodes or {})
+    if paired:
+        summary["paired"] = paired
     margin = margin_over_pi0(summary["rows"])
     if margin:
         summary["margin_over_pi0"] = margin
-        text += ["", "ForceVLA2 minus π0 (points): " + margin_text(margin)]
+        text += ["", "ForceVLA2 minus π0 (points, paired sign test's p where both logged their trials): "
+                 + margin_text(margin, paired.get("pi0"))]
+    text += paired_lines(rows, paired, tasks)
     if main:
         routing = routing_table(folder / "eval" / "forcevla2" / "episodes.jsonl")
         if routing:
@@ -568,7 +630,8 @@ def readme_block(summary: dict, folder: str, name: str = "main_table") -> str:
     lines = [f"Simulation, benchmark v{version}: {summary['trials_per_task']} trials per task on held-out seeds, "
              f"{summary['steps']} training steps per method, written by "
              "`python -m fvla_drake.experiments report` from "
-             f"[`{folder}`]({folder}/table.md). In parentheses: the paper's real-robot Table 1 "
+             f"[`{folder}`]({folder}/table.md). In brackets: the 95 % Wilson interval of our rate. "
+             "In parentheses: the paper's real-robot Table 1 "
              "(another robot, another world: for orientation, not a like-for-like comparison).", "",
              "| Method | " + " | ".join(TASK_COLUMNS[t] for t in tasks)
              + " | Avg. (sim) | Avg. (paper, real) | overload failures (sim) |",
@@ -577,23 +640,27 @@ def readme_block(summary: dict, folder: str, name: str = "main_table") -> str:
     for v in order:
         r = summary["rows"][v]
         paper = PAPER_MAIN_TABLE_PER_TASK.get(v)
+        ci = rate_intervals(r)
         cells = []
         for i, t in enumerate(tasks):
-            rate = r["per_task"].get(t, {}).get("success_rate")
-            ours = "-" if rate is None else f"{100 * rate:.1f}"
+            ours = rate_cell(r["per_task"].get(t, {}).get("success_rate"), ci["per_task"].get(t))
             cells.append(f"{ours} ({paper[i]:.1f})" if paper else ours)
-        avg = r.get("average_success_rate")
+        avg = rate_cell(r.get("average_success_rate"), ci["average"])
         lines.append(f"| {ROW_NAMES.get(v, v)} | " + " | ".join(cells)
-                     + f" | {'-' if avg is None else f'{100 * avg:.1f}'} | {PAPER_MAIN_TABLE.get(v, '-')} | "
-                     f"{r.get('overload_failures', 0)} |")
+                     + f" | {avg} | {PAPER_MAIN_TABLE.get(v, '-')} | {r.get('overload_failures', 0)} |")
     margin = summary.get("margin_over_pi0")
     if margin:
-        lines += ["", "ForceVLA2 minus π0, points (simulation): " + margin_text(margin) + "."]
+        lines += ["", "ForceVLA2 minus π0, points (simulation; p: the paired sign test on the same seeds): "
+                  + margin_text(margin, (summary.get("paired") or {}).get("pi0")) + "."]
     return "\n".join(lines) + "\n"
 
 
-def margin_text(margin: dict[str, float]) -> str:
-    return ", ".join(f"{TASK_COLUMNS.get(t, 'Avg.')} {m:+.1f}" for t, m in margin.items())
+def margin_text(margin: dict[str, float], paired: dict | None = None) -> str:
+    """"Press bottle +90.0 (p < 0.001), ..." (the p of `paired`, ForceVLA2 against π0, where given)."""
+    def p_of(t: str) -> str:
+        c = None if paired is None else (paired["all"] if t == "avg" else paired["per_task"].get(t))
+        return "" if c is None else f" (p {p_text(c['p'])})"
+    return ", ".join(f"{TASK_COLUMNS.get(t, 'Avg.')} {m:+.1f}{p_of(t)}" for t, m in margin.items())
 
 
 def margin_over_pi0(rows: dict) -> dict[str, float]:
@@ -621,10 +688,7 @@ def routing_table(episodes_jsonl: Path) -> dict:
     if not episodes_jsonl.is_file():
         return {}
     acc: dict[str, dict[str, float]] = {}
-    for line in episodes_jsonl.read_text().splitlines():
-        if not line.strip():
-            continue
-        e = json.loads(line)
+    for e in read_trials(episodes_jsonl):
         r = e.get("details", {}).get("routing")
         if not isinstance(r, dict):
             continue
@@ -682,12 +746,18 @@ def plot_success(path: Path, exp: Experiment, rows: list[tuple[Evaluation, dict]
         if with_avg:
             rates.append(s.get("average_success_rate"))
         vals = [np.nan if r is None else 100 * r for r in rates]
+        ci = rate_intervals(s)
+        cis = [ci["per_task"].get(t) for t in tasks] + ([ci["average"]] if with_avg else [])
+        # the 95 % Wilson interval as an error bar (none where a rate or its interval is missing)
+        err = np.array([[np.nan, np.nan] if c is None or np.isnan(v) else [v - 100 * c[0], 100 * c[1] - v]
+                        for v, c in zip(vals, cis)]).T
         label = row_name(ev)
-        bars = ax.bar(np.arange(len(cols)) + i * width - 0.4 + width / 2, vals, width, label=label)
+        bars = ax.bar(np.arange(len(cols)) + i * width - 0.4 + width / 2, vals, width, label=label,
+                      yerr=err, error_kw={"elinewidth": 0.7, "capsize": 1.5, "ecolor": "0.3"})
         # the value on each bar, so that a 0 % bar is seen as a measured zero, not a missing one
         ax.bar_label(bars, labels=["" if np.isnan(v) else f"{v:.0f}" for v in vals], fontsize=6)
     ax.set_xticks(np.arange(len(cols)), [TASK_COLUMNS.get(t, t) for t in tasks] + (["Avg."] if with_avg else []))
-    ax.set_ylabel("success (%)")
+    ax.set_ylabel("success (%), 95 % interval")
     ax.set_ylim(0, 100)
     ax.set_title(f"{exp.name} ({exp.paper}) in simulation")
     ax.legend(fontsize=7, ncol=3)

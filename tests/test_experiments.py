@@ -106,8 +106,8 @@ def test_report_tabulates_rows_and_routing(tmp_path):
     out = s.report(["main_table"])["main_table"]
     assert set(out["rows"]) == {"forcevla2", "pi0"}
     table = (tmp_path / "results/main_table/table.md").read_text()
-    assert "| ForceVLA2 | 90.0 | 90.0 | 90.0 | 4 | 66.0 |" in table
-    assert "| π0 | 25.0 | 25.0 | 25.0 | 30 | 18.0 |" in table
+    assert "| ForceVLA2 | 90.0 [70–97] | 90.0 [70–97] | 90.0 [77–96] | 4 | 66.0 |" in table
+    assert "| π0 | 25.0 [11–47] | 25.0 [11–47] | 25.0 [14–40] | 30 | 18.0 |" in table
     assert out["routing"]["all"]["force_contact"] == 0.5 and out["routing"]["all"]["frames_in_contact"] == 60
     assert "| Method | overload | total |" in table and "| ForceVLA2 | 4 | 4 |" in table and "| π0 | 30 | 30 |" in table
     assert (tmp_path / "results/main_table/success.png").read_bytes()[:4] == b"\x89PNG"
@@ -220,8 +220,8 @@ def test_report_writes_the_readme_block_and_the_margin_over_pi0(tmp_path, capsys
     text = readme.read_text()
     assert text.startswith("# title\n\nbefore\n") and text.endswith(f"{README_END}\nafter\n")
     assert "old text" not in text
-    assert "| ForceVLA2 | 90.0 (80.0) | - (75.0) | 90.0 (70.0) | - (35.0) | - (70.0) | 90.0 | 66.0 | 4 |" in text
-    assert "| π0 | 25.0 (35.0) |" in text and "Press bottle +65.0" in text and "Avg. +65.0" in text
+    assert "| ForceVLA2 | 90.0 [70–97] (80.0) | - (75.0) | 90.0 [70–97] (70.0) | - (35.0) | - (70.0) | 90.0 [77–96] | 66.0 | 4 |" in text
+    assert "| π0 | 25.0 [11–47] (35.0) |" in text and "Press bottle +65.0" in text and "Avg. +65.0" in text
     summary = json.loads((tmp_path / "results/main_table/summary.json").read_text())
     assert summary["margin_over_pi0"] == {"press_bottle": 65.0, "clean_board": 65.0, "avg": 65.0}
     # a README without the markers is left alone
@@ -290,11 +290,11 @@ def test_run_reports_each_experiment_as_soon_as_an_evaluation_finishes(tmp_path,
     assert [c for c, _, _ in seen] == ["fvla_drake.train", "fvla_drake.calibrate", "fvla_drake.eval",
                                     "fvla_drake.train", "fvla_drake.eval"]
     # pi0's training started with ForceVLA2's row already in the table; pi0's row was added after its eval
-    assert seen[3][1] and "| ForceVLA2 | 50.0 |" in seen[3][1] and "π0" not in seen[3][1]
-    assert "| π0 | 10.0 |" in table.read_text()
+    assert seen[3][1] and "| ForceVLA2 | 50.0 [" in seen[3][1] and "π0" not in seen[3][1]
+    assert "| π0 | 10.0 [" in table.read_text()
     # and so did the README's block of the table, between its markers only
-    assert "| ForceVLA2 | 50.0 (80.0) |" in seen[3][2] and "old" not in seen[3][2]
-    assert "| π0 | 10.0 (35.0) |" in readme.read_text() and readme.read_text().startswith("intro\n")
+    assert "| ForceVLA2 | 50.0 [30–70] (80.0) |" in seen[3][2] and "old" not in seen[3][2]
+    assert "| π0 | 10.0 [3–30] (35.0) |" in readme.read_text() and readme.read_text().startswith("intro\n")
     assert (tmp_path / "results/main_table_short/configs/forcevla2-100").is_dir()
 
 
@@ -305,7 +305,7 @@ def test_rows_of_one_task_each_get_no_average_column(tmp_path):
     s.report(["robustness"])
     table = (tmp_path / "results/robustness/table.md").read_text()
     assert "| Method | Press bottle | Clean vase | overload |" in table
-    assert "| ForceVLA2 (base_drop) | 90.0 | - | 2 |" in table
+    assert "| ForceVLA2 (base_drop) | 90.0 [70–97] | - | 2 |" in table
     assert "Avg." not in table
 
 
@@ -322,8 +322,8 @@ def test_report_fills_the_readme_block_of_each_main_table_with_its_own_rows(tmp_
     text = readme.read_text()
     full = text.split(b1)[1].split(e1)[0]
     short = text.split(b2)[1].split(e2)[0]
-    assert "| ForceVLA2 | 90.0 (80.0) |" in full and "ACP" not in full and "30000 training steps" in full
-    assert "| ForceVLA2 | 60.0 (80.0) |" in short and "| ACP | 30.0 (25.0) |" in short
+    assert "| ForceVLA2 | 90.0 [70–97] (80.0) |" in full and "ACP" not in full and "30000 training steps" in full
+    assert "| ForceVLA2 | 60.0 [39–78] (80.0) |" in short and "| ACP | 30.0 [15–52] (25.0) |" in short
     assert "10000 training steps" in short and "\nbetween\n" in text and "old" not in text
 
 
@@ -419,3 +419,23 @@ def test_the_ray_backend_reaches_every_generation_and_evaluation(tmp_path, capsy
     assert not any("--backend" in c for _, c in sweep(tmp_path).plan(list(EXPERIMENTS)))
     assert main(["plan", "--ray-address", "auto", "--runs", str(tmp_path / "r")]) == 2
     assert "--ray-address needs --backend ray" in capsys.readouterr().err
+
+
+def test_report_pairs_each_row_with_forcevla2_on_the_same_seeds(tmp_path):
+    s = sweep(tmp_path)
+    tasks = ["press_bottle", "clean_board"]
+    for variant, rate in (("forcevla2", 0.9), ("pi0", 0.25)):
+        out = tmp_path / f"results/main_table/eval/{variant}"
+        fake_summary(out, tasks, rate)
+        (out / "episodes.jsonl").write_text("".join(
+            json.dumps({"task": t, "seed": 1_000_000 + i, "perturb": None, "success": i < int(rate * 20)}) + "\n"
+            for t in tasks for i in range(20)) + '{"task": "press_bo')          # a torn last line is skipped
+    out = s.report(["main_table"])["main_table"]
+    pair = out["paired"]["pi0"]
+    assert pair["reference"] == "forcevla2"
+    assert pair["per_task"]["press_bottle"]["a_only"] == 13 and pair["per_task"]["press_bottle"]["b_only"] == 0
+    assert pair["all"]["pairs"] == 40 and pair["all"]["p"] < 0.001
+    assert out["rows"]["forcevla2"]["per_task"]["press_bottle"]["ci95"] == [0.699, 0.9721]
+    table = (tmp_path / "results/main_table/table.md").read_text()
+    assert "| π0 | ForceVLA2 | +13 −0 (p < 0.001) | +13 −0 (p < 0.001) | +26 −0 (p < 0.001) |" in table
+    assert "Press bottle +65.0 (p < 0.001)" in table
