@@ -24,3 +24,7 @@ DEV_SEED_START = 2_000_000
 """First seed of development checks (a checkpoint's progress, a closed-loop setting under test):
 disjoint from the training seeds and from the reported evaluation's EVAL_SEED_START + trials,
 so nothing is ever chosen by looking at the seeds a table reports."""
+SCENARIO_DEFAULT_SEED = EVAL_SEED_START
+"""The scenario commands' default scene (`python -m fvla_drake.scenarios.<task>` without `--seed`):
+the first evaluation scene, so a newcomer's first trial is never one the shipped checkpoint trained
+on, and its outcome is the committed evaluation's trial of that seed (results/execution_eval)."""

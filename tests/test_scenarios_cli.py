@@ -204,3 +204,17 @@ def test_a_video_path_under_a_file_is_refused_before_the_trial(tmp_path, trials,
     with pytest.raises(SystemExit) as e:
         main("press_bottle", ["--policy", "expert", "--quiet", "--video", str(tmp_path / "f" / "v.mp4")])
     assert e.value.code == 2 and "--video" in capsys.readouterr().err and trials.ran == 0
+
+
+def test_the_default_scene_is_an_evaluation_scene_not_a_training_one(tmp_path, trials, monkeypatch, capsys):
+    from fvla_drake.seeds import DEV_DATA_SEED_START, DEV_SEED_START, EVAL_SEED_START
+    seen = []
+    make = trials.make_episode_sim
+    monkeypatch.setattr(runner, "make_episode_sim",
+                        lambda task_name, seed, html=None, **kw: seen.append((seed, html)) or make(task_name, seed, html),
+                        raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert main("press_bottle", ["--policy", "expert", "--quiet"]) == 0
+    (seed, html), = seen
+    assert EVAL_SEED_START <= seed < DEV_SEED_START and not seed < DEV_DATA_SEED_START
+    assert html == Path("out") / f"press_bottle_seed{seed}.html"

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from fvla_drake.config import RATES
 from fvla_drake.tasks import TASK_NAMES
+from fvla_drake.seeds import SCENARIO_DEFAULT_SEED
 
 
 def task_perturbations(task_name: str) -> tuple[str, ...]:
@@ -43,7 +44,9 @@ def build_parser(task_name: str) -> argparse.ArgumentParser:
                    help="'expert' (the scripted hybrid force-position demonstrator), "
                         "'expert_position_only', a shipped checkpoint's name or a checkpoint directory "
                         f"(default: {default})")
-    p.add_argument("--seed", type=int, default=0, help="trial seed: object poses and hidden parameters (default 0)")
+    p.add_argument("--seed", type=int, default=SCENARIO_DEFAULT_SEED,
+                   help="trial seed: object poses and hidden parameters (default "
+                        f"{SCENARIO_DEFAULT_SEED}, the first evaluation scene: never a training scene)")
     p.add_argument("--perturb", default=None,
                    help="opt-in perturbation: " + (", ".join(task.perturbations) or "none for this task"))
     p.add_argument("--html", type=Path, default=None, help="replay path (default out/<task>_seed<seed>.html)")
