@@ -56,12 +56,18 @@ paper's real-robot ones where it has them), `summary.json`, `success.png` (succe
 method) and, for the main table, the MoE routing weights (free space vs contact) from the logged
 gates of ForceVLA2's evaluation episodes. It also copies each evaluated run's training config,
 model config, calibrated execution settings and loss curve into
-`RESULTS/<experiment>/configs/<run>/` (runs/ is not committed).
+`RESULTS/<experiment>/configs/<run>/` (runs/ is not committed), and keeps each evaluated run's
+weights, as float16 (`benchmarks/float16_weights.py` measures what that changes), with their
+execution settings and model card in `RESULTS/checkpoints/v<benchmark version>/<run>/`: commit
+them, and a machine without runs/ re-evaluates a row from them instead of retraining it. Every
+rate carries its 95 % Wilson interval, and each row is paired against ForceVLA2 on the same seeds
+with the exact sign test (`fvla_drake.utils.significance`).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shlex
 import shutil
@@ -92,6 +98,9 @@ PAPER_MAIN_TABLE_PER_TASK = {
 PAPER_MAIN_TABLE = {v: round(sum(r) / len(r), 1) for v, r in PAPER_MAIN_TABLE_PER_TASK.items()}
 """The paper's real-robot averages (its Avg. column: 66.0, 18.0, 31.0, 16.0, 17.0, 35.0), shown
 beside ours and never mixed with them."""
+KEPT_SOURCE = "kept_from.json"
+"""In a kept checkpoint: the run it was copied from and the hashes of its weights and execution
+settings (a changed run is copied again; an unchanged one is not rewritten)."""
 README_TABLES = ("main_table", "main_table_short")
 """The experiments whose table `report` writes into the README (the paper's Tab. 1 layout)."""
 
@@ -250,6 +259,39 @@ class Sweep:
             cmd.append("--resume")
         return cmd
 
+    def kept_dir(self, variant: str, steps: int, data: str = "reference") -> Path:
+        """RESULTS/checkpoints/v<benchmark version>/<run>/: the float16 copy of an evaluated run's
+        final weights (with its execution settings and model card), committed so that a row can
+        be re-evaluated or re-executed without retraining when runs/ is gone."""
+        return self.results / "checkpoints" / f"v{BENCHMARK_VERSION}" / self.run_dir(variant, steps, data).name
+
+    def policy_dir(self, variant: str, steps: int, data: str = "reference") -> Path:
+        """What an evaluation loads: RUN/final when it is on this machine, else the kept copy
+        when there is one, else RUN/final (to be trained first)."""
+        final = self.run_dir(variant, steps, data) / "final"
+        kept = self.kept_dir(variant, steps, data)
+        return kept if not final.is_dir() and (kept / "config.json").is_file() else final
+
+    def keep_weights(self, variant: str, steps: int, data: str = "reference") -> Path | None:
+        """Write (or refresh) the kept float16 copy of RUN/final (`fvla_drake.ship --dtype
+        float16`); None when the run is not on this machine. Unchanged weights are not rewritten."""
+        from fvla_drake.ship import ship
+        run = self.run_dir(variant, steps, data)
+        weights = run / "final" / "model.safetensors"
+        if not weights.is_file():
+            return None
+        dest = self.kept_dir(variant, steps, data)
+        digest = hashlib.sha256(weights.read_bytes()).hexdigest()
+        execution = run / "final" / EXECUTION_FILE
+        source = {"run": run.as_posix(), "final_sha256": digest,
+                  "execution_sha256": hashlib.sha256(execution.read_bytes()).hexdigest() if execution.is_file() else None}
+        record = dest / KEPT_SOURCE
+        if record.is_file() and json.loads(record.read_text()) == source:
+            return dest
+        ship(run, dest, dtype="float16", force=True)
+        (dest / KEPT_SOURCE).write_text(json.dumps(source, indent=1) + "\n")
+        return dest
+
     def eval_dir(self, experiment: Experiment, ev: Evaluation) -> Path:
         return self.results / experiment.name / "eval" / ev.row.replace("@", "-")
 
@@ -288,7 +330,7 @@ class Sweep:
                     v["trials"] == self.trials for v in s["per_task"].values()):
                 return None
         cmd = [self.python, "-m", "fvla_drake.eval",
-               "--policy", str(self.run_dir(ev.variant, self.steps(experiment), experiment.data) / "final"),
+               "--policy", str(self.policy_dir(ev.variant, self.steps(experiment), experiment.data)),
                "--trials", str(self.trials), "--seed-start", str(EVAL_SEED_START),
                "--workers", str(self.workers), "--name", ROW_NAMES.get(ev.variant, ev.variant),
                "--out", str(out), "--resume"] + self.backend_flags()
@@ -311,7 +353,7 @@ class Sweep:
                 pass
         cmd = [self.python, "-m", "fvla_drake.traces"]
         for v in PRIORITY:
-            cmd += ["--policy", f"{ROW_NAMES[v]}={self.run_dir(v, self.steps(experiment)) / 'final'}"]
+            cmd += ["--policy", f"{ROW_NAMES[v]}={self.policy_dir(v, self.steps(experiment))}"]
         return cmd + ["--seed", str(EVAL_SEED_START), "--out", str(out)]
 
     def plan(self, names: list[str]) -> list[tuple[str, list[str]]]:
@@ -356,6 +398,8 @@ class Sweep:
         if key in seen:
             return
         seen.add(key)
+        if self.policy_dir(variant, steps, data) != self.run_dir(variant, steps, data) / "final":
+            return                               # its kept weights stand in for the lost run
         for cmd in (self.train_command(variant, steps, data), self.calibrate_command(variant, steps, data)):
             if cmd:
                 todo.append((name, cmd))
@@ -408,6 +452,8 @@ class Sweep:
                 continue
             out[name] = write_report(self.results / name, exp, rows, self.steps(exp), self.trials, episodes)
             self.copy_configs(exp, [ev for ev, _ in rows])
+            for ev, _ in rows:
+                self.keep_weights(ev.variant, self.steps(exp), exp.data)
         return out
 
     def copy_configs(self, exp: Experiment, evaluations: list[Evaluation]) -> list[Path]:

@@ -5,6 +5,7 @@ evaluation summaries (with the routing weights) without inventing rows."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 from pathlib import Path
@@ -439,3 +440,38 @@ def test_report_pairs_each_row_with_forcevla2_on_the_same_seeds(tmp_path):
     table = (tmp_path / "results/main_table/table.md").read_text()
     assert "| π0 | ForceVLA2 | +13 −0 (p < 0.001) | +13 −0 (p < 0.001) | +26 −0 (p < 0.001) |" in table
     assert "Press bottle +65.0 (p < 0.001)" in table
+
+
+def test_report_keeps_each_evaluated_runs_weights_and_a_lost_run_is_evaluated_from_them(tmp_path):
+    import torch
+
+    from fvla_drake.benchmark import BENCHMARK_VERSION
+    from fvla_drake.policy import load_pretrained
+    from fvla_drake.policy.configuration import tiny_config
+    from fvla_drake.policy.modeling import build_policy
+    from fvla_drake.policy.normalize import compute_stats
+    from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
+
+    torch.manual_seed(0)
+    cfg = tiny_config("forcevla2")
+    data = synthetic_batch(cfg, 8, torch.Generator().manual_seed(0))
+    stats = compute_stats({k: v.numpy() for k, v in data.items() if isinstance(v, torch.Tensor)})
+    run = tmp_path / "runs/forcevla2-30000"
+    build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats).save_pretrained(run / "final")
+    (run / "final/execution.json").write_text('{"execution": {"transition_threshold": 0.8}}')
+    fake_summary(tmp_path / "results/main_table/eval/forcevla2", ["press_bottle"], 0.9)
+    s = sweep(tmp_path)
+    s.report(["main_table"])
+    kept = tmp_path / f"results/checkpoints/v{BENCHMARK_VERSION}/forcevla2-30000"
+    assert load_pretrained(kept).config.variant == "forcevla2"
+    assert json.loads((kept / "execution.json").read_text())["execution"]["transition_threshold"] == 0.8
+    assert (kept / "model.safetensors").stat().st_size < 0.6 * (run / "final/model.safetensors").stat().st_size
+    before = (kept / "model.safetensors").stat().st_mtime_ns
+    s.report(["main_table"])                                    # unchanged weights: not rewritten
+    assert (kept / "model.safetensors").stat().st_mtime_ns == before
+    # runs/ lost: a row still to evaluate loads the kept weights, and nothing is retrained
+    shutil.rmtree(tmp_path / "runs")
+    (tmp_path / "results/main_table/eval/forcevla2/summary.json").unlink()
+    plan = [c for _, c in s.plan(["main_table"]) if "--out" in c and c[c.index("--out") + 1].endswith("eval/forcevla2")]
+    assert plan and plan[0][plan[0].index("--policy") + 1] == str(kept)
+    assert not any("fvla_drake.train" in c and "forcevla2" in c for _, c in s.plan(["main_table"]))
