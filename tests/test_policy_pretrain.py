@@ -68,6 +68,19 @@ def test_pretraining_writes_a_front_end_a_policy_starts_from(dataset, tmp_path):
         load_front_end(build_policy(make_config("forcevla2", vlm_width=64), list(SYNTHETIC_PROMPTS)), out)
     with pytest.raises(PretrainError, match="no front_end"):
         load_front_end(policy, tmp_path)
+    # a keypoint read-out takes the conv stack; its heat maps and projection stay trainable
+    kp = build_policy(make_config("forcevla2", vision_readout="keypoints", vision_keypoints=8, vision_frozen=True),
+                      list(SYNTHETIC_PROMPTS))
+    heat = kp.model.vision.heat.weight.detach().clone()
+    load_front_end(kp, out)
+    for k, v in kp.model.vision.features.state_dict().items():
+        assert torch.equal(v, want[f"vision.features.{k}"])
+    assert torch.equal(kp.model.vision.heat.weight, heat)
+    assert not any(p.requires_grad for p in kp.model.vision.features.parameters())
+    assert kp.model.vision.heat.weight.requires_grad and kp.model.vision.proj.weight.requires_grad
+    with pytest.raises(PretrainError, match="does not fit"):
+        load_front_end(build_policy(make_config("forcevla2", vision_readout="keypoints", vision_channels=(32, 64)),
+                                    list(SYNTHETIC_PROMPTS)), out)
     with pytest.raises(PretrainError, match="already holds"):
         pretrain(PretrainConfig(data=dataset, out=out, steps=1))
 

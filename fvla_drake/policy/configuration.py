@@ -162,7 +162,8 @@ class PolicyConfig:
     """Keypoints (= tokens) per view with ``vision_readout="keypoints"``."""
     vision_frozen: bool = False
     """Keep the conv encoder's weights fixed in training (a front end pretrained with
-    `fvla_drake.policy.pretrain`, loaded by `fvla_drake.train --vision-init`)."""
+    `fvla_drake.policy.pretrain`, loaded by `fvla_drake.train --vision-init`); with the keypoint
+    read-out its conv stack, while the heat maps and the token projection train."""
     vlm_width: int = 128
     """D_model of the VLM expert and of the multimodal encoder / MoE tokens."""
     vlm_depth: int = 4

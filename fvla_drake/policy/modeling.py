@@ -118,8 +118,8 @@ class FlowMatchingVLA(nn.Module):
             self.vision = KeypointVisionEncoder(cfg.vision_channels, cfg.vision_stem_patch, d, cfg.vision_keypoints)
         else:
             self.vision = ConvVisionEncoder(cfg.vision_channels, cfg.vision_stem_patch, d)
-        if cfg.vision_frozen:
-            self.vision.requires_grad_(False)
+        if cfg.vision_frozen:        # the pretrained part: the whole grid encoder, the keypoints' conv stack
+            (self.vision.features if cfg.vision_readout == "keypoints" else self.vision).requires_grad_(False)
         self.vision_pos = nn.Parameter(torch.randn(1, cfg.vision_tokens_per_view, d) * INIT_STD)
         self.camera_embed = nn.Parameter(torch.randn(n_views, 1, d) * INIT_STD)
         self.text_embed = nn.Embedding(cfg.vocab_size, d)

@@ -208,8 +208,10 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
 
 def load_front_end(policy: Any, folder: str | Path) -> dict[str, Any]:
     """Copy a pretrained front end (OUT of `pretrain`) into `policy.model.vision`; returns its
-    front_end.json. Raises PretrainError when the folder is not one or its shapes differ from
-    the policy's (other channels, stem, width or a keypoint read-out)."""
+    front_end.json. A grid read-out takes the whole encoder (conv stack and token projection); a
+    keypoint read-out (`vision_readout="keypoints"`) takes the conv stack, and its heat maps and
+    token projection start fresh on the pretrained feature map. Raises PretrainError when the
+    folder is not one or its shapes differ from the policy's (other channels, stem or width)."""
     from safetensors.torch import load_file
     folder = Path(folder)
     if not (folder / FRONT_END_WEIGHTS).is_file() or not (folder / FRONT_END_DOC).is_file():
@@ -219,16 +221,23 @@ def load_front_end(policy: Any, folder: str | Path) -> dict[str, Any]:
     cfg = policy.config
     want = {"vision_channels": list(cfg.vision_channels), "vision_stem_patch": cfg.vision_stem_patch,
             "vlm_width": cfg.vlm_width}
+    keypoints = cfg.vision_readout == "keypoints"
+    if keypoints:
+        want.pop("vlm_width")                    # the keypoints' own projection is not taken
     have = {k: doc.get(k) for k in want}
-    if have != want or cfg.vision_readout != "grid":
+    if have != want:
         raise PretrainError(f"--vision-init {folder}: its encoder {have} does not fit the policy's {want} "
-                            f"(vision_readout {cfg.vision_readout!r}; a front end fits a 'grid' read-out of the same sizes)")
+                            "(a front end fits a policy with the same vision_channels, vision_stem_patch and, "
+                            "for the grid read-out, vlm_width)")
     state = load_file(str(folder / FRONT_END_WEIGHTS))
     own = policy.model.vision.state_dict()
     loaded = {k.removeprefix("vision."): v for k, v in state.items()}
+    if keypoints:
+        loaded = {k: v for k, v in loaded.items() if k.startswith("features.")}
+        own = {k: v for k, v in own.items() if k.startswith("features.")}
     if set(loaded) != set(own) or any(loaded[k].shape != own[k].shape for k in own):
         raise PretrainError(f"--vision-init {folder}: {FRONT_END_WEIGHTS}'s tensors do not match the policy's encoder")
-    policy.model.vision.load_state_dict(loaded)
+    policy.model.vision.load_state_dict(loaded, strict=not keypoints)
     return doc
 
 
