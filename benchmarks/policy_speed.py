@@ -12,8 +12,9 @@ floating-point operations (torch's FlopCounterMode: matmuls, convolutions and at
 and backward), this machine's measured fp32 matmul rate on the same threads, and the fraction of
 it the step reaches (issue 21). Levers to measure, off by default: `--compile` (torch.compile of
 the network, `ForceVLA2Policy.compile_network`), `--sdpa math|flash` (the attention kernel), `--channels-last` (the images' memory
-layout for the convolutions). Prints a human-readable summary, then one JSON object on the
-last line naming the CPU (lscpu's model name).
+layout for the convolutions), `--cached-features` (with `--set vision_frozen=true`: the step on the
+frozen conv stack's cached maps, as `fvla_drake.train --vision-cache` trains). Prints a
+human-readable summary, then one JSON object on the last line naming the CPU (lscpu's model name).
 
 Issue 21's figures against the v1 code in the same run: `--baseline-code DIR` (a checkout of
 `fvla_drake.benchmark.V1_COMMIT`; default: a worktree beside this repository, made when absent)
@@ -26,7 +27,7 @@ its loader and augmentation, and the v1 code's on a v1 dataset of the same task 
 
 Usage:
     python benchmarks/policy_speed.py [--variant forcevla2] [--set KEY=JSON ...] [--repeats 30]
-        [--train-repeats 10] [--compile] [--sdpa default|math|flash] [--channels-last]
+        [--train-repeats 10] [--compile] [--sdpa default|math|flash] [--channels-last] [--cached-features]
         [--baseline-code DIR | --no-baseline] [--rounds 2] [--data DIR [--baseline-data DIR]]
 """
 
@@ -105,6 +106,13 @@ def measure(args: argparse.Namespace, overrides: dict) -> dict:
     policy.train()
     opt = policy.make_optimizer()
     batch = synthetic_batch(cfg, TRAIN_BATCH, gen)
+    if args.cached_features:          # what `train --vision-cache` feeds: the frozen stack's float16 maps
+        from fvla_drake.policy.processor import IMAGE_FEATURES_KEY, IMAGE_KEY_PREFIX
+        with torch.no_grad():
+            images = policy.processor._images(batch)
+            maps = policy.model.vision.features(images.flatten(0, 1))
+        batch = {k: v for k, v in batch.items() if not k.startswith(IMAGE_KEY_PREFIX)}
+        batch[IMAGE_FEATURES_KEY] = maps.reshape(TRAIN_BATCH, images.shape[1], *maps.shape[1:]).to(torch.float16)
     if args.channels_last:
         policy = policy.to(memory_format=torch.channels_last)
         batch = {k: (v.contiguous(memory_format=torch.channels_last) if torch.is_tensor(v) and v.dim() == 4 else v)
@@ -158,7 +166,8 @@ def measure(args: argparse.Namespace, overrides: dict) -> dict:
         "train_step_gflops_per_s": round(step_flops / 1e9 / step_s, 1),
         "matmul_fp32_gflops_per_s": round(peak, 1),
         "fraction_of_matmul_peak": round(step_flops / 1e9 / step_s / peak, 3),
-        "levers": {"compile": args.compile, "sdpa": args.sdpa, "channels_last": args.channels_last},
+        "levers": {"compile": args.compile, "sdpa": args.sdpa, "channels_last": args.channels_last,
+                   "cached_features": args.cached_features},
     }
 
 
@@ -183,7 +192,7 @@ def record_v1_dataset(code: Path, out: Path) -> Path:
     return out
 
 
-def real_training(code: Path, data: Path, steps: int, overrides: dict) -> dict:
+def real_training(code: Path, data: Path, steps: int, overrides: dict, extra: tuple[str, ...] = ()) -> dict:
     """`python -m fvla_drake.train` of `code` on `data` for `steps` steps at batch 32 on THREADS
     threads (one loader worker, augmentation on): the median of loss.csv's step_s over its windows
     after the first (start-up, first batches)."""
@@ -194,6 +203,7 @@ def real_training(code: Path, data: Path, steps: int, overrides: dict) -> dict:
            "--device", "cpu", "--threads", str(THREADS), "--no-progress", "--log-every", str(window)]
     for k, v in overrides.items():
         cmd += ["--set", f"{k}={json.dumps(v)}"]
+    cmd += list(extra)
     try:
         proc = subprocess.run(cmd, cwd=code, env=env_for(code), capture_output=True, text=True)
         if proc.returncode != 0:
@@ -230,6 +240,9 @@ def main() -> None:
     parser.add_argument("--sdpa", choices=("default", "math", "flash"), default="default",
                         help="the attention kernel (default: torch's choice)")
     parser.add_argument("--channels-last", action="store_true", help="images in channels-last memory layout")
+    parser.add_argument("--cached-features", action="store_true",
+                        help="the training step on a frozen encoder's cached feature maps (train --vision-cache; "
+                             "needs --set vision_frozen=true); the chunk still renders from images")
     parser.add_argument("--baseline-code", type=Path, default=None, metavar="DIR",
                         help="checkout of the v1 commit to time against (default: a worktree beside the repo)")
     parser.add_argument("--no-baseline", action="store_true", help="do not time the v1 code")
@@ -246,9 +259,11 @@ def main() -> None:
         parser.error(f"--data {args.data}: no meta/info.json there (a dataset of fvla_drake.data.generate)")
     overrides = dict(args.overrides)
     try:
-        make_config(args.variant, **overrides)
+        frozen = make_config(args.variant, **overrides).vision_frozen
     except (TypeError, ValueError) as e:
         parser.error(f"--set: {e}")
+    if args.cached_features and not frozen:
+        parser.error("--cached-features needs a frozen encoder: add --set vision_frozen=true")
     baseline = None if args.no_baseline else ensure_baseline(args.baseline_code, "benchmarks/policy_speed.py")
 
     ours, theirs = [], []
@@ -266,7 +281,8 @@ def main() -> None:
         result["train_step_speedup_vs_v1"] = round(result["baseline_train_step_s"] / result["train_step_s"], 3)
         result["chunk_speedup_vs_v1"] = round(result["baseline_chunk_latency_ms"] / result["chunk_latency_ms"], 3)
     if args.data is not None:
-        real = [real_training(REPO, args.data, args.real_steps, overrides) for _ in range(args.rounds)]
+        extra = ("--vision-cache",) if args.cached_features else ()
+        real = [real_training(REPO, args.data, args.real_steps, overrides, extra) for _ in range(args.rounds)]
         result["real_train_step_s"] = min(r["step_s"] for r in real)
         result["real_runs"] = real
         if baseline is not None:

@@ -116,7 +116,10 @@ ACP_STATS_MAX_CHUNKS = 20_000
 """ACP's label statistics (``acp_target``) are taken over at most this many evenly strided
 chunk start frames (they need the chunks themselves, not the reader's exact moments)."""
 
-TRAJECTORY_FIELDS: tuple[str, ...] = ("batch_size", "seed", "decay_steps", "final_lr_ratio", "augment")
+TRAJECTORY_FIELDS: tuple[str, ...] = ("batch_size", "seed", "decay_steps", "final_lr_ratio", "augment",
+                                      "vision_cache")
+TRAJECTORY_DEFAULTS: dict[str, Any] = {"vision_cache": False}
+"""What a checkpoint written before a trajectory field existed trained with."""
 """Run settings besides the policy config that a resumed run must share with its checkpoint."""
 
 
@@ -172,6 +175,10 @@ class TrainConfig:
     vision_init: Path | None = None
     """A pretrained front end (`fvla_drake.policy.pretrain`'s OUT) to start the encoder from, in a
     fresh run (a resumed one has its weights)."""
+    vision_cache: bool = False
+    """Train on the frozen conv encoder's feature maps, computed once per dataset
+    (`fvla_drake.policy.feature_cache`) instead of on the images: needs ``vision_frozen``; no
+    image augmentation (``augment`` is set False)."""
     compile: bool = False
     """Run the network through `torch.compile` (`ForceVLA2Policy.compile_network`): the first
     step compiles (about a minute or two on the CPU); numerically close to eager, not bit-equal."""
@@ -183,6 +190,8 @@ class TrainConfig:
             self.cache_dir = Path(self.cache_dir)
         if self.vision_init is not None:
             self.vision_init = Path(self.vision_init)
+        if self.vision_cache:
+            self.augment = False          # the cached maps are of the stored images, never augmented
         if self.variant not in VARIANTS:
             raise TrainingError(f"unknown --config {self.variant!r}; known: {', '.join(sorted(VARIANTS))}")
         checks = [
@@ -349,7 +358,8 @@ def check_resume(step_dir: Path, state: Mapping[str, Any], cfg: TrainConfig, wan
     diffs = _config_differences(saved, wanted)
     run = dict(state.get("run", {}))
     now = cfg.trajectory()
-    diffs += [f"{k}: checkpoint {run.get(k)!r}, now {now[k]!r}" for k in now if run.get(k) != now[k]]
+    was = {k: run.get(k, TRAJECTORY_DEFAULTS.get(k)) for k in now}
+    diffs += [f"{k}: checkpoint {was[k]!r}, now {now[k]!r}" for k in now if was[k] != now[k]]
     if state.get("dataset_fingerprint") != fingerprint:
         diffs.append(f"dataset: {cfg.data} is not the dataset the checkpoint was trained on (metadata differ)")
     if diffs:
@@ -399,6 +409,22 @@ def _build_fresh(cfg: TrainConfig, ds: LeRobotV3Dataset, wanted: PolicyConfig) -
         except PretrainError as exc:
             raise TrainingError(str(exc)) from None
     return policy
+
+
+def _attach_feature_cache(cfg: TrainConfig, info: DistInfo, ds: LeRobotV3Dataset, policy: ForceVLA2Policy) -> None:
+    """--vision-cache: the frozen stack's maps of every frame (rank 0 builds them, the others wait)."""
+    from fvla_drake.policy.feature_cache import FeatureCacheError, attach_feature_cache, build_feature_cache
+    cache_root = cfg.cache_dir.parent / "features" if cfg.cache_dir is not None else None
+    try:
+        if info.is_main:
+            t0 = time.perf_counter()
+            cache = build_feature_cache(ds, policy, cache_root, progress=cfg.progress)
+            logger.info("--vision-cache: feature maps %s of %d frames in %s (%.0f s)", list(cache.shape),
+                        cache.num_frames, cache.path, time.perf_counter() - t0)
+        _barrier(info)
+        attach_feature_cache(ds, policy, cache_root)
+    except (FeatureCacheError, DatasetError, OSError) as exc:
+        raise TrainingError(f"--vision-cache: {exc}") from exc
 
 
 class TrainingInterrupted(Exception):
@@ -651,6 +677,9 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, command: list
     # The policy records the cameras its data was recorded with (None: v1's, see PolicyConfig.cameras).
     cameras = json.loads((cfg.data / "meta" / "info.json").read_text()).get("fvla_cameras")
     wanted = dataclasses.replace(wanted, cameras=cameras)
+    if cfg.vision_cache and not wanted.vision_frozen:
+        raise TrainingError("--vision-cache trains on a frozen encoder's feature maps: add --set vision_frozen=true "
+                            "(usually with --vision-init DIR, a pretrained front end)")
     fingerprint = dataset_fingerprint(cfg.data)
     step_dir, state = _resume_point(cfg, wanted, fingerprint)
     if info.is_main:
@@ -658,6 +687,8 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, command: list
     ds = _open_dataset(cfg, wanted)
     run = _Run.build(cfg, info, device, ds, wanted, fingerprint, step_dir, state)
     del state
+    if cfg.vision_cache:
+        _attach_feature_cache(cfg, info, ds, run.policy)
     _barrier(info)
 
     start_step = run.start_step
@@ -774,6 +805,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vision-init", type=Path, default=None, metavar="DIR",
                    help="start the encoder from a pretrained front end (python -m fvla_drake.policy.pretrain's --out); "
                         "--set vision_frozen=true keeps it fixed")
+    p.add_argument("--vision-cache", action="store_true",
+                   help="with a frozen encoder (--set vision_frozen=true): compute its feature maps of every frame "
+                        "once (DATA/.cache/features) and train on them, no convolution or image augmentation per step")
     return p
 
 
@@ -785,7 +819,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         num_workers=args.num_workers, device=args.device, threads=args.threads, resume=args.resume,
         stop_after=args.stop_after, tiny=args.tiny, overrides=dict(args.overrides), augment=args.augment,
         frame_cache=args.frame_cache, cache_dir=args.cache_dir, progress=args.progress, compile=args.compile,
-        vision_init=args.vision_init,
+        vision_init=args.vision_init, vision_cache=args.vision_cache,
     )
 
 

@@ -244,6 +244,8 @@ class LeRobotV3Dataset(Dataset):
         if verify and not self.checksums:
             self.verify_videos()
         self._mm: dict[str, np.memmap] | None = None
+        self._features: tuple[str, Path, tuple[int, ...], str] | None = None
+        self._features_mm: np.memmap | None = None
         self._lru: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self._lru_used = 0
         if load_frames and frame_cache == "memmap":
@@ -590,6 +592,33 @@ class LeRobotV3Dataset(Dataset):
         t = index - int(self._ep_from[ep])
         return {k: frames[k][t] for k in self.video_keys}
 
+    def attach_frame_features(self, key: str, path: str | Path, shape: tuple[int, ...], dtype: str) -> None:
+        """Serve a per-frame array file in place of the frames: from now on every sample holds
+        ``key`` (a [*shape] tensor of `path`'s row at its index, a raw ``dtype`` array of
+        [num_frames, *shape]) and no image keys; the transform still runs. What
+        `fvla_drake.policy.feature_cache` attaches: a frozen encoder's feature maps.
+
+        Raises:
+            DatasetError: the file does not hold num_frames rows of that shape and dtype.
+        """
+        path = Path(path)
+        want = self.num_frames * int(np.prod(shape)) * np.dtype(dtype).itemsize
+        size = path.stat().st_size if path.is_file() else -1
+        if size != want:
+            raise DatasetError(f"per-frame features {path} hold {size} bytes, expected {want} "
+                               f"({self.num_frames} frames of {list(shape)} {dtype}); rebuild them", path=path)
+        self._features = (key, path, tuple(int(x) for x in shape), str(dtype))
+        self._features_mm = None
+        self.load_frames = False
+
+    def _frame_features(self, index: int) -> tuple[str, torch.Tensor] | None:
+        if self._features is None:
+            return None
+        key, path, shape, dtype = self._features
+        if self._features_mm is None:
+            self._features_mm = np.memmap(path, dtype=dtype, mode="r", shape=(self.num_frames, *shape))
+        return key, torch.from_numpy(np.array(self._features_mm[index]))
+
     # ------------------------------------------------------------------ samples
     @property
     def prompt_codes(self) -> np.ndarray:
@@ -642,6 +671,9 @@ class LeRobotV3Dataset(Dataset):
         if self.load_frames:
             for k, frame in self.frames_at(index).items():
                 sample[k] = torch.from_numpy(np.ascontiguousarray(frame.transpose(2, 0, 1)))
+        features = self._frame_features(index)
+        if features is not None:
+            sample[features[0]] = features[1]
         sample.update({
             "observation.state": torch.from_numpy(d["observation.state"][index].copy()),
             "observation.force": torch.from_numpy(d["observation.force"][index].copy()),
@@ -687,6 +719,7 @@ class LeRobotV3Dataset(Dataset):
         # DataLoader workers reopen the memmaps and start with an empty LRU cache
         state = self.__dict__.copy()
         state["_mm"] = None
+        state["_features_mm"] = None
         state["_lru"] = OrderedDict()
         state["_lru_used"] = 0
         return state

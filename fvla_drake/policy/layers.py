@@ -247,7 +247,12 @@ class ConvVisionEncoder(nn.Module):
         self.proj = nn.Conv2d(channels[-1], width, kernel_size=1)
 
     def forward(self, images: Tensor) -> Tensor:
-        return self.proj(self.features(images)).flatten(2).transpose(1, 2)
+        return self.readout(self.features(images))
+
+    def readout(self, f: Tensor) -> Tensor:
+        """Tokens [B, G^2, width] from the conv stack's feature map `f` [B, C, G, G] (what
+        `features(images)` returns; a frozen front end's cached features)."""
+        return self.proj(f).flatten(2).transpose(1, 2)
 
 
 class KeypointVisionEncoder(nn.Module):
@@ -274,9 +279,9 @@ class KeypointVisionEncoder(nn.Module):
         """The softmax's inverse temperature is exp(log_temperature), learned (starts at 1)."""
         self.proj = nn.Linear(in_ch + 2, width)
 
-    def _attention(self, images: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(feature map [B, C, G*G], heat-map softmax [B, K, G*G], cell centres [G*G, 2])."""
-        f = self.features(images)
+    def _attention(self, f: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """(feature map [B, C, G*G], heat-map softmax [B, K, G*G], cell centres [G*G, 2]) of the
+        conv stack's feature map `f` [B, C, G, G]."""
         g_h, g_w = f.shape[-2:]
         ys = (torch.arange(g_h, device=f.device, dtype=f.dtype) + 0.5) * (2.0 / g_h) - 1.0
         xs = (torch.arange(g_w, device=f.device, dtype=f.dtype) + 0.5) * (2.0 / g_w) - 1.0
@@ -286,11 +291,16 @@ class KeypointVisionEncoder(nn.Module):
 
     def keypoints(self, images: Tensor) -> Tensor:
         """Expected positions [B, K, (x, y)] in [-1, 1] of the K keypoints."""
-        _, attn, grid = self._attention(images)
+        _, attn, grid = self._attention(self.features(images))
         return attn @ grid
 
     def forward(self, images: Tensor) -> Tensor:
-        f, attn, grid = self._attention(images)
+        return self.readout(self.features(images))
+
+    def readout(self, f: Tensor) -> Tensor:
+        """Keypoint tokens [B, K, width] from the conv stack's feature map `f` [B, C, G, G]
+        (what `features(images)` returns; a frozen front end's cached features)."""
+        f, attn, grid = self._attention(f)
         desc = attn @ f.transpose(1, 2)                             # [B, K, C]
         return self.proj(torch.cat([desc, attn @ grid], dim=-1))
 

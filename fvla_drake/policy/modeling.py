@@ -212,8 +212,13 @@ class FlowMatchingVLA(nn.Module):
     def embed_prefix(self, inputs: PolicyInputs) -> tuple[Tensor, Tensor]:
         """E_in = [Z_v; Z_l; (force tokens)] [B, N, D] and its validity [B, N]."""
         cfg = self.config
-        b, v = inputs.images.shape[:2]
-        z_v = self.vision(inputs.images.flatten(0, 1)).view(b, v, -1, cfg.vlm_width)
+        if inputs.image_features is not None:     # a frozen conv stack's cached feature maps
+            b, v = inputs.image_features.shape[:2]
+            z_v = self.vision.readout(inputs.image_features.flatten(0, 1))
+        else:
+            b, v = inputs.images.shape[:2]
+            z_v = self.vision(inputs.images.flatten(0, 1))
+        z_v = z_v.view(b, v, -1, cfg.vlm_width)
         z_v = (z_v + self.vision_pos[:, None] + self.camera_embed[None]).flatten(1, 2)
         z_l = self.text_embed(inputs.tokens) + self.text_pos[:, : inputs.tokens.shape[1]]
         parts = [z_v, z_l]
@@ -520,7 +525,7 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         cfg = self.config
         inputs = self.processor.prepare_inputs(batch)
         cond = self.model.encode(inputs, train=False)
-        bsz = inputs.images.shape[0]
+        bsz = inputs.batch_size
         shape = (bsz, cfg.chunk_size, cfg.model_action_dim)
         device = self.processor.device
         if noise is None:
@@ -547,7 +552,7 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         """
         inputs = self.processor.prepare_inputs(batch)
         cond = self.model.encode(inputs, train=False)
-        return self._heads(cond, inputs.images.shape[0], self.processor.device)
+        return self._heads(cond, inputs.batch_size, self.processor.device)
 
     @staticmethod
     def _heads(cond: Conditioning, bsz: int, device: torch.device) -> dict[str, Any]:

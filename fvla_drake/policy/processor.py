@@ -11,6 +11,9 @@ Batch keys (torch tensors, docs/conventions.md):
 key                              shape           meaning
 ===============================  ==============  ===========================================
 observation.images.{cam}         [B, 3, H, W]    uint8 RGB, or float in [0, 1]
+observation.image_features       [B, V, C, G, G] instead of the images, for a frozen conv
+                                                 encoder only: its feature maps of the V views
+                                                 (`fvla_drake.policy.feature_cache`)
 observation.state                [B, 8]          p_WE (m), q_WE (wxyz), gripper opening (m)
 observation.force                [B, 6]          contact wrench in S (N, Nm)
 observation.force_history        [B, T, 6]       300 Hz wrench samples, oldest first (ACP); the
@@ -55,6 +58,9 @@ from fvla_drake.policy.normalize import (
 from fvla_drake.policy.tokenizer import WordTokenizer, state_bin_token
 
 IMAGE_KEY_PREFIX = "observation.images."
+IMAGE_FEATURES_KEY = "observation.image_features"
+"""A batch key that stands in for the images of a policy with a frozen conv encoder: the views'
+feature maps [B, V, C, G, G] (`fvla_drake.policy.feature_cache`)."""
 FORCE_HISTORY_KEY = "observation.force_history"
 PROMPT_TIME_KEY = "observation.prompt_time"
 TASK_KEY = "task"
@@ -77,8 +83,8 @@ def prompt_time_features(t_p: Tensor, scales_s: tuple[float, ...]) -> Tensor:
 class PolicyInputs:
     """Normalised network inputs of one batch."""
 
-    images: Tensor
-    """[B, V, 3, S, S] float in [-1, 1]."""
+    images: Tensor | None
+    """[B, V, 3, S, S] float in [-1, 1]; None when the batch brings `image_features` instead."""
     tokens: Tensor
     """[B, L] long, padded with [PAD] = 0."""
     text_valid: Tensor
@@ -94,6 +100,13 @@ class PolicyInputs:
     """True when no text token of the batch is padding (the network then builds no attention
     mask); None: read from `text_valid`. Known before the network runs, so that a compiled
     network does not branch on tensor data."""
+    image_features: Tensor | None = None
+    """[B, V, C, G, G] float: the frozen conv stack's feature maps of the views (a batch's
+    `observation.image_features`, `fvla_drake.policy.feature_cache`), in place of `images`."""
+
+    @property
+    def batch_size(self) -> int:
+        return int((self.images if self.images is not None else self.image_features).shape[0])
 
 
 def _require(batch: Mapping[str, Any], key: str, why: str) -> Any:
@@ -213,6 +226,19 @@ class PolicyProcessor(nn.Module):
             views.append(img * 2.0 - 1.0)
         return torch.stack(views, dim=1)
 
+    def _image_features(self, batch: Mapping[str, Any]) -> Tensor:
+        """The batch's `observation.image_features` [B, V, C, G, G], checked against the config."""
+        cfg = self.config
+        if not cfg.vision_frozen:
+            raise ValueError(f"{IMAGE_FEATURES_KEY!r} stands in for the images only when the conv encoder "
+                             "is frozen (vision_frozen=True); this policy trains it: pass the images")
+        feats = torch.as_tensor(batch[IMAGE_FEATURES_KEY], device=self.device)
+        want = (len(cfg.camera_names), cfg.vision_channels[-1], cfg.vision_grid, cfg.vision_grid)
+        if feats.ndim != 5 or tuple(feats.shape[1:]) != want:
+            raise ValueError(f"{IMAGE_FEATURES_KEY!r} must be [B, {', '.join(map(str, want))}] (views "
+                             f"{list(cfg.camera_names)}, the conv stack's channels and grid), got {tuple(feats.shape)}")
+        return feats.to(torch.float32)
+
     def normalize_state(self, state: Tensor) -> Tensor:
         return (state - self.state_center) / self.state_scale
 
@@ -265,8 +291,9 @@ class PolicyProcessor(nn.Module):
 
     def prepare_inputs(self, batch: Mapping[str, Any]) -> PolicyInputs:
         cfg = self.config
-        images = self._images(batch)
-        bsz = images.shape[0]
+        features = self._image_features(batch) if IMAGE_FEATURES_KEY in batch else None
+        images = self._images(batch) if features is None else None
+        bsz = (images if features is None else features).shape[0]
         state = self._tensor(_require(batch, STATE_KEY, "every variant needs"), STATE_KEY, (cfg.state_dim,))
         state_norm = self.normalize_state(state)
         force_norm = None
@@ -297,7 +324,7 @@ class PolicyProcessor(nn.Module):
             why = f"variant {cfg.variant!r} reads the time since the force prompt started"
             t_p = self._tensor(_require(batch, PROMPT_TIME_KEY, why), PROMPT_TIME_KEY, ()).reshape(bsz)
             state_in = torch.cat([state_in, self.prompt_time_features(t_p)], dim=-1)
-        return PolicyInputs(images, tokens, valid, state_in, force_norm, history, bool(valid.all()))
+        return PolicyInputs(images, tokens, valid, state_in, force_norm, history, bool(valid.all()), features)
 
     # --- targets ------------------------------------------------------------------------------
     def prepare_targets(self, batch: Mapping[str, Any]) -> tuple[Tensor, Tensor]:
