@@ -3,6 +3,7 @@
     python -m fvla_drake.experiments plan   [--only main_table,...]      # what would run
     python -m fvla_drake.experiments run    --data data/forcevla2_sim --dev-data data/forcevla2_dev [--only ...]
         [--main-steps 30000] [--ablation-steps 30000] [--trials 20] [--workers 2] [--threads 2]
+        [--front-end DIR [--front-end-set KEY=VALUE ...]]              # one pretrained front end for every row
         [--generate-data]                                               # make missing datasets first
     python -m fvla_drake.experiments report [--only ...]                 # tables and plots
 
@@ -38,6 +39,13 @@ with the asked trials) is skipped. Every command that ran is appended to
 `RESULTS/<experiment>/commands.sh` with its wall time. With `--generate-data` the sweep first
 generates `--data` and `--dev-data` (the README's commands: `REFERENCE_GENERATION`,
 `DEV_GENERATION`) where they are missing or interrupted, so a fresh clone needs one command.
+
+One front end for every row: `--front-end DIR` (a front end pretrained with
+`fvla_drake.policy.pretrain`) starts every row's encoder from it, `--front-end-set KEY=VALUE`
+(repeatable) sets PolicyConfig fields for every row with it (the read-out, `vision_frozen`; a frozen
+one trains on its maps cached once per dataset, `fvla_drake.train --vision-cache`); the runs are
+then `RUNS/<variant>-fe<hash>-<steps>/` (the hash of the front end's weights and those settings).
+Give such a sweep its own `--results`.
 
 `corrective_data` trains on another dataset, `--corrective-data` (default
 data/forcevla2_sim_dart): the reference dataset's command (same tasks, episodes and seeds) with
@@ -76,12 +84,14 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.data.generate import GENERATION_CONFIG_PATH, GENERATION_LOG_PATH
 from fvla_drake.eval import TASK_COLUMNS, rate_cell
 from fvla_drake.utils.ray_backend import add_backend_arguments, backend_problem
 from fvla_drake.policy.configuration import COND_GROUPS, TOKEN_GROUPS, VARIANTS, make_config, same_network_as
+from fvla_drake.policy.pretrain import FRONT_END_WEIGHTS
 from fvla_drake.policy_runtime import EXECUTION_FILE
 from fvla_drake.seeds import EVAL_SEED_START
 from fvla_drake.traces import TASKS as TRACE_TASKS
@@ -216,7 +226,34 @@ class Sweep:
     """Where the generation's episodes and the evaluations' trials run: "processes" or "ray"."""
     ray_address: str | None = None
     """With backend "ray": the cluster (None: a local Ray with `workers` CPUs)."""
+    front_end: Path | None = None
+    """A pretrained front end (`fvla_drake.policy.pretrain`'s OUT) that every row's training starts
+    from (`fvla_drake.train --vision-init`), so the tables compare methods, not encoders."""
+    front_end_overrides: tuple[tuple[str, Any], ...] = ()
+    """PolicyConfig fields set for every row with the front end (e.g. ``vision_readout``,
+    ``vision_keypoints``, ``vision_frozen``); with ``vision_frozen`` every run trains on the frozen
+    maps cached once per dataset (`--vision-cache`)."""
     python: str = sys.executable
+
+    def front_end_tag(self) -> str:
+        """"" without a front end, else "-fe<8 hex>": a hash of its weights and the shared settings,
+        part of every run's name, so runs of two front ends never mix."""
+        if self.front_end is None:
+            return ""
+        h = hashlib.sha256((self.front_end / FRONT_END_WEIGHTS).read_bytes())
+        h.update(json.dumps(sorted(self.front_end_overrides), sort_keys=True).encode())
+        return f"-fe{h.hexdigest()[:8]}"
+
+    def front_end_flags(self) -> list[str]:
+        """The training flags that give a run the shared front end ([] without one)."""
+        if self.front_end is None:
+            return []
+        flags = ["--vision-init", str(self.front_end)]
+        for key, value in self.front_end_overrides:
+            flags += ["--set", f"{key}={json.dumps(value)}"]
+        if dict(self.front_end_overrides).get("vision_frozen"):
+            flags.append("--vision-cache")
+        return flags
 
     def backend_flags(self) -> list[str]:
         """The `--backend` / `--ray-address` flags of a generation or evaluation command."""
@@ -233,7 +270,7 @@ class Sweep:
 
     def run_dir(self, variant: str, steps: int, data: str = "reference") -> Path:
         tag = "-dart" if data == "corrective" else ""
-        return self.runs / f"{self.trained_variant(variant)}{tag}-{steps}"
+        return self.runs / f"{self.trained_variant(variant)}{tag}{self.front_end_tag()}-{steps}"
 
     def dataset(self, data: str) -> Path | None:
         return self.corrective_data if data == "corrective" else self.data
@@ -304,6 +341,7 @@ class Sweep:
         dataset = self.dataset(data)
         cmd = [self.python, "-m", "fvla_drake.train", "--config", self.trained_variant(variant),
                "--data", str(dataset) if dataset is not None else "DATA", "--out", str(run), "--steps", str(steps), "--no-progress"]
+        cmd += self.front_end_flags()
         if self.threads:
             cmd += ["--threads", str(self.threads)]
         if (run / "checkpoints" / "last").exists():
@@ -822,6 +860,31 @@ def _names(only: str | None) -> list[str]:
     return names
 
 
+def _front_end_overrides(front_end: Path | None, sets: list[str]) -> tuple[tuple[str, Any], ...]:
+    """--front-end-set KEY=VALUE pairs, checked: a front end given, every key a PolicyConfig field."""
+    if front_end is None:
+        if sets:
+            raise ExperimentError("--front-end-set needs --front-end DIR (the pretrained front end it configures)")
+        return ()
+    if not (front_end / FRONT_END_WEIGHTS).is_file():
+        raise ExperimentError(f"--front-end {front_end}: no {FRONT_END_WEIGHTS} there; make one with "
+                              "python -m fvla_drake.policy.pretrain --data DATA --out DIR")
+    pairs = []
+    for text in sets:
+        key, sep, value = text.partition("=")
+        if not sep or not key:
+            raise ExperimentError(f"--front-end-set {text!r}: expected KEY=VALUE (VALUE in JSON)")
+        try:
+            pairs.append((key, json.loads(value)))
+        except json.JSONDecodeError:
+            pairs.append((key, value))
+    try:
+        make_config("forcevla2", **dict(pairs))
+    except (TypeError, ValueError) as exc:
+        raise ExperimentError(f"--front-end-set: {exc}") from None
+    return tuple(pairs)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m fvla_drake.experiments", description=__doc__.split("\n")[0])
     p.add_argument("action", choices=("plan", "run", "report"))
@@ -844,6 +907,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2, help="evaluation worker processes")
     add_backend_arguments(p, "the generations' episodes and the evaluations' trials")
     p.add_argument("--threads", type=int, default=None, help="torch threads of a training run")
+    p.add_argument("--front-end", type=Path, default=None, metavar="DIR",
+                   help="a pretrained front end (python -m fvla_drake.policy.pretrain's --out) every row starts from")
+    p.add_argument("--front-end-set", dest="front_end_sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="a PolicyConfig field (JSON value) set for every row with --front-end, repeatable, e.g. "
+                        "vision_readout='\"keypoints\"' vision_keypoints=8 vision_frozen=true")
     p.add_argument("--readme", type=Path, default=Path("README.md"),
                    help="README whose main-table block the report rewrites (default README.md; "
                         "untouched without the block's markers)")
@@ -873,7 +941,9 @@ def main(argv: list[str] | None = None) -> int:
             if bad or not variants:
                 raise ExperimentError(f"--variants: unknown variant(s) {', '.join(bad) or '(none given)'}; "
                                       f"known: {', '.join(sorted(VARIANTS))}")
+        front_end_overrides = _front_end_overrides(args.front_end, args.front_end_sets)
         sweep = Sweep(data=args.data, dev_data=args.dev_data, variants=variants, runs=args.runs, results=args.results,
+                      front_end=args.front_end, front_end_overrides=front_end_overrides,
                       corrective_data=args.corrective_data, main_steps=args.main_steps,
                       ablation_steps=args.ablation_steps, trials=args.trials, workers=args.workers,
                       threads=args.threads, readme=args.readme, generate_data=args.generate_data,

@@ -475,3 +475,36 @@ def test_report_keeps_each_evaluated_runs_weights_and_a_lost_run_is_evaluated_fr
     plan = [c for _, c in s.plan(["main_table"]) if "--out" in c and c[c.index("--out") + 1].endswith("eval/forcevla2")]
     assert plan and plan[0][plan[0].index("--policy") + 1] == str(kept)
     assert not any("fvla_drake.train" in c and "forcevla2" in c for _, c in s.plan(["main_table"]))
+
+
+def test_a_front_end_reaches_every_rows_training_and_names_its_runs(tmp_path, capsys):
+    fe = tmp_path / "fe"
+    fe.mkdir()
+    (fe / "front_end.safetensors").write_bytes(b"weights")
+    sets = (("vision_readout", "keypoints"), ("vision_keypoints", 8), ("vision_frozen", True))
+    s = sweep(tmp_path, main_steps=300, ablation_steps=100, variants=("forcevla2", "pi0"), front_end=fe,
+              front_end_overrides=sets)
+    trains = [c for _, c in s.plan(["main_table"]) if "fvla_drake.train" in c]
+    assert len(trains) == 2
+    tag = s.front_end_tag()
+    assert tag.startswith("-fe") and len(tag) == 11
+    for c in trains:
+        assert Path(c[c.index("--out") + 1]).name.endswith(f"{tag}-300")
+        assert c[c.index("--vision-init") + 1] == str(fe) and "--vision-cache" in c
+        assert [c[i + 1] for i, x in enumerate(c) if x == "--set"] == [
+            'vision_readout="keypoints"', "vision_keypoints=8", "vision_frozen=true"]
+    evals = [c for _, c in s.plan(["main_table"]) if "fvla_drake.eval" in c]
+    assert all(tag in c[c.index("--policy") + 1] for c in evals)
+    # other weights or other settings: other runs
+    unfrozen = sweep(tmp_path, front_end=fe, front_end_overrides=sets[:2])
+    assert unfrozen.front_end_tag() != tag and "--vision-cache" not in unfrozen.front_end_flags()
+    (fe / "front_end.safetensors").write_bytes(b"other weights")
+    assert s.front_end_tag() != tag
+    assert sweep(tmp_path).front_end_tag() == "" and sweep(tmp_path).front_end_flags() == []
+    # what the CLI refuses
+    assert main(["plan", "--front-end-set", "vision_frozen=true", "--runs", str(tmp_path / "r")]) == 2
+    assert "needs --front-end" in capsys.readouterr().err
+    assert main(["plan", "--front-end", str(tmp_path), "--runs", str(tmp_path / "r")]) == 2
+    assert "no front_end.safetensors" in capsys.readouterr().err
+    assert main(["plan", "--front-end", str(fe), "--front-end-set", "no_such_field=1", "--runs", str(tmp_path / "r")]) == 2
+    assert "--front-end-set" in capsys.readouterr().err
