@@ -48,7 +48,7 @@ from pathlib import Path
 
 import torch
 
-from fvla_drake.policy.configuration import DEFAULT_VARIANT, make_config
+from fvla_drake.policy.configuration import DEFAULT_VARIANT, make_config, parse_override
 from fvla_drake.policy.modeling import build_policy
 from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
 
@@ -218,13 +218,10 @@ def real_training(code: Path, data: Path, steps: int, overrides: dict, extra: tu
 
 
 def _override(text: str) -> tuple[str, object]:
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"--set {text!r}: expected KEY=VALUE (VALUE in JSON, e.g. vision_keypoints=8)")
     try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
+        return parse_override(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--set: {exc}") from None
 
 
 def main() -> None:

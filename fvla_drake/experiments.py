@@ -90,7 +90,8 @@ from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.data.generate import GENERATION_CONFIG_PATH, GENERATION_LOG_PATH
 from fvla_drake.eval import TASK_COLUMNS, rate_cell
 from fvla_drake.utils.ray_backend import add_backend_arguments, backend_problem
-from fvla_drake.policy.configuration import COND_GROUPS, TOKEN_GROUPS, VARIANTS, make_config, same_network_as
+from fvla_drake.policy.configuration import (COND_GROUPS, TOKEN_GROUPS, VARIANTS, make_config, parse_override,
+                                             same_network_as)
 from fvla_drake.policy.pretrain import FRONT_END_WEIGHTS
 from fvla_drake.policy_runtime import EXECUTION_FILE
 from fvla_drake.seeds import EVAL_SEED_START
@@ -871,13 +872,10 @@ def _front_end_overrides(front_end: Path | None, sets: list[str]) -> tuple[tuple
                               "python -m fvla_drake.policy.pretrain --data DATA --out DIR")
     pairs = []
     for text in sets:
-        key, sep, value = text.partition("=")
-        if not sep or not key:
-            raise ExperimentError(f"--front-end-set {text!r}: expected KEY=VALUE (VALUE in JSON)")
         try:
-            pairs.append((key, json.loads(value)))
-        except json.JSONDecodeError:
-            pairs.append((key, value))
+            pairs.append(parse_override(text))
+        except ValueError as exc:
+            raise ExperimentError(f"--front-end-set: {exc}") from None
     try:
         make_config("forcevla2", **dict(pairs))
     except (TypeError, ValueError) as exc:

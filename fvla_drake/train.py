@@ -67,7 +67,7 @@ from fvla_drake.data.augment import ImageAugmentation
 from fvla_drake.data.lerobot_v3 import DatasetError
 from fvla_drake.data.reader import LeRobotV3Dataset
 from fvla_drake.policy.checkpoint import CheckpointError, read_config
-from fvla_drake.policy.configuration import PolicyConfig, make_config, tiny_config, VARIANTS
+from fvla_drake.policy.configuration import PolicyConfig, make_config, parse_override, tiny_config, VARIANTS
 from fvla_drake.policy.labels import MEASURED_FORCE_CHUNK_KEY
 from fvla_drake.policy.modeling import ForceVLA2Policy, build_policy, load_pretrained
 from fvla_drake.policy.normalize import (
@@ -755,14 +755,10 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, command: list
 
 # ----------------------------------------------------------------------------- CLI
 def _parse_override(text: str) -> tuple[str, Any]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE, got {text!r}")
-    key, raw = text.split("=", 1)
     try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    return key.strip(), value
+        return parse_override(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--set: {exc}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:

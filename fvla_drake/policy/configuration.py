@@ -47,6 +47,7 @@ Pathway fields, in the words of the paper (section 3):
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -629,6 +630,20 @@ def same_network_as(name: str) -> tuple[str, ...]:
 
     reference = network(name)
     return tuple(v for v in VARIANTS if v != name and network(v) == reference)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """One command-line override ``KEY=VALUE`` of a PolicyConfig field: VALUE read as JSON
+    (``vision_keypoints=8``, ``vision_readout="keypoints"``, ``vision_frozen=true``), else kept
+    as the string. Raises ValueError without a ``=`` or a key."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ValueError(f"expected KEY=VALUE (VALUE in JSON, e.g. vision_keypoints=8), got {text!r}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key.strip(), value
 
 
 def make_config(variant: str = DEFAULT_VARIANT, **overrides: Any) -> PolicyConfig:
