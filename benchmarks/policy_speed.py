@@ -221,7 +221,7 @@ def _override(text: str) -> tuple[str, object]:
     try:
         return parse_override(text)
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"--set: {exc}") from None
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def main() -> None:

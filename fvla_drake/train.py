@@ -758,7 +758,7 @@ def _parse_override(text: str) -> tuple[str, Any]:
     try:
         return parse_override(text)
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"--set: {exc}") from None
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
