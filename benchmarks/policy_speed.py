@@ -310,7 +310,8 @@ def main() -> None:
               f"{result['baseline_train_step_s'] * 1e3:.0f} ms -> speed-up {result['chunk_speedup_vs_v1']}x chunk, "
               f"{result['train_step_speedup_vs_v1']}x training step")
     if "real_train_step_s" in result:
-        line = f"real training loop ({args.real_steps} steps, loader + augmentation): {result['real_train_step_s'] * 1e3:.0f} ms a step"
+        how = "loader, cached maps, no augmentation" if args.cached_features else "loader + augmentation"
+        line = f"real training loop ({args.real_steps} steps, {how}): {result['real_train_step_s'] * 1e3:.0f} ms a step"
         if "baseline_real_train_step_s" in result:
             line += (f"; v1 code {result['baseline_real_train_step_s'] * 1e3:.0f} ms -> "
                      f"{result['real_train_step_speedup_vs_v1']}x")
