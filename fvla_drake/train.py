@@ -118,9 +118,9 @@ chunk start frames (they need the chunks themselves, not the reader's exact mome
 
 TRAJECTORY_FIELDS: tuple[str, ...] = ("batch_size", "seed", "decay_steps", "final_lr_ratio", "augment",
                                       "vision_cache")
+"""Run settings besides the policy config that a resumed run must share with its checkpoint."""
 TRAJECTORY_DEFAULTS: dict[str, Any] = {"vision_cache": False}
 """What a checkpoint written before a trajectory field existed trained with."""
-"""Run settings besides the policy config that a resumed run must share with its checkpoint."""
 
 
 # ----------------------------------------------------------------------------- settings
