@@ -493,8 +493,11 @@ def _resume_point(cfg: TrainConfig, wanted: PolicyConfig, fingerprint: str) -> t
 
 def _open_dataset(cfg: TrainConfig, wanted: PolicyConfig) -> LeRobotV3Dataset:
     transform = ImageAugmentation() if cfg.augment else None
+    # --vision-cache reads each frame once, to build the feature maps: decoded episode by episode,
+    # without the memmap frame cache (13 GB for the 1,000-episode dataset)
+    frame_cache = "lru" if cfg.vision_cache else cfg.frame_cache
     try:
-        return LeRobotV3Dataset(cfg.data, chunk_size=wanted.chunk_size, frame_cache=cfg.frame_cache,
+        return LeRobotV3Dataset(cfg.data, chunk_size=wanted.chunk_size, frame_cache=frame_cache,
                                 cache_dir=cfg.cache_dir, transform=transform, seed=cfg.seed, verify=True)
     except (DatasetError, OSError) as exc:
         raise TrainingError(f"--data {cfg.data}: {exc}") from exc

@@ -140,6 +140,7 @@ def test_train_vision_cache_trains_resumes_exactly_and_keeps_the_encoder(dataset
     doc = json.loads((tmp_path / "run" / T.RUN_CONFIG_FILE).read_text())
     assert doc["train"]["vision_cache"] is True and doc["train"]["augment"] is False
     assert list((tmp_path / "cache" / "features").glob("*/features.f16"))
+    assert not list((tmp_path / "cache" / "frames").glob("*.u8"))      # no frame cache: each episode decoded once
     # split into two invocations (the second in a DataLoader worker): the same weights, bit for bit
     T.train(_cfg(dataset, tmp_path / "split", cache_dir=tmp_path / "cache" / "frames", stop_after=2))
     T.train(_cfg(dataset, tmp_path / "split", cache_dir=tmp_path / "cache" / "frames", resume=True, num_workers=1))
