@@ -2,6 +2,7 @@
 
     python benchmarks/visual_grounding.py [CHECKPOINT] [--task assemble_gears] [--data data/forcevla2_dev]
         [--leads 25,20,10] [--threads 1] [--probe-data DIR [--probe-test DIR]]
+    python benchmarks/visual_grounding.py --front-end DIR --probe-data DIR [--probe-test DIR] [--task ...]
 
 Each task's first target is a place drawn per seed and seen by the three cameras: assemble_gears
 grasps the gear (the event: the gripper closes, the TCP over the gear's centre; the gear drawn in
@@ -29,7 +30,10 @@ over episodes, from the first frame's features (the arm at its start pose) to th
 and for the VLM's visual outputs; `predict_the_mean_mm` is the error of guessing the average
 position. With `--probe-test DIR` (other scenes, e.g. the development set) the ridge fit on all of
 `--probe-data` is also tested there (`*_test_mm`): the figure that says whether the features
-generalise to scenes the encoder and the probe never saw. Prints one line per lead (and per feature set), then one JSON object.
+generalise to scenes the encoder and the probe never saw. With `--front-end DIR` the probe reads a
+pretrained front end alone (`fvla_drake.policy.pretrain`), loaded into a fresh ForceVLA2, and the
+image swap (which needs a trained policy) is skipped. Prints one line per lead (and per feature
+set), then one JSON object.
 """
 
 from __future__ import annotations
@@ -53,7 +57,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--probe-data", type=Path, default=None, help="dataset for the linear feature probe")
     p.add_argument("--probe-test", type=Path, default=None,
                    help="held-out scenes: the probe fit on all of --probe-data is also tested on these (`*_test_mm`)")
+    p.add_argument("--front-end", type=Path, default=None, metavar="DIR",
+                   help="probe a pretrained front end alone (python -m fvla_drake.policy.pretrain's --out) in place of a "
+                        "checkpoint: the feature probe only (needs --probe-data), no image swap")
     args = p.parse_args(argv)
+    if args.front_end is not None and args.probe_data is None:
+        p.error("--front-end probes the features only: give --probe-data (and --probe-test for held-out scenes)")
     try:
         leads = [int(x) for x in args.leads.split(",")]
     except ValueError:
@@ -68,10 +77,13 @@ def main(argv: list[str] | None = None) -> int:
     from fvla_drake.policy_runtime import resolve_checkpoint
 
     torch.set_num_threads(args.threads)
-    try:
-        policy = load_pretrained(resolve_checkpoint(args.checkpoint)).eval()
-    except ValueError as e:
-        p.error(f"checkpoint {args.checkpoint!r}: {e}")
+    if args.front_end is not None:
+        policy = front_end_policy(args.front_end, args.probe_data, p)
+    else:
+        try:
+            policy = load_pretrained(resolve_checkpoint(args.checkpoint)).eval()
+        except ValueError as e:
+            p.error(f"checkpoint {args.checkpoint!r}: {e}")
     horizon = policy.config.chunk_size
     if max(leads) >= horizon:
         p.error(f"--leads must be below the chunk size {horizon}")
@@ -91,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         return starts + np.array([a[j, steps[j], :3] for j in range(len(samples))])
 
     per_lead = {}
-    for lead in leads:
+    for lead in ([] if args.front_end is not None else leads):
         frames = [lo + max(0, close - lead) for lo, close, _ in episodes]
         steps = [close - max(0, close - lead) for _, close, _ in episodes]
         starts = np.array([np.asarray(d["observation.state"][i])[:3] for i in frames])
@@ -116,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lead {lead:2d} steps ({lead / 10:.1f} s, TCP {row['travel_mm']} mm from the {EVENTS[args.task]}): target error "
               f"{row['error_mm']} mm, image-swap slope {row['swap_slope']}, error vs the swapped scene's target "
               f"{row['swap_error_mm']} mm", flush=True)
-    result = {"checkpoint": args.checkpoint, "task": args.task, "event": EVENTS[args.task], "data": str(args.data),
+    result = {"checkpoint": str(args.front_end) if args.front_end is not None else args.checkpoint, "task": args.task, "event": EVENTS[args.task], "data": str(args.data),
               "per_lead": per_lead}
     if args.probe_data is not None:
         probe_ds = LeRobotV3Dataset(args.probe_data, chunk_size=horizon, verify=False)
@@ -134,6 +146,24 @@ def main(argv: list[str] | None = None) -> int:
             print(f"feature probe {name}: {mm} mm", flush=True)
     print(json.dumps(result))
     return 0
+
+
+def front_end_policy(front_end: Path, data: Path, parser: argparse.ArgumentParser):
+    """A fresh ForceVLA2 (seed 42) whose encoder is the pretrained front end: what its features are."""
+    import torch
+
+    from fvla_drake.data.reader import LeRobotV3Dataset
+    from fvla_drake.policy.configuration import make_config
+    from fvla_drake.policy.modeling import build_policy
+    from fvla_drake.policy.pretrain import PretrainError, load_front_end
+    ds = LeRobotV3Dataset(data, verify=False, load_frames=False)
+    torch.manual_seed(42)
+    policy = build_policy(make_config("forcevla2"), sorted({e.task for e in ds.episodes} | set(ds.force_prompts)))
+    try:
+        load_front_end(policy, front_end)
+    except PretrainError as e:
+        parser.error(f"--front-end {front_end}: {e}")
+    return policy.eval()
 
 
 EVENTS = {"assemble_gears": "grasp", "press_bottle": "contact", "clean_board": "contact", "clean_vase": "contact"}

@@ -80,3 +80,31 @@ def test_probe_names_bad_arguments(checkpoint_and_data, capsys):
     with pytest.raises(SystemExit) as e:
         vg.main([str(ckpt), "--data", str(data), "--leads", "a,b"])
     assert e.value.code == 2 and "comma-separated" in capsys.readouterr().err
+
+
+def test_a_pretrained_front_end_is_probed_alone(checkpoint_and_data, tmp_path, capsys):
+    import torch
+    from safetensors.torch import save_file
+
+    from fvla_drake.policy.configuration import make_config
+    from fvla_drake.policy.modeling import build_policy
+    from fvla_drake.policy.pretrain import FRONT_END_DOC, FRONT_END_WEIGHTS
+    _, data = checkpoint_and_data
+    cfg = make_config("forcevla2")
+    torch.manual_seed(7)
+    donor = build_policy(cfg, ["x"]).model.vision
+    fe = tmp_path / "fe"
+    fe.mkdir()
+    save_file({f"vision.{k}": v.contiguous() for k, v in donor.state_dict().items()}, str(fe / FRONT_END_WEIGHTS))
+    (fe / FRONT_END_DOC).write_text(json.dumps({"vision_channels": list(cfg.vision_channels),
+                                                "vision_stem_patch": cfg.vision_stem_patch, "vlm_width": cfg.vlm_width}))
+    assert vg.main(["--front-end", str(fe), "--data", str(data), "--probe-data", str(data), "--probe-test", str(data)]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["checkpoint"] == str(fe) and out["per_lead"] == {}
+    assert {"cnn_all_views_mm", "cnn_static_views_test_mm"} <= set(out["feature_probe"])
+    with pytest.raises(SystemExit) as e:
+        vg.main(["--front-end", str(fe), "--data", str(data)])
+    assert e.value.code == 2 and "--probe-data" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        vg.main(["--front-end", str(tmp_path), "--data", str(data), "--probe-data", str(data)])
+    assert e.value.code == 2 and "--front-end" in capsys.readouterr().err
