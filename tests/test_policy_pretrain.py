@@ -85,6 +85,30 @@ def test_pretraining_writes_a_front_end_a_policy_starts_from(dataset, tmp_path):
         pretrain(PretrainConfig(data=dataset, out=out, steps=1))
 
 
+def test_a_keypoint_front_end_is_pretrained_whole_and_fits_its_read_out_only(dataset, tmp_path):
+    torch.set_num_threads(1)
+    out = tmp_path / "kp"
+    doc = pretrain(PretrainConfig(data=dataset, out=out, steps=8, batch_size=6, lr=3e-3, log_every=4, keypoints=4))
+    assert doc["vision_readout"] == "keypoints" and doc["vision_keypoints"] == 4
+    from safetensors.torch import load_file
+
+    from fvla_drake.policy.configuration import make_config
+    from fvla_drake.policy.modeling import build_policy
+    from fvla_drake.policy.testing import SYNTHETIC_PROMPTS
+    want = load_file(str(out / FRONT_END_WEIGHTS))
+    assert any(k.startswith("vision.heat.") for k in want) and "vision.log_temperature" in want
+    kp = build_policy(make_config("forcevla2", vision_readout="keypoints", vision_keypoints=4, vision_frozen=True),
+                      list(SYNTHETIC_PROMPTS))
+    load_front_end(kp, out)
+    for k, v in kp.model.vision.state_dict().items():            # all of it: stack, heat maps, projection
+        assert torch.equal(v, want[f"vision.{k}"]), k
+    for other in ({}, {"vision_readout": "keypoints", "vision_keypoints": 8}):
+        with pytest.raises(PretrainError, match="4 keypoints a view fits"):
+            load_front_end(build_policy(make_config("forcevla2", **other), list(SYNTHETIC_PROMPTS)), out)
+    with pytest.raises(PretrainError, match="--keypoints must be"):
+        PretrainConfig(data=dataset, out=tmp_path / "x", keypoints=-1)
+
+
 def test_bad_input_is_named(tmp_path, capsys):
     assert main(["--data", str(tmp_path / "none"), "--out", str(tmp_path / "o"), "--steps", "1"]) == 2
     assert "--data" in capsys.readouterr().err

@@ -1,7 +1,7 @@
 """Pretrain the visual front end on the benchmark's own images: the encoder learns where the objects are.
 
     python -m fvla_drake.policy.pretrain --data data/forcevla2_sim --out runs/front_end [--steps 3000]
-        [--batch-size 32] [--lr 1e-3] [--seed 0] [--threads N] [--no-augment]
+        [--batch-size 32] [--lr 1e-3] [--seed 0] [--threads N] [--no-augment] [--keypoints K]
 
 The paper's methods share a pretrained SigLIP / PaliGemma front end; ours is trained from scratch
 inside each policy, and the v1 diagnostics found its features localise the gear to ~9 mm, where
@@ -11,7 +11,9 @@ regress, from the three views' tokens through one linear map, the world position
 task objects: every `*.x`, `*.y`, `*.z` field of `observation.environment_state` that applies to
 the frame's task (`info.json`'s `fvla_environment_state_tasks`), standardised per field, the
 squared error averaged over the fields that apply. The privileged state is a training target
-here only, as the brief allows labels; no policy reads it.
+here only, as the brief allows labels; no policy reads it. With `--keypoints K` the encoder is the
+spatial-softmax keypoint read-out (`KeypointVisionEncoder`, K tokens a view: each keypoint's
+position and descriptor), trained whole, for a policy with that read-out.
 
 The output folder holds `front_end.safetensors` (the encoder's weights: `vision.*`, the names of
 `FlowMatchingVLA.vision`), `front_end.json` (its shape settings, the dataset, the fields, the
@@ -61,9 +63,15 @@ class PretrainConfig:
     augment: bool = True
     """The training augmentation (`ImageAugmentation`): the encoder then sees what the policy sees."""
     log_every: int = 100
+    keypoints: int = 0
+    """0: the grid read-out (`ConvVisionEncoder`, 36 tokens a view); K > 0: the spatial-softmax
+    keypoint read-out (`KeypointVisionEncoder`, K tokens a view), trained whole (conv stack, heat
+    maps, token projection), for a policy with ``vision_readout="keypoints"``, ``vision_keypoints=K``."""
 
     def __post_init__(self) -> None:
         self.data, self.out = Path(self.data), Path(self.out)
+        if self.keypoints < 0:
+            raise PretrainError(f"--keypoints must be >= 0 (0: the grid read-out), got {self.keypoints}")
         if self.steps < 1 or self.batch_size < 1 or not self.lr > 0 or self.log_every < 1:
             raise PretrainError(f"--steps, --batch-size and --log-every must be >= 1 and --lr > 0, got {self.steps}, "
                                 f"{self.batch_size}, {self.log_every}, {self.lr}")
@@ -95,10 +103,14 @@ class FrontEndRegressor(nn.Module):
     """The policy's encoder on each view, then one linear map from all views' tokens to the fields."""
 
     def __init__(self, channels: tuple[int, ...], patch: int, width: int, views: int, tokens_per_view: int,
-                 fields: int):
+                 fields: int, keypoints: int = 0):
         super().__init__()
-        from fvla_drake.policy.layers import ConvVisionEncoder
-        self.vision = ConvVisionEncoder(channels, patch, width)
+        from fvla_drake.policy.layers import ConvVisionEncoder, KeypointVisionEncoder
+        if keypoints:
+            self.vision = KeypointVisionEncoder(channels, patch, width, keypoints)
+            tokens_per_view = keypoints
+        else:
+            self.vision = ConvVisionEncoder(channels, patch, width)
         self.head = nn.Linear(views * tokens_per_view * width, fields)
 
     def forward(self, images: Tensor) -> Tensor:
@@ -147,7 +159,7 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
     cameras = list(pc.camera_names)
     torch.manual_seed(cfg.seed)
     model = FrontEndRegressor(pc.vision_channels, pc.vision_stem_patch, pc.vlm_width, len(cameras),
-                              pc.vision_grid ** 2, len(names))
+                              pc.vision_grid ** 2, len(names), cfg.keypoints)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     warm = max(1, cfg.steps // 20)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / warm) * (
@@ -194,7 +206,8 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
     tmp.replace(cfg.out / FRONT_END_WEIGHTS)
     doc = {
         "format": 1,
-        "what": "fvla_drake.policy.pretrain: the policy's ConvVisionEncoder trained to regress task object positions",
+        "what": "fvla_drake.policy.pretrain: the policy's visual encoder trained to regress task object positions",
+        "vision_readout": "keypoints" if cfg.keypoints else "grid", "vision_keypoints": cfg.keypoints or None,
         "vision_channels": list(pc.vision_channels), "vision_stem_patch": pc.vision_stem_patch,
         "vlm_width": pc.vlm_width, "image_size": pc.image_size, "camera_names": cameras,
         "fields": names, "field_mean": mean.tolist(), "field_std": std.tolist(),
@@ -208,10 +221,12 @@ def pretrain(cfg: PretrainConfig) -> dict[str, Any]:
 
 def load_front_end(policy: Any, folder: str | Path) -> dict[str, Any]:
     """Copy a pretrained front end (OUT of `pretrain`) into `policy.model.vision`; returns its
-    front_end.json. A grid read-out takes the whole encoder (conv stack and token projection); a
-    keypoint read-out (`vision_readout="keypoints"`) takes the conv stack, and its heat maps and
-    token projection start fresh on the pretrained feature map. Raises PretrainError when the
-    folder is not one or its shapes differ from the policy's (other channels, stem or width)."""
+    front_end.json. A front end of the policy's own read-out is taken whole (a grid's conv stack and
+    token projection; a keypoint front end's conv stack, heat maps and projection, for the same
+    number of keypoints); a grid front end into a keypoint read-out (`vision_readout="keypoints"`)
+    gives the conv stack, and the heat maps and token projection start fresh on its feature map.
+    Raises PretrainError when the folder is not one, a keypoint front end meets another read-out,
+    or the shapes differ from the policy's (other channels, stem or width)."""
     from safetensors.torch import load_file
     folder = Path(folder)
     if not (folder / FRONT_END_WEIGHTS).is_file() or not (folder / FRONT_END_DOC).is_file():
@@ -219,25 +234,30 @@ def load_front_end(policy: Any, folder: str | Path) -> dict[str, Any]:
                             "(make one with python -m fvla_drake.policy.pretrain)")
     doc = json.loads((folder / FRONT_END_DOC).read_text())
     cfg = policy.config
+    readout = doc.get("vision_readout", "grid")          # front ends before the field are grids
+    if readout == "keypoints" and (cfg.vision_readout != "keypoints" or cfg.vision_keypoints != doc.get("vision_keypoints")):
+        raise PretrainError(f"--vision-init {folder}: a front end pretrained with {doc.get('vision_keypoints')} keypoints a "
+                            f"view fits a policy with vision_readout=\"keypoints\" and vision_keypoints="
+                            f"{doc.get('vision_keypoints')} (this one: {cfg.vision_readout!r}, {cfg.vision_keypoints})")
     want = {"vision_channels": list(cfg.vision_channels), "vision_stem_patch": cfg.vision_stem_patch,
             "vlm_width": cfg.vlm_width}
-    keypoints = cfg.vision_readout == "keypoints"
-    if keypoints:
+    stack_only = cfg.vision_readout == "keypoints" and readout == "grid"
+    if stack_only:
         want.pop("vlm_width")                    # the keypoints' own projection is not taken
     have = {k: doc.get(k) for k in want}
     if have != want:
         raise PretrainError(f"--vision-init {folder}: its encoder {have} does not fit the policy's {want} "
                             "(a front end fits a policy with the same vision_channels, vision_stem_patch and, "
-                            "for the grid read-out, vlm_width)")
+                            "unless a grid front end goes into a keypoint read-out, vlm_width)")
     state = load_file(str(folder / FRONT_END_WEIGHTS))
     own = policy.model.vision.state_dict()
     loaded = {k.removeprefix("vision."): v for k, v in state.items()}
-    if keypoints:
+    if stack_only:
         loaded = {k: v for k, v in loaded.items() if k.startswith("features.")}
         own = {k: v for k, v in own.items() if k.startswith("features.")}
     if set(loaded) != set(own) or any(loaded[k].shape != own[k].shape for k in own):
         raise PretrainError(f"--vision-init {folder}: {FRONT_END_WEIGHTS}'s tensors do not match the policy's encoder")
-    policy.model.vision.load_state_dict(loaded, strict=not keypoints)
+    policy.model.vision.load_state_dict(loaded, strict=not stack_only)
     return doc
 
 
@@ -254,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--log-every", type=int, default=100)
     p.add_argument("--no-augment", dest="augment", action="store_false", help="no image augmentation")
+    p.add_argument("--keypoints", type=int, default=0, metavar="K",
+                   help="pretrain the spatial-softmax keypoint read-out with K keypoints a view (0: the grid)")
     return p
 
 
@@ -262,7 +284,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         doc = pretrain(PretrainConfig(data=args.data, out=args.out, steps=args.steps, batch_size=args.batch_size,
                                       lr=args.lr, seed=args.seed, threads=args.threads, augment=args.augment,
-                                      log_every=args.log_every))
+                                      log_every=args.log_every, keypoints=args.keypoints))
     except PretrainError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
