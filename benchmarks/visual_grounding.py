@@ -156,9 +156,18 @@ def front_end_policy(front_end: Path, data: Path, parser: argparse.ArgumentParse
     from fvla_drake.policy.configuration import make_config
     from fvla_drake.policy.modeling import build_policy
     from fvla_drake.policy.pretrain import PretrainError, load_front_end
+    from fvla_drake.policy.pretrain import FRONT_END_DOC
     ds = LeRobotV3Dataset(data, verify=False, load_frames=False)
+    try:
+        doc = json.loads((front_end / FRONT_END_DOC).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        parser.error(f"--front-end {front_end}: no readable {FRONT_END_DOC} ({e}); make one with "
+                     "python -m fvla_drake.policy.pretrain")
+    readout = {}
+    if doc.get("vision_readout") == "keypoints":           # the read-out the front end was pretrained with
+        readout = {"vision_readout": "keypoints", "vision_keypoints": doc["vision_keypoints"]}
     torch.manual_seed(42)
-    policy = build_policy(make_config("forcevla2"), sorted({e.task for e in ds.episodes} | set(ds.force_prompts)))
+    policy = build_policy(make_config("forcevla2", **readout), sorted({e.task for e in ds.episodes} | set(ds.force_prompts)))
     try:
         load_front_end(policy, front_end)
     except PretrainError as e:

@@ -102,6 +102,17 @@ def test_a_pretrained_front_end_is_probed_alone(checkpoint_and_data, tmp_path, c
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["checkpoint"] == str(fe) and out["per_lead"] == {}
     assert {"cnn_all_views_mm", "cnn_static_views_test_mm"} <= set(out["feature_probe"])
+    # a keypoint front end is probed in the read-out it was pretrained with
+    kcfg = make_config("forcevla2", vision_readout="keypoints", vision_keypoints=4)
+    kdonor = build_policy(kcfg, ["x"]).model.vision
+    kfe = tmp_path / "kfe"
+    kfe.mkdir()
+    save_file({f"vision.{k}": v.contiguous() for k, v in kdonor.state_dict().items()}, str(kfe / FRONT_END_WEIGHTS))
+    (kfe / FRONT_END_DOC).write_text(json.dumps({"vision_channels": list(cfg.vision_channels), "vision_readout": "keypoints",
+                                                 "vision_keypoints": 4, "vision_stem_patch": cfg.vision_stem_patch,
+                                                 "vlm_width": cfg.vlm_width}))
+    assert vg.main(["--front-end", str(kfe), "--data", str(data), "--probe-data", str(data)]) == 0
+    assert "cnn_all_views_mm" in json.loads(capsys.readouterr().out.strip().splitlines()[-1])["feature_probe"]
     with pytest.raises(SystemExit) as e:
         vg.main(["--front-end", str(fe), "--data", str(data)])
     assert e.value.code == 2 and "--probe-data" in capsys.readouterr().err
