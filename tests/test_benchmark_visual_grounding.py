@@ -83,34 +83,16 @@ def test_probe_names_bad_arguments(checkpoint_and_data, capsys):
 
 
 def test_a_pretrained_front_end_is_probed_alone(checkpoint_and_data, tmp_path, capsys):
-    import torch
-    from safetensors.torch import save_file
-
     from fvla_drake.policy.configuration import make_config
-    from fvla_drake.policy.modeling import build_policy
-    from fvla_drake.policy.pretrain import FRONT_END_DOC, FRONT_END_WEIGHTS
+    from fvla_drake.policy.testing import save_front_end
     _, data = checkpoint_and_data
-    cfg = make_config("forcevla2")
-    torch.manual_seed(7)
-    donor = build_policy(cfg, ["x"]).model.vision
-    fe = tmp_path / "fe"
-    fe.mkdir()
-    save_file({f"vision.{k}": v.contiguous() for k, v in donor.state_dict().items()}, str(fe / FRONT_END_WEIGHTS))
-    (fe / FRONT_END_DOC).write_text(json.dumps({"vision_channels": list(cfg.vision_channels),
-                                                "vision_stem_patch": cfg.vision_stem_patch, "vlm_width": cfg.vlm_width}))
+    fe = save_front_end(tmp_path / "fe", make_config("forcevla2"), seed=7)
     assert vg.main(["--front-end", str(fe), "--data", str(data), "--probe-data", str(data), "--probe-test", str(data)]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["checkpoint"] == str(fe) and out["per_lead"] == {}
     assert {"cnn_all_views_mm", "cnn_static_views_test_mm"} <= set(out["feature_probe"])
     # a keypoint front end is probed in the read-out it was pretrained with
-    kcfg = make_config("forcevla2", vision_readout="keypoints", vision_keypoints=4)
-    kdonor = build_policy(kcfg, ["x"]).model.vision
-    kfe = tmp_path / "kfe"
-    kfe.mkdir()
-    save_file({f"vision.{k}": v.contiguous() for k, v in kdonor.state_dict().items()}, str(kfe / FRONT_END_WEIGHTS))
-    (kfe / FRONT_END_DOC).write_text(json.dumps({"vision_channels": list(cfg.vision_channels), "vision_readout": "keypoints",
-                                                 "vision_keypoints": 4, "vision_stem_patch": cfg.vision_stem_patch,
-                                                 "vlm_width": cfg.vlm_width}))
+    kfe = save_front_end(tmp_path / "kfe", make_config("forcevla2", vision_readout="keypoints", vision_keypoints=4))
     assert vg.main(["--front-end", str(kfe), "--data", str(data), "--probe-data", str(data)]) == 0
     assert "cnn_all_views_mm" in json.loads(capsys.readouterr().out.strip().splitlines()[-1])["feature_probe"]
     with pytest.raises(SystemExit) as e:

@@ -20,6 +20,7 @@ from fvla_drake.policy.feature_cache import (FeatureCacheError, attach_feature_c
                                              cache_key)
 from fvla_drake.policy.modeling import build_policy
 from fvla_drake.policy.processor import IMAGE_FEATURES_KEY, IMAGE_KEY_PREFIX
+from fvla_drake.policy.testing import save_front_end
 
 IMAGE = (32, 32)
 TASKS = ("press_bottle", "assemble_gears")
@@ -110,20 +111,6 @@ def test_what_cannot_use_a_cache_is_named(dataset, tmp_path):
         frozen.processor.prepare_inputs(maps)
 
 
-def _front_end(out):
-    """A front end of the tiny config's sizes, as `fvla_drake.policy.pretrain` writes one."""
-    from safetensors.torch import save_file
-
-    from fvla_drake.policy.pretrain import FRONT_END_DOC, FRONT_END_WEIGHTS
-    cfg = tiny_config("forcevla2")
-    torch.manual_seed(123)
-    donor = build_policy(cfg, ["x"]).model.vision
-    out.mkdir()
-    save_file({f"vision.{k}": v.contiguous() for k, v in donor.state_dict().items()}, str(out / FRONT_END_WEIGHTS))
-    (out / FRONT_END_DOC).write_text(json.dumps({"vision_channels": list(cfg.vision_channels),
-                                                 "vision_stem_patch": cfg.vision_stem_patch, "vlm_width": cfg.vlm_width}))
-
-
 def _cfg(data, out, **kw):
     base = dict(variant="forcevla2", data=data, out=out, tiny=True, steps=4, batch_size=8, warmup=1, save_every=2,
                 log_every=1, num_workers=0, device="cpu", progress=False, vision_cache=True,
@@ -147,8 +134,7 @@ def test_train_vision_cache_trains_resumes_exactly_and_keeps_the_encoder(dataset
     a, b = load_file(str(final / "model.safetensors")), load_file(str(tmp_path / "split" / "final" / "model.safetensors"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     # the frozen stack is the front end it started from; the read-out trained
-    fe = tmp_path / "fe"
-    _front_end(fe)
+    fe = save_front_end(tmp_path / "fe", tiny_config("forcevla2"))
     run = T.train(_cfg(dataset, tmp_path / "from_fe", cache_dir=tmp_path / "cache" / "frames", vision_init=fe, steps=2))
     trained = load_file(str(run / "model.safetensors"))
     for k, v in load_file(str(fe / "front_end.safetensors")).items():

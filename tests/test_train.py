@@ -269,19 +269,12 @@ def test_ddp_two_gloo_processes_match_one_process(dataset, tmp_path):
 
 
 def test_vision_init_starts_the_encoder_from_a_front_end_and_frozen_keeps_it(dataset, tmp_path):
-    from safetensors.torch import load_file, save_file
+    from safetensors.torch import load_file
 
     from fvla_drake.policy.configuration import make_config
-    from fvla_drake.policy.modeling import build_policy
-    from fvla_drake.policy.pretrain import FRONT_END_DOC, FRONT_END_WEIGHTS
-    cfg = make_config("forcevla2")
-    torch.manual_seed(123)
-    donor = build_policy(cfg, ["x"]).model.vision
-    fe = tmp_path / "fe"
-    fe.mkdir()
-    save_file({f"vision.{k}": v.contiguous() for k, v in donor.state_dict().items()}, str(fe / FRONT_END_WEIGHTS))
-    (fe / FRONT_END_DOC).write_text(json.dumps({"vision_channels": list(cfg.vision_channels),
-                                                "vision_stem_patch": cfg.vision_stem_patch, "vlm_width": cfg.vlm_width}))
+    from fvla_drake.policy.pretrain import FRONT_END_WEIGHTS
+    from fvla_drake.policy.testing import save_front_end
+    fe = save_front_end(tmp_path / "fe", make_config("forcevla2"))
     run = T.train(make_cfg(dataset, tmp_path / "run", tiny=False, steps=2, save_every=2, vision_init=fe,
                            overrides={"vision_frozen": True}))
     trained = load_file(str(run / "model.safetensors"))

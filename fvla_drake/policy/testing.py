@@ -83,3 +83,26 @@ def save_tiny_checkpoint(directory, variant: str = "forcevla2", seed: int = 0):
     data = synthetic_batch(cfg, 16, torch.Generator().manual_seed(seed))
     stats = compute_stats({k: v.numpy() for k, v in data.items() if isinstance(v, torch.Tensor)})
     return build_policy(cfg, list(SYNTHETIC_PROMPTS), stats=stats).eval().save_pretrained(directory)
+
+
+def save_front_end(out, config: PolicyConfig, seed: int = 123):
+    """A front end of `config`'s encoder (its read-out, channels, stem and width) with the
+    weights of a freshly built policy (torch seed `seed`), written as `fvla_drake.policy.pretrain`
+    writes one: OUT/front_end.safetensors and OUT/front_end.json. Returns OUT."""
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import save_file
+
+    from fvla_drake.policy.pretrain import FRONT_END_DOC, FRONT_END_WEIGHTS
+    out = Path(out)
+    torch.manual_seed(seed)
+    donor = build_policy(config, ["x"]).model.vision
+    out.mkdir(parents=True)
+    save_file({f"vision.{k}": v.contiguous() for k, v in donor.state_dict().items()}, str(out / FRONT_END_WEIGHTS))
+    doc = {"vision_channels": list(config.vision_channels), "vision_stem_patch": config.vision_stem_patch,
+           "vlm_width": config.vlm_width}
+    if config.vision_readout == "keypoints":
+        doc.update(vision_readout="keypoints", vision_keypoints=config.vision_keypoints)
+    (out / FRONT_END_DOC).write_text(json.dumps(doc))
+    return out
