@@ -40,7 +40,7 @@ import time
 from pathlib import Path
 
 from fvla_drake.eval import TASK_COLUMNS
-from fvla_drake.experiments import ExperimentError, _front_end_overrides, routing_table
+from fvla_drake.experiments import ExperimentError, Sweep, _front_end_overrides, routing_table
 from fvla_drake.policy.configuration import make_config
 from fvla_drake.seeds import DEV_SEED_START
 from fvla_drake.utils.significance import interval_text, rate_intervals
@@ -64,12 +64,9 @@ def arm_commands(arm: str, args: argparse.Namespace, fe: tuple) -> list[list[str
     if not final.is_dir():
         cmd = [py, "-m", "fvla_drake.train", "--config", "forcevla2", "--data", str(args.data), "--out", str(run),
                "--steps", str(args.steps), "--no-progress"]
-        for key, value in list(ARMS[arm].items()) + list(fe):
+        for key, value in ARMS[arm].items():
             cmd += ["--set", f"{key}={json.dumps(value)}"]
-        if args.front_end is not None:
-            cmd += ["--vision-init", str(args.front_end)]
-            if dict(fe).get("vision_frozen"):
-                cmd.append("--vision-cache")
+        cmd += Sweep(front_end=args.front_end, front_end_overrides=fe).front_end_flags()   # the sweep's own flags
         if args.threads:
             cmd += ["--threads", str(args.threads)]
         if (run / "checkpoints" / "last").exists():

@@ -413,7 +413,8 @@ def _build_fresh(cfg: TrainConfig, ds: LeRobotV3Dataset, wanted: PolicyConfig) -
 
 def _attach_feature_cache(cfg: TrainConfig, info: DistInfo, ds: LeRobotV3Dataset, policy: ForceVLA2Policy) -> None:
     """--vision-cache: the frozen stack's maps of every frame (rank 0 builds them, the others wait)."""
-    from fvla_drake.policy.feature_cache import FeatureCacheError, attach_feature_cache, build_feature_cache
+    from fvla_drake.policy.feature_cache import DTYPE, FeatureCacheError, build_feature_cache
+    from fvla_drake.policy.processor import IMAGE_FEATURES_KEY
     cache_root = cfg.cache_dir.parent / "features" if cfg.cache_dir is not None else None
     try:
         if info.is_main:
@@ -422,7 +423,9 @@ def _attach_feature_cache(cfg: TrainConfig, info: DistInfo, ds: LeRobotV3Dataset
             logger.info("--vision-cache: feature maps %s of %d frames in %s (%.0f s)", list(cache.shape),
                         cache.num_frames, cache.path, time.perf_counter() - t0)
         _barrier(info)
-        attach_feature_cache(ds, policy, cache_root)
+        if not info.is_main:                 # built by rank 0: found, not rebuilt
+            cache = build_feature_cache(ds, policy, cache_root)
+        ds.attach_frame_features(IMAGE_FEATURES_KEY, cache.path, cache.shape, DTYPE)
     except (FeatureCacheError, DatasetError, OSError) as exc:
         raise TrainingError(f"--vision-cache: {exc}") from exc
 
