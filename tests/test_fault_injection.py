@@ -271,7 +271,12 @@ def test_a_second_generate_on_a_locked_folder_exits_2(tmp_path, capsys):
 
 # ====================================================================== training
 IMAGE = (32, 32)
-TRAIN_STEPS = 8
+TRAIN_STEPS = 40
+"""Long enough that a fault sent up to 0.6 s after the first logged row lands in a running step on
+a fast machine (8 steps once finished first), and short enough for one epoch of `train_data`, so a
+data-loader worker the fault kills is the one serving the rest of the run."""
+TRAIN_EPISODE_LENGTH = 220
+"""Frames per synthetic episode: 3 of them hold more than TRAIN_STEPS batches of 16 (one epoch)."""
 
 
 @pytest.fixture(scope="module")
@@ -279,7 +284,8 @@ def train_data(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("fault_train") / "ds"
     writer = LeRobotV3Writer(root, DatasetSpec(image_shape=IMAGE))
     for i, task in enumerate(("press_bottle", "clean_board", "assemble_gears")):
-        writer.write_episode(make_synthetic_episode(task, seed=i, length=40 + i, image_shape=IMAGE), i)
+        writer.write_episode(make_synthetic_episode(task, seed=i, length=TRAIN_EPISODE_LENGTH + i,
+                                                    image_shape=IMAGE), i)
     writer.finalize(expected_episodes=3)
     return root
 
@@ -287,7 +293,7 @@ def train_data(tmp_path_factory) -> Path:
 def train_cmd(data: Path, out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "fvla_drake.train", "--config", "forcevla2", "--tiny", "--data", str(data),
             "--out", str(out), "--steps", str(TRAIN_STEPS), "--batch-size", "16", "--warmup", "2",
-            "--save-every", "4", "--log-every", "3", "--num-workers", "1", "--device", "cpu", "--threads", "1",
+            "--save-every", "8", "--log-every", "5", "--num-workers", "1", "--device", "cpu", "--threads", "1",
             "--frame-cache", "lru", "--no-progress", *extra]
 
 
@@ -325,8 +331,13 @@ def test_train_survives_a_fault_and_resumes_exactly(n, train_data, train_referen
             assert proc.poll() is None, "the run ended before the fault point"
             assert time.monotonic() < deadline, "the fault point was never reached"
             time.sleep(0.01)
+        fault_point = time.monotonic()
         time.sleep(delay)
-        workers = children(proc.pid, b"python") or workers
+        # a live worker: one may just have exited at an epoch's end
+        workers = [w for w in children(proc.pid, b"python") if alive(w)] or workers
+        if proc.poll() is not None:
+            pytest.fail(f"the run ended within {time.monotonic() - fault_point:.2f} s of the fault point, "
+                        "before the fault was sent: raise TRAIN_STEPS")
         send(proc, sig_name, whom, workers)
         rc, err = finish(proc, timeout=120)
     finally:
