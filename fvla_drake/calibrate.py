@@ -43,7 +43,7 @@ from fvla_drake.data.reader import LeRobotV3Dataset, collate_samples
 from fvla_drake.policy.checkpoint import CheckpointError
 from fvla_drake.policy.modeling import load_pretrained
 from fvla_drake.policy_runtime import EXECUTION_FILE
-from fvla_drake.seeds import DEV_SEED_START, EVAL_SEED_START
+from fvla_drake.seeds import DEV_SEED_START, EVAL_SEED_START, evaluation_seed_episodes
 from fvla_drake.utils.atomic import atomic_write_bytes
 
 ON_TIME_FRAMES = 5
@@ -123,7 +123,7 @@ def calibrate(checkpoint: Path, data: Path, batch_size: int = 64, progress: bool
         raise CalibrationError(f"{checkpoint}: variant {policy.config.variant!r} has no transition head "
                                "(nothing to calibrate)")
     ds = LeRobotV3Dataset(data, chunk_size=policy.config.chunk_size, verify=False)
-    held = [ep.seed for ep in ds.episodes if ep.seed is not None and EVAL_SEED_START <= int(ep.seed) < DEV_SEED_START]
+    held = evaluation_seed_episodes(ds.episodes)
     if held:
         raise CalibrationError(f"--data {data}: {len(held)} episode(s) use evaluation seeds "
                                f"({EVAL_SEED_START}..{DEV_SEED_START - 1}, e.g. {held[0]}); never tune on them")

@@ -28,3 +28,11 @@ SCENARIO_DEFAULT_SEED = EVAL_SEED_START
 """The scenario commands' default scene (`python -m fvla_drake.scenarios.<task>` without `--seed`):
 the first evaluation scene, so a newcomer's first trial is never one the shipped checkpoint trained
 on, and its outcome is the committed evaluation's trial of that seed (results/execution_eval)."""
+
+
+def evaluation_seed_episodes(episodes) -> list[int]:
+    """The seeds of the `episodes` (objects with a `.seed`, None where unknown) drawn from the
+    reported-evaluation range (EVAL_SEED_START .. DEV_SEED_START - 1): a dataset that a setting is
+    chosen on (calibration, development losses) must hold none of them."""
+    return [int(ep.seed) for ep in episodes
+            if ep.seed is not None and EVAL_SEED_START <= int(ep.seed) < DEV_SEED_START]
