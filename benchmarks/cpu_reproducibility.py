@@ -16,18 +16,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import subprocess
 
 import numpy as np
 import torch
 
-
-def cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        return next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
-    except Exception:       # no lscpu: say so rather than fail the measurement
-        return "unknown"
+from common import cpu_name
 
 
 def main() -> None:

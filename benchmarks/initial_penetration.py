@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 
 import numpy as np
+
+from common import cpu_name
 
 
 def run_task(name: str, seeds: range) -> dict:
@@ -63,16 +64,6 @@ def run_task(name: str, seeds: range) -> dict:
             "check_ms": round(wall / checks * 1e3, 2), "build_s": round(build_s, 2), "wall_s": round(wall, 1)}
 
 
-def _cpu() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main(argv=None) -> None:
     from fvla_drake.tasks import TASK_NAMES
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -91,7 +82,7 @@ def main(argv=None) -> None:
         print(f"{name}: {row['first_draw_penetrating']} of {row['seeds']} first draws penetrate "
               f"(deepest {row['deepest_first_draw_mm']} mm, {row['deepest_pair']}); after sample: "
               f"{row['penetrating_after_sample']}; {row['check_ms']} ms per check", flush=True)
-    print(json.dumps({"benchmark": "initial_penetration", "seed_start": args.seed_start, "cpu": _cpu(), "tasks": rows, "ok": all(r["penetrating_after_sample"] == 0 for r in rows)}))
+    print(json.dumps({"benchmark": "initial_penetration", "seed_start": args.seed_start, "cpu": cpu_name(), "tasks": rows, "ok": all(r["penetrating_after_sample"] == 0 for r in rows)}))
 
 
 if __name__ == "__main__":

@@ -121,3 +121,48 @@ def test_a_frame_is_the_same_bytes_whatever_the_registration_order(task, monkeyp
         assert a[name].std() > 5.0, f"{task} {name}: a flat image"
         np.testing.assert_array_equal(a[name], b[name], err_msg=f"{task} {name}: registration order shows")
         np.testing.assert_array_equal(a[name], c[name], err_msg=f"{task} {name}: a rebuild differs")
+
+
+_RENDER_SCRIPT = """
+import dataclasses, sys
+import numpy as np
+from fvla_drake.config import StationConfig, task_cameras
+from fvla_drake.tasks.runner import make_episode_sim
+task, size, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+cams = [dataclasses.replace(c, width=size, height=size) for c in task_cameras(task)]
+sim = make_episode_sim(task, 0, cameras=True, station_config=StationConfig(cameras=cams))
+ctx = sim.simulator.get_context()
+images = {}
+for name in sim.station.camera_names:
+    sensor = sim.station.diagram.GetSubsystemByName(f"camera_{name}")
+    images[name] = np.array(sensor.color_image_output_port().Eval(sensor.GetMyContextFromRoot(ctx)).data)
+import os
+images["lp_num_threads"] = np.array(os.environ["LP_NUM_THREADS"])
+np.savez(out, **images)
+"""
+
+
+def _render_in_process(task, size, tmp_path, lp_threads):
+    import os
+    import subprocess
+    import sys
+    env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
+    if lp_threads is not None:
+        env["LP_NUM_THREADS"] = lp_threads
+    out = tmp_path / f"{task}_{lp_threads}.npz"
+    subprocess.run([sys.executable, "-c", _RENDER_SCRIPT, task, str(size), str(out)], env=env, check=True,
+                   capture_output=True, timeout=300)
+    return dict(np.load(out))
+
+
+@pytest.mark.parametrize("task", ["clean_board", "assemble_gears"])
+def test_a_frame_is_the_same_bytes_whatever_the_rasterizer_threads(task, tmp_path):
+    """The renderer's default of one llvmpipe thread (cameras.RASTERIZER_THREADS, set when the
+    environment does not choose) gives the same images as four threads, at SIZE_PX (many tiles)."""
+    one = _render_in_process(task, SIZE_PX, tmp_path, None)
+    four = _render_in_process(task, SIZE_PX, tmp_path, "4")
+    assert str(one.pop("lp_num_threads")) == cameras.RASTERIZER_THREADS
+    assert str(four.pop("lp_num_threads")) == "4"          # an explicit choice is kept
+    for name in one:
+        assert one[name].std() > 5.0, f"{task} {name}: a flat image"
+        np.testing.assert_array_equal(one[name], four[name], err_msg=f"{task} {name}: the thread count shows")

@@ -12,6 +12,7 @@ camera samples.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -33,6 +34,13 @@ by the renderer's draw order, which follows geometry ids. Visual geometry only; 
 geometry keeps the exact faces."""
 RENDER_SCENE_GRAPH = "render_scene_graph"
 """The name of the cameras' SceneGraph in the diagram."""
+
+RASTERIZER_THREADS = "1"
+"""Mesa llvmpipe's rasterizer threads (`LP_NUM_THREADS`) for the VTK renderer, unless the
+environment already sets it. llvmpipe starts one thread per core by default; a 96 px view is a
+handful of 64 px tiles, so handing them to other threads costs more than it saves, and with one
+episode per core (`--workers 2` on 2 cores) the extra threads only compete. The images are the
+same bytes for any thread count (tests/test_render_order.py); the speed is in docs/performance.md."""
 
 REVERSED_COPY = False
 """Copy the perception geometries into the render SceneGraph in reverse order (frames and, on
@@ -76,6 +84,9 @@ def add_render_scene_graph(builder: DiagramBuilder, scene_graph, extra_frames=()
         (render SceneGraph, {FrameId in `scene_graph`: FrameId in the render SceneGraph}); the
         world frame maps to the render SceneGraph's world frame.
     """
+    # Mesa reads it once, when the process makes its first GL context (a later render engine
+    # keeps the first one's setting).
+    os.environ.setdefault("LP_NUM_THREADS", RASTERIZER_THREADS)
     render = builder.AddNamedSystem(RENDER_SCENE_GRAPH, SceneGraph())
     render.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(RenderEngineVtkParams()))
     source = render.RegisterSource("perception_copy")
