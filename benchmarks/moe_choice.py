@@ -50,7 +50,7 @@ import time
 from pathlib import Path
 
 from fvla_drake.eval import TASK_COLUMNS
-from fvla_drake.experiments import ExperimentError, Sweep, _front_end_overrides, routing_table
+from fvla_drake.experiments import CORES, ExperimentError, Sweep, _front_end_overrides, routing_table, run_parallel
 from fvla_drake.policy.configuration import make_config
 from fvla_drake.seeds import DEV_SEED_START
 from fvla_drake.utils.significance import interval_text, rate_intervals
@@ -64,8 +64,6 @@ ARMS: dict[str, dict] = {
 }
 """Each arm's PolicyConfig overrides of ForceVLA2 (one MoE setting each, or two)."""
 CHOICE_RULE = "lowest development flow loss (task mean, fvla_drake.dev_loss, paired noise)"
-CORES = 2
-"""The machine's cores, shared out among parallel trainings when --threads is not given."""
 
 
 def run_dir(arm: str, args: argparse.Namespace) -> Path:
@@ -140,22 +138,8 @@ def log_command(args: argparse.Namespace, cmd: list[str], rc: int, seconds: floa
 
 def run_trainings(arms: list[str], args: argparse.Namespace, fe: tuple) -> None:
     """Every unfinished arm's training, `args.parallel_trainings` at a time (each resumable)."""
-    queue = [(arm, cmd) for arm in arms if (cmd := train_command(arm, args, fe)) is not None]
-    running: list[tuple[str, list[str], subprocess.Popen, float]] = []
-    failed = []
-    while queue or running:
-        while queue and len(running) < args.parallel_trainings:
-            arm, cmd = queue.pop(0)
-            print(f"[{arm}] {shlex.join(cmd)}", flush=True)
-            running.append((arm, cmd, subprocess.Popen(cmd), time.perf_counter()))
-        time.sleep(1.0)
-        for item in list(running):
-            arm, cmd, proc, t0 = item
-            if proc.poll() is not None:
-                running.remove(item)
-                log_command(args, cmd, proc.returncode, time.perf_counter() - t0)
-                if proc.returncode != 0:
-                    failed.append(f"[{arm}] exit {proc.returncode}: {shlex.join(cmd)}")
+    jobs = [(arm, cmd) for arm in arms if (cmd := train_command(arm, args, fe)) is not None]
+    failed = run_parallel(jobs, args.parallel_trainings, lambda _arm, cmd, rc, s: log_command(args, cmd, rc, s))
     if failed:
         raise ExperimentError("; ".join(failed) + " (rerun to resume)")
 

@@ -3,6 +3,7 @@
     python -m fvla_drake.experiments plan   [--only main_table,...]      # what would run
     python -m fvla_drake.experiments run    --data data/forcevla2_sim --dev-data data/forcevla2_dev [--only ...]
         [--main-steps 30000] [--ablation-steps 30000] [--trials 20] [--workers 2] [--threads 2]
+        [--parallel-trainings 2]                                        # the pending trainings first, 2 at once
         [--front-end DIR [--front-end-set KEY=VALUE ...]]              # one pretrained front end for every row
         [--generate-data]                                               # make missing datasets first
     python -m fvla_drake.experiments report [--only ...]                 # tables and plots
@@ -84,7 +85,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.data.generate import GENERATION_CONFIG_PATH, GENERATION_LOG_PATH
@@ -199,6 +200,32 @@ def is_complete_dataset(path: Path) -> bool:
     return (path / GENERATION_LOG_PATH).is_file()
 
 
+CORES = 2
+"""The project's machines' cores: what parallel trainings share out when no thread count is given."""
+
+
+def run_parallel(jobs: list[tuple[str, list[str]]], n: int,
+                 log: Callable[[str, list[str], int, float], None]) -> list[str]:
+    """Run the (name, command) jobs as subprocesses, `n` at a time, each logged with
+    ``log(name, cmd, exit code, seconds)`` when it ends; returns a line per failed job (every job
+    runs, a failure stops none of the others)."""
+    queue, running, failed = list(jobs), [], []
+    while queue or running:
+        while queue and len(running) < n:
+            name, cmd = queue.pop(0)
+            print(f"[{name}] {shlex.join(cmd)}", flush=True)
+            running.append((name, cmd, subprocess.Popen(cmd), time.perf_counter()))
+        time.sleep(0.5)
+        for job in list(running):
+            name, cmd, proc, t0 = job
+            if proc.poll() is not None:
+                running.remove(job)
+                log(name, cmd, proc.returncode, time.perf_counter() - t0)
+                if proc.returncode != 0:
+                    failed.append(f"[{name}] exit {proc.returncode}: {shlex.join(cmd)}")
+    return failed
+
+
 @dataclass
 class Sweep:
     """Where the runs and results live, and the budgets."""
@@ -213,6 +240,11 @@ class Sweep:
     trials: int = 20
     workers: int = 2
     threads: int | None = None
+    """Torch threads of a training run (None: torch's default, or the cores shared out among
+    `parallel_trainings`)."""
+    parallel_trainings: int = 1
+    """Trainings run at once (`run`): the plan's pending trainings first, this many at a time, each
+    with `threads` or ``CORES // parallel_trainings`` threads; then the rest in order."""
     variants: tuple[str, ...] | None = None
     """Only these variants' rows (None: every row)."""
     corrective_data: Path = Path("data/forcevla2_sim_dart")
@@ -343,8 +375,9 @@ class Sweep:
         cmd = [self.python, "-m", "fvla_drake.train", "--config", self.trained_variant(variant),
                "--data", str(dataset) if dataset is not None else "DATA", "--out", str(run), "--steps", str(steps), "--no-progress"]
         cmd += self.front_end_flags()
-        if self.threads:
-            cmd += ["--threads", str(self.threads)]
+        threads = self.threads or (max(1, CORES // self.parallel_trainings) if self.parallel_trainings > 1 else None)
+        if threads:
+            cmd += ["--threads", str(threads)]
         if (run / "checkpoints" / "last").exists():
             cmd.append("--resume")
         return cmd
@@ -444,7 +477,21 @@ class Sweep:
                 todo.append((name, cmd))
 
     # ------------------------------------------------------------------ running
+    def log_command(self, name: str, cmd: list[str], rc: int, seconds: float) -> None:
+        """Append a command and its exit code and wall time to RESULTS/NAME/commands.sh."""
+        log = self.results / name / "commands.sh"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "a") as f:
+            f.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')}  exit {rc}  {seconds:.0f} s\n{shlex.join(_portable(cmd))}\n")
+
     def run(self, names: list[str]) -> None:
+        if self.parallel_trainings > 1:
+            trainings = [(name, cmd) for name, cmd in self.plan(names) if "fvla_drake.train" in cmd]
+            if any("DATA" in cmd for _, cmd in trainings):
+                raise ExperimentError("--data is needed to train")
+            failed = run_parallel(trainings, self.parallel_trainings, self.log_command)
+            if failed:
+                raise ExperimentError("; ".join(failed) + " (rerun the sweep to resume)")
         # the plan is recomputed after every command: a finished training unlocks its evaluations
         while True:
             todo = self.plan(names)
@@ -456,14 +503,10 @@ class Sweep:
             if "fvla_drake.calibrate" in cmd and self.dev_data is None:
                 raise ExperimentError("--dev-data (held-out development demonstrations) is needed to calibrate "
                                       f"{cmd[3]}'s supervisor threshold")
-            log = self.results / name / "commands.sh"
-            log.parent.mkdir(parents=True, exist_ok=True)
             print(f"[{name}] {shlex.join(cmd)}", flush=True)
             t0 = time.perf_counter()
             rc = subprocess.call(cmd)
-            with open(log, "a") as f:
-                f.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')}  exit {rc}  "
-                        f"{time.perf_counter() - t0:.0f} s\n{shlex.join(_portable(cmd))}\n")
+            self.log_command(name, cmd, rc, time.perf_counter() - t0)
             if rc != 0:
                 raise ExperimentError(f"[{name}] exit {rc}: {shlex.join(cmd)} (rerun the sweep to resume)")
             if "fvla_drake.eval" in cmd:
@@ -905,6 +948,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2, help="evaluation worker processes")
     add_backend_arguments(p, "the generations' episodes and the evaluations' trials")
     p.add_argument("--threads", type=int, default=None, help="torch threads of a training run")
+    p.add_argument("--parallel-trainings", type=int, default=1, metavar="N",
+                   help=f"trainings run at once, first (default 1; N > 1 shares the {CORES} cores out unless --threads)")
     p.add_argument("--front-end", type=Path, default=None, metavar="DIR",
                    help="a pretrained front end (python -m fvla_drake.policy.pretrain's --out) every row starts from")
     p.add_argument("--front-end-set", dest="front_end_sets", action="append", default=[], metavar="KEY=VALUE",
@@ -916,7 +961,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         names = _names(args.only)
-        for k in ("main_steps", "ablation_steps", "trials", "workers"):
+        for k in ("main_steps", "ablation_steps", "trials", "workers", "parallel_trainings"):
             if getattr(args, k) < 1:
                 raise ExperimentError(f"--{k.replace('_', '-')} must be >= 1")
         for flag, path in (("--data", args.data), ("--dev-data", args.dev_data)):
@@ -944,7 +989,7 @@ def main(argv: list[str] | None = None) -> int:
                       front_end=args.front_end, front_end_overrides=front_end_overrides,
                       corrective_data=args.corrective_data, main_steps=args.main_steps,
                       ablation_steps=args.ablation_steps, trials=args.trials, workers=args.workers,
-                      threads=args.threads, readme=args.readme, generate_data=args.generate_data,
+                      threads=args.threads, parallel_trainings=args.parallel_trainings, readme=args.readme, generate_data=args.generate_data,
                       backend=args.backend, ray_address=args.ray_address)
         if args.action == "plan":
             for name, cmd in sweep.plan(names):

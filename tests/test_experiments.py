@@ -508,3 +508,53 @@ def test_a_front_end_reaches_every_rows_training_and_names_its_runs(tmp_path, ca
     assert "no front_end.safetensors" in capsys.readouterr().err
     assert main(["plan", "--front-end", str(fe), "--front-end-set", "no_such_field=1", "--runs", str(tmp_path / "r")]) == 2
     assert "--front-end-set" in capsys.readouterr().err
+
+
+def test_parallel_trainings_run_first_sharing_the_cores_then_the_rest_in_order(tmp_path, monkeypatch):
+    import fvla_drake.experiments as ex
+    s = sweep(tmp_path, ablation_steps=100, variants=("forcevla2", "pi0"), dev_data=tmp_path / "dev",
+              parallel_trainings=2)
+    assert "--threads 1" in " ".join(s.train_command("pi0", 100))
+    assert "--threads 3" in " ".join(sweep(tmp_path, parallel_trainings=2, threads=3).train_command("pi0", 100))
+    assert "--threads" not in sweep(tmp_path).train_command("pi0", 100)          # one at a time: torch's default
+    started, calls = [], []
+
+    class FakePopen:
+        def __init__(self, cmd):
+            started.append(cmd)
+            (Path(cmd[cmd.index("--out") + 1]) / "final").mkdir(parents=True)
+            self.returncode = 0
+
+        def poll(self):
+            return self.returncode
+
+    def fake_call(cmd):
+        calls.append(cmd[2])
+        out = Path(cmd[cmd.index("--out") + 1]) if "--out" in cmd else None
+        if cmd[2] == "fvla_drake.calibrate":
+            (Path(cmd[3]) / "execution.json").write_text('{"execution": {}}')
+        elif cmd[2] == "fvla_drake.eval":
+            fake_summary(out, ["press_bottle"], 0.5)
+        return 0
+
+    monkeypatch.setattr(ex.subprocess, "Popen", FakePopen)
+    monkeypatch.setattr(ex.subprocess, "call", fake_call)
+    s.run(["main_table_short"])
+    assert len(started) == 2 and all(c[2] == "fvla_drake.train" for c in started)     # both runs, first
+    assert calls == ["fvla_drake.calibrate", "fvla_drake.eval", "fvla_drake.eval"]   # then the plan, in order
+    log = (tmp_path / "results/main_table_short/commands.sh").read_text()
+    assert log.count("fvla_drake.train") == 2 and log.count("exit 0") == 5
+
+
+def test_run_parallel_runs_every_job_and_names_the_failures(tmp_path):
+    import sys
+
+    from fvla_drake.experiments import run_parallel
+    jobs = [(name, [sys.executable, "-c", code]) for name, code in (
+        ("a", f"open({str(tmp_path / 'a')!r}, 'w').write('ok')"), ("b", "import sys; sys.exit(3)"),
+        ("c", f"open({str(tmp_path / 'c')!r}, 'w').write('ok')"))]
+    logged = []
+    failed = run_parallel(jobs, 2, lambda name, cmd, rc, s: logged.append((name, rc)))
+    assert sorted(logged) == [("a", 0), ("b", 3), ("c", 0)]
+    assert (tmp_path / "a").is_file() and (tmp_path / "c").is_file()
+    assert len(failed) == 1 and failed[0].startswith("[b] exit 3")
