@@ -32,6 +32,7 @@ from fvla_drake.data.generate import (
     check_seed_range,
     force_history_from_log,
     label_sources,
+    transition_labels,
     largest_seed,
     main,
     parse_tasks,
@@ -167,6 +168,8 @@ def test_dataset_matches_an_independent_recording(reference):
         rows = np.flatnonzero(sub == s)
         assert s_hat[rows[-1]] >= 0.5, (s, s_hat[rows])
         assert s_hat[rows[0]] < s_hat[rows[-1]], (s, s_hat[rows])
+        if s < len(task.subtasks) - 1:   # a completed subtask ends at 1: the label holds after completion
+            assert s_hat[rows[-1]] == pytest.approx(1.0), (s, s_hat[rows])
     press = [i for i, st in enumerate(task.subtasks) if st.dwell_s > 0]
     for s in press:  # the hold: s_hat rises with the dwell fraction, no dip before the end
         rows = np.flatnonzero(sub == s)
@@ -458,6 +461,26 @@ def test_label_sources_follow_the_demonstrator():
         label_sources(np.zeros(3), np.array([0, 1, 1]))
 
 
+def test_a_subtask_is_labelled_to_its_completing_frame_and_holds_there():
+    """The goal (pose, contact force) is the demonstrator's completing frame, not the supervisor's
+    last frame of the subtask, on which the demonstrator's next primitive has already unloaded the
+    contact (assemble_gears' touch: 2.4 N there, 0.15 N one step later: s_hat was 0.31)."""
+    from fvla_drake.tasks.base import Subtask
+    subtasks = (Subtask("touch", "lower it", contact=True, force_range_N=(0.0, 3.0)),
+                Subtask("lift", "lift it", contact=False))
+    indicator = np.array([0, 0, 0, 1, 0, 0], float)          # the demonstrator starts "lift" at frame 3
+    sub = np.array([0, 0, 0, 0, 1, 1])                          # the supervisor one step later
+    p = np.array([[0, 0, 0.05], [0, 0, 0.02], [0, 0, 0.0], [0, 0, 0.003], [0, 0, 0.02], [0, 0, 0.05]])
+    q = np.tile(IDENTITY, (6, 1))
+    wrench = np.zeros((6, 6))
+    wrench[:, 2] = [0.0, 1.2, 2.4, 0.15, 0.0, 0.0]
+    s_hat = transition_labels(subtasks, sub, indicator, np.zeros((6, 10)), p, q, wrench)
+    assert s_hat[2] == pytest.approx(1.0) and s_hat[3] == pytest.approx(1.0)   # completed, held
+    assert s_hat[0] == 0.0 and s_hat[1] == pytest.approx(math.exp(-2 * 0.2) * 0.5)   # no force yet, then half
+    # the last subtask has no completing frame: its goal is its last frame
+    assert s_hat[5] == pytest.approx(1.0) and s_hat[4] == pytest.approx(math.exp(-2 * 0.3))
+
+
 # ------------------------------------------------------------------ force history, actions
 @pytest.mark.parametrize("lag", [1, 0])
 def test_force_history_from_log(lag):
@@ -485,3 +508,10 @@ def test_relative_action_hand_computed():
     np.testing.assert_allclose(a[0, 3:7], ROT_Z_90, atol=1e-12)      # target * conj(identity)
     np.testing.assert_allclose(a[1, 3:7], IDENTITY, atol=1e-12)      # same rotation, w >= 0
     np.testing.assert_allclose(a[:, 7:14], target[:, 7:14])
+
+
+def test_the_low_end_warning_skips_the_last_subtask():
+    from fvla_drake.data.generate import low_end_transition
+    assert not low_end_transition([1.0, 0.99, 0.57])          # the last subtask: nothing follows it
+    assert low_end_transition([1.0, 0.31, 1.0])
+    assert not low_end_transition([0.2]) and not low_end_transition([])

@@ -125,9 +125,17 @@ GENERATION_ENTRIES_DIR = f"{JOURNAL_DIR}/generate"
 CONFIG_FORMAT = 1
 
 END_TRANSITION_WARN_BELOW = DEFAULT_TRANSITION_THRESHOLD
-"""A subtask whose s_hat_t at its last frame is below this is reported (generation log, summary):
-the force-prompt supervisor advances when the predicted s_t reaches 0.9 (its default
-threshold), so a policy trained on such labels may never leave that subtask."""
+"""A subtask that another follows and whose s_hat_t at its last frame is below this is reported
+(generation log, summary): the force-prompt supervisor advances when the predicted s_t reaches 0.9
+(its default threshold), so a policy trained on such labels may never leave that subtask. An
+episode's last subtask is not checked: nothing follows it (assemble_gears' seat ends with the
+gear released, its force factor below 1 by then)."""
+
+
+def low_end_transition(ends: list[float]) -> bool:
+    """Whether an episode's `transition_at_subtask_end` (one value per subtask, in order) has a
+    subtask that another follows ending below END_TRANSITION_WARN_BELOW."""
+    return min(ends[:-1] or [1.0]) < END_TRANSITION_WARN_BELOW
 
 _TIME_TOL_S = 1e-6
 """Tolerance on recorded frame times against frame_index / fps, s."""
@@ -261,8 +269,13 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
     - action = `relative_action` of the demonstrator's absolute command;
     - subtask_index and force_prompt = the supervisor's (checked against the task's prompts);
     - transition = s_hat_t of the frame's subtask (`subtask_transition_label`), its goal the pose
-      and contact force at the subtask's last frame (`subtask_force_range`, offline labelling as
-      in the paper), the hold fraction from the demonstrator (`label_sources`; 1 once finished);
+      and contact force at the frame on which the demonstrator completes the subtask
+      (`subtask_force_range`, offline labelling as in the paper), the hold fraction from the
+      demonstrator (`label_sources`; 1 once finished). So s_hat_t is 1 on the completing frame,
+      and stays there on the frames after it that the supervisor still counts to the subtask
+      (`label_sources`: it advances one step after the demonstrator, whose next primitive has by
+      then moved the arm and changed the contact force). The last subtask of an episode has no
+      completing frame in the recording: its goal is its last frame;
     - frames after the supervisor has passed the last subtask (no current subtask) are dropped.
 
     Args:
@@ -322,19 +335,7 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
             raise ValueError(f"force_prompt: frame {t} reads {text!r}, but subtask {s} of "
                              f"{task.name} is {subtasks[s].force_prompt!r}")
 
-    source, completed = label_sources(expert_transition, sub)
-    s_hat = np.empty(T)
-    for s in np.unique(sub):
-        rows = np.flatnonzero(sub == s)
-        st = subtasks[int(s)]
-        end = rows[-1]
-        goal_p = np.repeat(p[end:end + 1], len(rows), axis=0)
-        goal_q = np.repeat(q[end:end + 1], len(rows), axis=0)
-        force_range = subtask_force_range(st, wrench[end])
-        dwell = np.where(completed[rows], 1.0, label[source[rows], 9]) if st.dwell_s > 0 else None
-        s_hat[rows] = subtask_transition_label(
-            p[rows], q[rows], wrench[rows], goal_p, goal_q,
-            contact=st.contact, force_range_N=force_range, dwell_fraction=dwell)
+    s_hat = transition_labels(subtasks, sub, expert_transition, label, p, q, wrench)
     images = {}
     for cam in spec.cameras:
         key = f"image_{cam}"
@@ -345,7 +346,8 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
     meta = dict(metadata or {})
     meta["frames_trimmed"] = int(trimmed)
     ends = transition_at_subtask_ends(s_hat.astype(np.float32), sub)  # as stored
-    meta["min_transition_at_subtask_end"] = round(min(ends.values()), 6)
+    followed = [v for k, v in sorted(ends.items())][:-1]      # the subtasks that another follows
+    meta["min_transition_at_subtask_end"] = round(min(followed or [1.0]), 6)
     return Episode.from_raw(
         images=images,
         state=np.concatenate([p, q, grip], axis=1),
@@ -363,6 +365,34 @@ def episode_from_recording(task: Any, result: Any, spec: DatasetSpec, seed: int,
         metadata=meta,
         environment_state=environment_state,
     )
+
+
+def transition_labels(subtasks, sub: np.ndarray, expert_transition: np.ndarray, label: np.ndarray,
+                      p: np.ndarray, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
+    """s_hat_t [T] of a recorded episode's frames (see `episode_from_recording`).
+
+    Args:
+        subtasks: the task's `Subtask`s; sub: [T] the supervisor's subtask index of each frame;
+        expert_transition: [T] the demonstrator's indicator; label: [T, 10] its label output
+            (index 9: the hold fraction); p, q: [T, 3], [T, 4] p_WE (m), q_WE (wxyz);
+        wrench: [T, 6] the contact wrench in S (N, Nm), unrounded.
+    """
+    source, completed = label_sources(expert_transition, sub)
+    s_hat = np.empty(len(sub))
+    for s in np.unique(sub):
+        rows = np.flatnonzero(sub == s)
+        st = subtasks[int(s)]
+        done = rows[completed[rows]]
+        end = int(done[0]) if done.size else int(rows[-1])    # the completing frame
+        goal_p = np.repeat(p[end:end + 1], len(rows), axis=0)
+        goal_q = np.repeat(q[end:end + 1], len(rows), axis=0)
+        force_range = subtask_force_range(st, wrench[end])
+        dwell = np.where(completed[rows], 1.0, label[source[rows], 9]) if st.dwell_s > 0 else None
+        s_hat[rows] = subtask_transition_label(
+            p[rows], q[rows], wrench[rows], goal_p, goal_q,
+            contact=st.contact, force_range_N=force_range, dwell_fraction=dwell)
+        s_hat[rows[rows > end]] = s_hat[end]           # completed: the label holds
+    return s_hat
 
 
 def transition_at_subtask_ends(transition: np.ndarray, subtask_index: np.ndarray) -> dict[int, float]:
@@ -735,8 +765,7 @@ def _run_generation_locked(config: GenerationConfig, root: Path, workers: int, r
     info = writer.finalize(expected_episodes=config.total_episodes)
     wall = time.perf_counter() - wall0
     generated = [r for r in results if not r.get("skipped")]
-    low = sorted({e["task"] for e in entries
-                  if min(e.get("transition_at_subtask_end") or [1.0]) < END_TRANSITION_WARN_BELOW})
+    low = sorted({e["task"] for e in entries if low_end_transition(e.get("transition_at_subtask_end") or [])})
     return {
         "out": str(root),
         "episodes": info["total_episodes"],
@@ -752,7 +781,7 @@ def _run_generation_locked(config: GenerationConfig, root: Path, workers: int, r
         "mean_episode_wall_s": (round(sum(r["wall_s"] for r in generated) / len(generated), 3)
                                 if generated else None),
         "low_end_transition_episodes": sum(
-            min(e.get("transition_at_subtask_end") or [1.0]) < END_TRANSITION_WARN_BELOW for e in entries),
+            low_end_transition(e.get("transition_at_subtask_end") or []) for e in entries),
         "low_end_transition_tasks": low,
         "episode_timings": [{k: r[k] for k in ("episode_index", "task", "seed", "tries", "frames",
                                                 "sim_wall_s", "wall_s")} for r in generated],
