@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -105,14 +106,17 @@ def compare(ref: dict[tuple[str, int], dict], new: dict[tuple[str, int], dict]) 
             "differing_trials": differing}
 
 
+CPU_NAME = re.compile(r"(Intel\(R\)[^,;]*|AMD EPYC[^,;]*)")
+"""A CPU's model name as the project's commands.sh files write it."""
+
+
 def committed_cpu(ref: Path) -> str | None:
     """The CPU the committed folder's commands.sh (or its parent's) names, if any."""
     for path in (ref / "commands.sh", ref.parent / "commands.sh"):
         if path.is_file():
-            for line in path.read_text().splitlines():
-                for marker in ("Intel(R)", "AMD EPYC"):
-                    if marker in line:
-                        return line.lstrip("# ").strip()
+            found = CPU_NAME.search(path.read_text())
+            if found:
+                return found.group(1).strip()
     return None
 
 
