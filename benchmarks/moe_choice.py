@@ -19,8 +19,7 @@ the Switch load-balancing loss at 0.01, a gate that reads each token alone):
 Resumably (each piece is skipped when its output is there, and a run continues with
 `fvla_drake.train --resume`): first every arm's training on `--data` (the same steps, batch, seed
 and front end for every arm), `--parallel-trainings` of them at once (each with `--threads`, by
-default the 2 cores shared out: two 1-thread trainings make more steps an hour here than one
-2-thread one); then for each arm: calibrate the supervisor threshold on `--dev-data`
+default the 2 cores shared out); then for each arm: calibrate the supervisor threshold on `--dev-data`
 (`fvla_drake.calibrate --write`), score its development loss there (`fvla_drake.dev_loss`, every
 arm on the same per-frame noise: paired), evaluate `--trials` trials per task on **development
 seeds** (from `seeds.DEV_SEED_START`; the evaluation seeds stay untouched for the reported table),
