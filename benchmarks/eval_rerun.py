@@ -7,8 +7,10 @@ Reads the committed folder's `run.json` (policy, tasks, trials, first seed, pert
 settings), runs `python -m fvla_drake.eval` with exactly those arguments into `--out` (resumable:
 an interrupted rerun continues with `--resume`), then compares each trial's summary in the two
 `episodes.jsonl` files, matched by (task, seed): every field except the wall-clock ones
-(`WALL_FIELDS`). A trial is *identical* when every compared field is equal as written (floats as
-eval rounds them, 3 decimals for forces); otherwise the report names the fields that differ and
+(`WALL_FIELDS`) that both sides have. A trial is *identical* when every compared field is equal
+as written (floats as eval rounds them, 3 decimals for forces); where both carry the F/T log's
+digest (`force_log_sha256`, written by eval since 2026-12-24) the report also counts the trials
+whose sensed wrench is the same to the bit; otherwise the report names the fields that differ and
 the largest difference of each numeric one, and whether the outcome (success, failure class)
 agrees. `--code DIR` runs another checkout's fvla_drake (e.g. a `git worktree` at the commit
 that wrote the committed folder), so a difference of code can be told from one of the CPU;
@@ -32,6 +34,9 @@ from common import REPO, cpu_name, env_for
 
 WALL_FIELDS = frozenset({"wall_time_s"})
 """Summary fields that measure the machine, not the trial."""
+DIGEST_FIELD = "force_log_sha256"
+"""The trial's F/T-log digest (`fvla_drake.eval.force_log_digest`): equal only when bit-identical.
+References written before it existed lack it: only the fields both sides have are compared."""
 
 
 def eval_command(run: dict, ref: Path, out: Path, workers: int) -> list[str]:
@@ -87,9 +92,15 @@ def compare(ref: dict[tuple[str, int], dict], new: dict[tuple[str, int], dict]) 
     extra = sorted(set(new) - set(ref))
     identical, differing, outcome_same = 0, [], 0
     field_max: dict[str, float] = {}
+    one_sided: set[str] = set()
+    bit_identical = bit_compared = 0
     for key in sorted(set(ref) & set(new)):
         a, b = flatten(ref[key]), flatten(new[key])
-        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        one_sided |= set(a) ^ set(b)           # e.g. a digest an older reference does not carry
+        diff = sorted(k for k in set(a) & set(b) if a[k] != b[k])
+        if DIGEST_FIELD in a and DIGEST_FIELD in b:
+            bit_compared += 1
+            bit_identical += a[DIGEST_FIELD] == b[DIGEST_FIELD]
         same_outcome = (a.get("success"), a.get("failure")) == (b.get("success"), b.get("failure"))
         outcome_same += same_outcome
         if not diff:
@@ -101,7 +112,8 @@ def compare(ref: dict[tuple[str, int], dict], new: dict[tuple[str, int], dict]) 
             if isinstance(x, (int, float)) and isinstance(y, (int, float)) and not isinstance(x, bool):
                 field_max[k] = max(field_max.get(k, 0.0), abs(float(x) - float(y)))
     return {"compared": len(set(ref) & set(new)), "identical": identical, "differing": len(differing),
-            "same_outcome": outcome_same, "missing_in_rerun": [list(k) for k in missing],
+            "same_outcome": outcome_same, "force_log_compared": bit_compared, "force_log_identical": bit_identical,
+            "fields_in_one_only": sorted(one_sided), "missing_in_rerun": [list(k) for k in missing],
             "extra_in_rerun": [list(k) for k in extra], "max_abs_difference": field_max,
             "differing_trials": differing}
 
@@ -158,6 +170,10 @@ def main(argv: list[str] | None = None) -> dict:
               "code": str(code), **result}
     print(f"{result['compared']} trials compared: {result['identical']} identical in every field, "
           f"{result['differing']} differ ({result['same_outcome']} with the same outcome)")
+    if result["force_log_compared"]:
+        print(f"  F/T logs bit-identical in {result['force_log_identical']} of {result['force_log_compared']}")
+    if result["fields_in_one_only"]:
+        print(f"  not compared (on one side only): {', '.join(result['fields_in_one_only'])}")
     for k, v in sorted(result["max_abs_difference"].items()):
         print(f"  {k}: largest difference {v:.6g}")
     (args.out / "comparison.json").write_text(json.dumps(result, indent=1) + "\n")

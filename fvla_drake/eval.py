@@ -5,7 +5,8 @@
         [--backend processes|ray [--ray-address ADDR]]
 
 Writes DIR/episodes.jsonl (one trial summary per line, appended as trials finish: `--resume`
-skips the finished ones), DIR/summary.json ({"per_task": {task: {"trials", "successes",
+skips the finished ones; each line also carries `force_log_sha256`, the digest of the trial's F/T
+log, `force_log_digest`, so a rerun can be told bit-identical), DIR/summary.json ({"per_task": {task: {"trials", "successes",
 "success_rate", "ci95", "failures": {class: count}}}, "average_success_rate", "average_ci95",
 ...}; `ci95` is the rate's 95 % Wilson interval, `fvla_drake.utils.significance`) and DIR/table.md
 (the paper's layout: a row per policy, a column per task and Avg., each rate with its interval). `--policy expert` (or
@@ -31,6 +32,7 @@ The trials and their summaries are the process pool's (tests/test_ray_backend.py
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import multiprocessing as mp
@@ -42,6 +44,8 @@ from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
+
+import numpy as np
 
 from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.policy_runtime import load_policy_for_scenarios, read_execution, resolve_checkpoint
@@ -92,10 +96,22 @@ def _init_worker(policy_name: str, execution: dict) -> None:
     _WORKER_POLICY = load_policy_for_scenarios(policy_name, PolicyExecutionConfig(**execution), threads=1)
 
 
+def force_log_digest(force_log: tuple) -> str:
+    """The first 16 hex digits of the SHA-256 of a trial's F/T log (its sample times and its
+    [6, N] contact wrench, float64 bytes): two trials have the same digest only if their sensed
+    wrench is the same to the bit, which the rounded summary fields cannot tell
+    (`benchmarks/eval_rerun.py` compares it across machines)."""
+    times, wrench = force_log
+    h = hashlib.sha256(np.ascontiguousarray(times, np.float64).tobytes())
+    h.update(np.ascontiguousarray(wrench, np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
 def _run_trial(job: tuple) -> dict:
     task, seed, perturb, html, limit = job
     r = run_episode(task, seed, policy=_WORKER_POLICY, perturb=perturb, html=html, time_limit_s=limit)
     s = dict(r.summary)
+    s["force_log_sha256"] = force_log_digest(r.force_log)
     s["policy"] = _WORKER_POLICY if isinstance(_WORKER_POLICY, str) else _WORKER_POLICY.name
     s["details"] = {k: (float(v) if isinstance(v, (int, float)) or hasattr(v, "__float__") else v)
                     for k, v in s.get("details", {}).items()}

@@ -68,3 +68,15 @@ def test_bad_arguments_are_named(tmp_path, capsys):
     with pytest.raises(SystemExit):
         er.main([str(tmp_path), "--out", str(tmp_path / "o"), "--code", str(tmp_path)])
     assert "no fvla_drake/eval.py" in capsys.readouterr().err
+
+
+def test_only_shared_fields_are_compared_and_the_digest_counts_bit_identity():
+    old = {("a", 1): _trial("a", 1, 10.0, 5.0), ("a", 2): _trial("a", 2, 11.0, 5.0)}
+    new = {k: {**v, "force_log_sha256": f"d{k[1]}"} for k, v in old.items()}
+    r = er.compare(old, new)                      # a reference from before the digest
+    assert r["identical"] == 2 and r["fields_in_one_only"] == ["force_log_sha256"]
+    assert r["force_log_compared"] == 0
+    again = {("a", 1): {**new[("a", 1)]}, ("a", 2): {**new[("a", 2)], "force_log_sha256": "other"}}
+    r = er.compare(new, again)
+    assert (r["force_log_compared"], r["force_log_identical"], r["identical"]) == (2, 1, 1)
+    assert r["differing_trials"] == [{"task": "a", "seed": 2, "fields": ["force_log_sha256"], "same_outcome": True}]

@@ -154,3 +154,16 @@ def test_ray_address_without_the_ray_backend_is_refused(tmp_path, capsys):
     out = tmp_path / "eval"
     _refused(capsys, BASE + ["--ray-address", "auto", "--out", str(out)], "--ray-address needs --backend ray")
     assert not out.exists()
+
+
+def test_each_trial_carries_the_digest_of_its_force_log():
+    """A rerun of a trial gives the same digest; any other sensed wrench, another one."""
+    import numpy as np
+    ev._init_worker("expert", {})
+    job = ("press_bottle", ev.EVAL_SEED_START, None, None, 1.0)      # the first second of a trial
+    a, b = ev._run_trial(job), ev._run_trial(job)
+    assert len(a["force_log_sha256"]) == 16 and a["force_log_sha256"] == b["force_log_sha256"]
+    times, wrench = np.arange(4) / 300.0, np.zeros((6, 4))
+    digest = ev.force_log_digest((times, wrench))
+    wrench[2, 3] = np.nextafter(0.0, 1.0)                                # one sample, one ulp
+    assert ev.force_log_digest((times, wrench)) != digest
