@@ -123,7 +123,11 @@ CPU_NAME = re.compile(r"(Intel\(R\)[^,;]*|AMD EPYC[^,;]*)")
 
 
 def committed_cpu(ref: Path) -> str | None:
-    """The CPU the committed folder's commands.sh (or its parent's) names, if any."""
+    """The CPU that made the committed folder: the `cpu` of its comparison.json where it is itself
+    a rerun, else the first CPU name its commands.sh (or its parent's) writes, if any."""
+    comparison = ref / "comparison.json"
+    if comparison.is_file():
+        return json.loads(comparison.read_text()).get("cpu")
     for path in (ref / "commands.sh", ref.parent / "commands.sh"):
         if path.is_file():
             found = CPU_NAME.search(path.read_text())

@@ -6,3 +6,8 @@ python benchmarks/eval_rerun.py results/expert_eval_seeds/v2/hybrid --out result
 git worktree add --detach ../fvla_at_60b066a 60b066a
 python benchmarks/eval_rerun.py results/expert_eval_seeds/v2/hybrid --tasks assemble_gears --code ../fvla_at_60b066a \
     --out results/cross_cpu/expert_v2_gears_amd_at_60b066a --workers 2
+# the AMD trials again on the same AMD machine (2026-12-24), rows with the F/T log digest; wall ~8 min
+python benchmarks/eval_rerun.py results/cross_cpu/expert_v2_hybrid_amd --out results/cross_cpu/expert_v2_hybrid_amd_rerun --workers 2
+# the development set's fingerprint (AMD EPYC)
+python -m fvla_drake.data.generate --tasks all --episodes-per-task 10 --out data/forcevla2_dev --seed 500000 --workers 2
+python benchmarks/dataset_fingerprint.py data/forcevla2_dev --out results/cross_cpu/dev_set_v2_amd.fingerprint.json
