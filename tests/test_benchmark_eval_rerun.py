@@ -80,3 +80,13 @@ def test_only_shared_fields_are_compared_and_the_digest_counts_bit_identity():
     r = er.compare(new, again)
     assert (r["force_log_compared"], r["force_log_identical"], r["identical"]) == (2, 1, 1)
     assert r["differing_trials"] == [{"task": "a", "seed": 2, "fields": ["force_log_sha256"], "same_outcome": True}]
+
+
+def test_the_reference_cpu_is_its_own_rerun_record_or_its_commands(tmp_path):
+    ref = tmp_path / "results" / "a"
+    ref.mkdir(parents=True)
+    assert er.committed_cpu(ref) is None
+    (tmp_path / "results" / "commands.sh").write_text("# made on Intel(R) Xeon(R) Processor @ 2.00GHz, 2 cores\n")
+    assert er.committed_cpu(ref) == "Intel(R) Xeon(R) Processor @ 2.00GHz"
+    (ref / "comparison.json").write_text(json.dumps({"cpu": "AMD EPYC"}))      # the folder is itself a rerun
+    assert er.committed_cpu(ref) == "AMD EPYC"
