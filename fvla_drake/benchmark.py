@@ -8,7 +8,7 @@ dataset's format. Everything that writes a result records `BENCHMARK_VERSION`: a
 | version | what | reproduced by |
 |---|---|---|
 | 1 | the first benchmark: 96 px cameras over the whole workspace, demonstrations that always arrive on target | commit `V1_COMMIT` of this repository (`git checkout a89885d`) |
-| 2 | corrective demonstrations, no initial penetration, draw-order-independent images, cameras framing each task's targets, privileged `observation.environment_state`, flat LeRobot-editable features | this code |
+| 2 | corrective demonstrations, no initial penetration, draw-order-independent images, cameras framing each task's targets, privileged `observation.environment_state`, flat LeRobot-editable features, s_hat labelled to each subtask's completing frame | this code |
 """
 
 from __future__ import annotations
