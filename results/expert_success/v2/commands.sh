@@ -1,0 +1,3 @@
+# Benchmark v2, 2026-12-24, AMD EPYC (family 25 model 1, AVX2), 2 cores, nothing else running.
+# wall 1,517 s (350 trials: the hybrid demonstrator, 50 seeds per task, and its perturbations)
+python benchmarks/expert_success.py --tasks all --seeds 50 --modes expert --perturb --workers 2 --out results/expert_success/v2
