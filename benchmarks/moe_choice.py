@@ -14,7 +14,7 @@ the Switch load-balancing loss at 0.01, a gate that reads each token alone):
 | no_balance | `moe_aux_loss_weight=0` | the paper has no balance term; ours sends most visual tokens to the other experts |
 | phase_gate | `moe_phase_gate=true` | a gate that also sees the sample's phase (wrench, pose, prompt clock) |
 | dense | `moe_gating="softmax"` | every expert on every token, weighted |
-| dense_no_balance | both of the last two but one | dense gating without the balance term |
+| dense_no_balance | `moe_gating="softmax"`, `moe_aux_loss_weight=0` | dense gating without the balance term |
 
 Resumably (each piece is skipped when its output is there, and a run continues with
 `fvla_drake.train --resume`): first every arm's training on `--data` (the same steps, batch, seed
@@ -49,7 +49,8 @@ import time
 from pathlib import Path
 
 from fvla_drake.eval import TASK_COLUMNS
-from fvla_drake.experiments import CORES, ExperimentError, Sweep, _front_end_overrides, routing_table, run_parallel
+from fvla_drake.experiments import (CORES, ExperimentError, Sweep, _front_end_overrides, append_command_log,
+                                    keep_float16, routing_table, run_parallel, training_threads)
 from fvla_drake.policy.configuration import make_config
 from fvla_drake.seeds import DEV_SEED_START
 from fvla_drake.utils.significance import interval_text, rate_intervals
@@ -79,8 +80,9 @@ def train_command(arm: str, args: argparse.Namespace, fe: tuple) -> list[str] | 
     for key, value in ARMS[arm].items():
         cmd += ["--set", f"{key}={json.dumps(value)}"]
     cmd += Sweep(front_end=args.front_end, front_end_overrides=fe).front_end_flags()   # the sweep's own flags
-    threads = args.threads or max(1, CORES // args.parallel_trainings)
-    cmd += ["--threads", str(threads)]
+    threads = training_threads(args.threads, args.parallel_trainings)
+    if threads:
+        cmd += ["--threads", str(threads)]
     if (run / "checkpoints" / "last").exists():
         cmd.append("--resume")
     return cmd
@@ -120,19 +122,12 @@ def arm_commands(arm: str, args: argparse.Namespace, fe: tuple) -> list[list[str
 
 
 def keep_weights(arm: str, args: argparse.Namespace) -> Path | None:
-    """Write the arm's float16 copy once its run is finished; None when the run is not here."""
-    from fvla_drake.ship import ship
-    run = run_dir(arm, args)
-    dest = kept_dir(arm, args)
-    if (dest / "config.json").is_file() or not (run / "final" / "model.safetensors").is_file():
-        return dest if (dest / "config.json").is_file() else None
-    return ship(run, dest, dtype="float16", force=True)
+    """The arm's float16 copy, written or refreshed once its run is finished (`experiments.keep_float16`)."""
+    return keep_float16(run_dir(arm, args), kept_dir(arm, args))
 
 
 def log_command(args: argparse.Namespace, cmd: list[str], rc: int, seconds: float) -> None:
-    args.out.mkdir(parents=True, exist_ok=True)
-    with open(args.out / "commands.sh", "a") as f:
-        f.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')}  exit {rc}  {seconds:.0f} s\n{shlex.join(cmd)}\n")
+    append_command_log(args.out / "commands.sh", cmd, rc, seconds)
 
 
 def run_trainings(arms: list[str], args: argparse.Namespace, fe: tuple) -> None:
@@ -246,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parallel-trainings", type=int, default=1, metavar="N",
                    help="arms trained at once (default 1)")
     p.add_argument("--threads", type=int, default=None,
-                   help=f"torch threads of a training run (default: {CORES} cores shared among the parallel trainings)")
+                   help=f"torch threads of a training run (default: torch's, or the {CORES} cores shared among parallel trainings)")
     p.add_argument("--front-end", type=Path, default=None, metavar="DIR")
     p.add_argument("--front-end-set", dest="front_end_sets", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--runs", type=Path, default=Path("runs/moe_choice"))

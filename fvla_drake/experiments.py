@@ -204,6 +204,38 @@ CORES = 2
 """The project's machines' cores: what parallel trainings share out when no thread count is given."""
 
 
+def training_threads(threads: int | None, parallel_trainings: int) -> int | None:
+    """A training's torch threads: `threads` if given, else the cores shared out among parallel
+    trainings (None, torch's default, for one training at a time)."""
+    return threads or (max(1, CORES // parallel_trainings) if parallel_trainings > 1 else None)
+
+
+def append_command_log(path: Path, cmd: list[str], rc: int, seconds: float) -> None:
+    """Append a command with its time, exit code and wall time to a commands.sh."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')}  exit {rc}  {seconds:.0f} s\n{shlex.join(_portable(cmd))}\n")
+
+
+def keep_float16(run: Path, dest: Path) -> Path | None:
+    """Write (or refresh) DEST, the float16 copy of RUN/final (`fvla_drake.ship --dtype float16`),
+    with a record of the weights it came from; None when RUN/final is not on this machine.
+    Unchanged weights are not rewritten."""
+    from fvla_drake.ship import ship
+    weights = run / "final" / "model.safetensors"
+    if not weights.is_file():
+        return None
+    execution = run / "final" / EXECUTION_FILE
+    source = {"run": run.as_posix(), "final_sha256": hashlib.sha256(weights.read_bytes()).hexdigest(),
+              "execution_sha256": hashlib.sha256(execution.read_bytes()).hexdigest() if execution.is_file() else None}
+    record = dest / KEPT_SOURCE
+    if record.is_file() and json.loads(record.read_text()) == source:
+        return dest
+    ship(run, dest, dtype="float16", force=True)
+    (dest / KEPT_SOURCE).write_text(json.dumps(source, indent=1) + "\n")
+    return dest
+
+
 def run_parallel(jobs: list[tuple[str, list[str]]], n: int,
                  log: Callable[[str, list[str], int, float], None]) -> list[str]:
     """Run the (name, command) jobs as subprocesses, `n` at a time, each logged with
@@ -345,22 +377,7 @@ class Sweep:
     def keep_weights(self, variant: str, steps: int, data: str = "reference") -> Path | None:
         """Write (or refresh) the kept float16 copy of RUN/final (`fvla_drake.ship --dtype
         float16`); None when the run is not on this machine. Unchanged weights are not rewritten."""
-        from fvla_drake.ship import ship
-        run = self.run_dir(variant, steps, data)
-        weights = run / "final" / "model.safetensors"
-        if not weights.is_file():
-            return None
-        dest = self.kept_dir(variant, steps, data)
-        digest = hashlib.sha256(weights.read_bytes()).hexdigest()
-        execution = run / "final" / EXECUTION_FILE
-        source = {"run": run.as_posix(), "final_sha256": digest,
-                  "execution_sha256": hashlib.sha256(execution.read_bytes()).hexdigest() if execution.is_file() else None}
-        record = dest / KEPT_SOURCE
-        if record.is_file() and json.loads(record.read_text()) == source:
-            return dest
-        ship(run, dest, dtype="float16", force=True)
-        (dest / KEPT_SOURCE).write_text(json.dumps(source, indent=1) + "\n")
-        return dest
+        return keep_float16(self.run_dir(variant, steps, data), self.kept_dir(variant, steps, data))
 
     def eval_dir(self, experiment: Experiment, ev: Evaluation) -> Path:
         return self.results / experiment.name / "eval" / ev.row.replace("@", "-")
@@ -375,7 +392,7 @@ class Sweep:
         cmd = [self.python, "-m", "fvla_drake.train", "--config", self.trained_variant(variant),
                "--data", str(dataset) if dataset is not None else "DATA", "--out", str(run), "--steps", str(steps), "--no-progress"]
         cmd += self.front_end_flags()
-        threads = self.threads or (max(1, CORES // self.parallel_trainings) if self.parallel_trainings > 1 else None)
+        threads = training_threads(self.threads, self.parallel_trainings)
         if threads:
             cmd += ["--threads", str(threads)]
         if (run / "checkpoints" / "last").exists():
@@ -479,10 +496,7 @@ class Sweep:
     # ------------------------------------------------------------------ running
     def log_command(self, name: str, cmd: list[str], rc: int, seconds: float) -> None:
         """Append a command and its exit code and wall time to RESULTS/NAME/commands.sh."""
-        log = self.results / name / "commands.sh"
-        log.parent.mkdir(parents=True, exist_ok=True)
-        with open(log, "a") as f:
-            f.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')}  exit {rc}  {seconds:.0f} s\n{shlex.join(_portable(cmd))}\n")
+        append_command_log(self.results / name / "commands.sh", cmd, rc, seconds)
 
     def run(self, names: list[str]) -> None:
         if self.parallel_trainings > 1:

@@ -40,7 +40,7 @@ def test_the_plan_changes_one_moe_setting_per_arm_and_evaluates_on_development_s
     assert "--set moe_phase_gate=true" in trains["phase_gate"]
     assert "--set 'moe_gating=\"softmax\"'" in trains["dense"]
     assert "moe_aux_loss_weight=0.0" in trains["dense_no_balance"] and "softmax" in trains["dense_no_balance"]
-    assert all("--threads 2" in t for t in trains.values())          # one training at a time: both cores
+    assert all("--threads" not in t for t in trains.values())        # one training at a time: torch's default
     evals = [l for l in lines if "fvla_drake.eval" in l]
     n = len(mc.ARMS)
     assert len(evals) == n and all(f"--seed-start {DEV_SEED_START}" in l for l in evals)
