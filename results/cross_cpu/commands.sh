@@ -11,3 +11,7 @@ python benchmarks/eval_rerun.py results/cross_cpu/expert_v2_hybrid_amd --out res
 # the development set's fingerprint (AMD EPYC)
 python -m fvla_drake.data.generate --tasks all --episodes-per-task 10 --out data/forcevla2_dev --seed 500000 --workers 2
 python benchmarks/dataset_fingerprint.py data/forcevla2_dev --out results/cross_cpu/dev_set_v2_amd.fingerprint.json
+# the training set regenerated on AMD EPYC (2026-12-24, resumed: 593 of 1,000 episodes in 6,590 s this session, 324 an hour beside other work)
+python -m fvla_drake.data.generate --tasks all --episodes-per-task 200 --out data/forcevla2_sim --seed 0 --workers 2 --action-noise 0.012 --corrective-share 0.5 --resume
+python -m fvla_drake.data.stats data/forcevla2_sim --out /tmp/stats   # dataset_stats.json -> train_set_v2_amd.dataset_stats.json
+python benchmarks/dataset_fingerprint.py data/forcevla2_sim --out results/cross_cpu/train_set_v2_amd.fingerprint.json
