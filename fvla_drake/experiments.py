@@ -6,6 +6,7 @@
         [--parallel-trainings 2]                                        # the pending trainings first, 2 at once
         [--front-end DIR [--front-end-set KEY=VALUE ...]]              # one pretrained front end for every row
         [--generate-data]                                               # make missing datasets first
+        [--choose-execution main|all|none] [--execution-trials 10]      # execution chosen on dev seeds
     python -m fvla_drake.experiments report [--only ...]                 # tables and plots
 
 Experiments (the paper's tables; `configuration.VARIANTS` holds each variant):
@@ -32,6 +33,15 @@ same model as ForceVLA2 (the variant table says so), so they reuse its run of th
 Variants with a transition head get their supervisor threshold from `fvla_drake.calibrate` on
 the held-out development demonstrations of `--dev-data` (RUN/final/execution.json) between
 their training and their evaluation; evaluation seeds are never used to choose it.
+
+Before a run's evaluation, its chunk execution is chosen on development seeds
+(`--choose-execution main`, the default: the runs of main-budget experiments; `all`, `none`):
+each candidate of `execution_choice.EXECUTION_CANDIDATES` (a chunk every 5 steps; ACT's temporal
+ensemble) is evaluated with `--execution-trials` trials per task (default 10) from
+`seeds.DEV_SEED_START` into `RESULTS/execution_dev/<run>/<candidate>/`, and `fvla_drake.execution_choice
+--write` merges the best into RUN/final/execution.json, which every later evaluation of the run (the
+table, the robustness tests, the traces), the kept float16 copy and `fvla_drake.ship` read. Every
+method gets the same candidates, seeds and trials.
 
 Resumable at every level: a run is `RUNS/<variant>-<steps>/` (`fvla_drake.train --resume`
 continues it exactly), an evaluation `RESULTS/<experiment>/eval/<row>/` (`fvla_drake.eval
@@ -90,12 +100,13 @@ from typing import Any, Callable
 from fvla_drake.benchmark import BENCHMARK_VERSION
 from fvla_drake.data.generate import GENERATION_CONFIG_PATH, GENERATION_LOG_PATH
 from fvla_drake.eval import TASK_COLUMNS, rate_cell
+from fvla_drake.execution_choice import EXECUTION_CANDIDATES, candidate_flags, is_chosen
 from fvla_drake.utils.ray_backend import add_backend_arguments, backend_problem
 from fvla_drake.policy.configuration import (COND_GROUPS, TOKEN_GROUPS, VARIANTS, make_config, parse_override,
                                              same_network_as)
 from fvla_drake.policy.pretrain import FRONT_END_WEIGHTS
 from fvla_drake.policy_runtime import EXECUTION_FILE
-from fvla_drake.seeds import EVAL_SEED_START
+from fvla_drake.seeds import DEV_SEED_START, EVAL_SEED_START
 from fvla_drake.traces import TASKS as TRACE_TASKS
 from fvla_drake.utils.significance import p_text, paired_comparison, rate_intervals
 
@@ -298,6 +309,13 @@ class Sweep:
     """PolicyConfig fields set for every row with the front end (e.g. ``vision_readout``,
     ``vision_keypoints``, ``vision_frozen``); with ``vision_frozen`` every run trains on the frozen
     maps cached once per dataset (`--vision-cache`)."""
+    choose_execution: str = "main"
+    """Which runs get their chunk execution chosen on development seeds before their evaluation
+    (`fvla_drake.execution_choice`: each candidate evaluated with `execution_trials` trials per
+    task from `seeds.DEV_SEED_START` into RESULTS/execution_dev/<run>/, the best written into
+    RUN/final/execution.json): "main" (the runs of main-budget experiments), "all" or "none"."""
+    execution_trials: int = 10
+    """Trials per task of each execution candidate on the development seeds."""
     python: str = sys.executable
 
     def front_end_tag(self) -> str:
@@ -409,6 +427,34 @@ class Sweep:
         return [self.python, "-m", "fvla_drake.calibrate", str(final), "--data", dev, "--write",
                 "--out", str(final.parent / "calibration.json"), "--no-progress"]
 
+    def execution_dev_dir(self, variant: str, steps: int, data: str = "reference") -> Path:
+        """RESULTS/execution_dev/<run>/: the run's execution candidates on the development seeds."""
+        return self.results / "execution_dev" / self.run_dir(variant, steps, data).name
+
+    def execution_commands(self, variant: str, steps: int, data: str = "reference") -> list[list[str]]:
+        """The development evaluations of the execution candidates still to run, then the choice
+        (`fvla_drake.execution_choice --write`); [] when RUN/final/execution.json records it."""
+        final = self.run_dir(variant, steps, data) / "final"
+        if is_chosen(final):
+            return []
+        folder = self.execution_dev_dir(variant, steps, data)
+        cmds = []
+        for name in EXECUTION_CANDIDATES:
+            out = folder / name
+            summary = out / "summary.json"
+            if summary.is_file():
+                s = json.loads(summary.read_text())
+                if s.get("trials_per_task") == self.execution_trials and all(
+                        v["trials"] == self.execution_trials for v in s["per_task"].values()):
+                    continue
+            cmds.append([self.python, "-m", "fvla_drake.eval", "--policy", str(final),
+                         "--trials", str(self.execution_trials), "--seed-start", str(DEV_SEED_START),
+                         "--workers", str(self.workers), "--name", f"{ROW_NAMES.get(variant, variant)}, {name}",
+                         "--out", str(out), "--resume"] + candidate_flags(name) + self.backend_flags())
+        cmds.append([self.python, "-m", "fvla_drake.execution_choice", str(final), "--evals", str(folder),
+                     "--trials", str(self.execution_trials), "--write"])
+        return cmds
+
     def eval_command(self, experiment: Experiment, ev: Evaluation) -> list[str] | None:
         """The evaluation command, or None when its summary holds the asked trials."""
         out = self.eval_dir(experiment, ev)
@@ -477,12 +523,15 @@ class Sweep:
                     cmd = self.traces_command(exp)
                     if cmd:
                         for v in PRIORITY:
-                            self._need_run(todo, seen, name, v, self.steps(exp), exp.data)
+                            # (the traces run each policy as its table row did: no new choice)
+                            self._need_run(todo, seen, name, v, self.steps(exp), exp.data, choose=False)
                         todo.append((name, cmd))
         return todo
 
-    def _need_run(self, todo: list, seen: set, name: str, variant: str, steps: int, data: str) -> None:
-        """Append the training and calibration of a run (once per sweep) that are not done."""
+    def _need_run(self, todo: list, seen: set, name: str, variant: str, steps: int, data: str,
+                  choose: bool = True) -> None:
+        """Append the training and calibration of a run (once per sweep) that are not done, and
+        with `choose` its execution choice on development seeds (`choose_execution` decides whose)."""
         key = (self.trained_variant(variant), steps, data)
         if key in seen:
             return
@@ -492,6 +541,9 @@ class Sweep:
         for cmd in (self.train_command(variant, steps, data), self.calibrate_command(variant, steps, data)):
             if cmd:
                 todo.append((name, cmd))
+        if choose and (self.choose_execution == "all"
+                       or (self.choose_execution == "main" and EXPERIMENTS[name].budget == "main")):
+            todo += [(name, cmd) for cmd in self.execution_commands(variant, steps, data)]
 
     # ------------------------------------------------------------------ running
     def log_command(self, name: str, cmd: list[str], rc: int, seconds: float) -> None:
@@ -969,13 +1021,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--front-end-set", dest="front_end_sets", action="append", default=[], metavar="KEY=VALUE",
                    help="a PolicyConfig field (JSON value) set for every row with --front-end, repeatable, e.g. "
                         "vision_readout='\"keypoints\"' vision_keypoints=8 vision_frozen=true")
+    p.add_argument("--choose-execution", choices=("main", "all", "none"), default="main",
+                   help="whose chunk execution is chosen on development seeds before the evaluation: the runs of "
+                        "main-budget experiments (default), all runs, or none (the defaults)")
+    p.add_argument("--execution-trials", type=int, default=10,
+                   help="trials per task of each execution candidate on the development seeds (default 10)")
     p.add_argument("--readme", type=Path, default=Path("README.md"),
                    help="README whose main-table block the report rewrites (default README.md; "
                         "untouched without the block's markers)")
     args = p.parse_args(argv)
     try:
         names = _names(args.only)
-        for k in ("main_steps", "ablation_steps", "trials", "workers", "parallel_trainings"):
+        for k in ("main_steps", "ablation_steps", "trials", "workers", "parallel_trainings", "execution_trials"):
             if getattr(args, k) < 1:
                 raise ExperimentError(f"--{k.replace('_', '-')} must be >= 1")
         for flag, path in (("--data", args.data), ("--dev-data", args.dev_data)):
@@ -1004,7 +1061,8 @@ def main(argv: list[str] | None = None) -> int:
                       corrective_data=args.corrective_data, main_steps=args.main_steps,
                       ablation_steps=args.ablation_steps, trials=args.trials, workers=args.workers,
                       threads=args.threads, parallel_trainings=args.parallel_trainings, readme=args.readme, generate_data=args.generate_data,
-                      backend=args.backend, ray_address=args.ray_address)
+                      backend=args.backend, ray_address=args.ray_address, choose_execution=args.choose_execution,
+                      execution_trials=args.execution_trials)
         if args.action == "plan":
             for name, cmd in sweep.plan(names):
                 print(f"[{name}] {shlex.join(_portable(cmd))}")
