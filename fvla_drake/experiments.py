@@ -747,6 +747,7 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
         text += ["", "ForceVLA2 minus π0 (points, paired sign test's p where both logged their trials): "
                  + margin_text(margin, paired.get("pi0"))]
     text += paired_lines(rows, paired, tasks)
+    text += execution_lines(rows)
     if main:
         routing = routing_table(folder / "eval" / "forcevla2" / "episodes.jsonl")
         if routing:
@@ -773,6 +774,34 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
     (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot_success(folder / "success.png", exp, rows, tasks, with_avg)
     return summary
+
+
+def execution_text(execution: dict | None) -> str:
+    """How a row's chunks were executed, from its evaluation summary's settings."""
+    if not execution:
+        return "-"
+    how = ("ACT temporal ensemble (a chunk every step)" if execution.get("temporal_ensemble")
+           else f"a chunk every {execution.get('replan_every', '?')} steps")
+    if "transition_threshold" in execution:
+        how += f", s_t threshold {execution['transition_threshold']:g}"
+    return how
+
+
+def execution_lines(rows: list[tuple[Evaluation, dict]]) -> list[str]:
+    """Markdown: each row's execution settings (chosen on development seeds where the sweep chose
+    them: RESULTS/execution_dev/<run>/choice.json)."""
+    if not any(s.get("execution") for _, s in rows):
+        return []
+    lines = ["", "## Execution", "",
+             "Each row's chunk execution as evaluated (where the sweep chose it, on the development seeds: "
+             "`execution_dev/<run>/choice.json`).", "", "| Method | execution |", "|---|---|"]
+    seen = set()
+    for ev, s in rows:
+        name = row_name(ev)
+        if name not in seen:
+            seen.add(name)
+            lines.append(f"| {name} | {execution_text(s.get('execution'))} |")
+    return lines
 
 
 def row_name(ev: Evaluation) -> str:

@@ -135,3 +135,18 @@ def test_the_sweep_chooses_the_execution_of_main_runs_before_their_evaluation(tm
     write_choice(Path(final), {"execution": {"replan_every": 5, "temporal_ensemble": False}, "text": "t"})
     assert not any("execution_choice" in " ".join(c) or "execution_dev" in " ".join(c)
                    for _, c in s.plan(["main_table"]) if final in " ".join(c))
+
+
+def test_the_report_says_how_each_row_was_executed(tmp_path):
+    s = Sweep(data=tmp_path / "ds", runs=tmp_path / "runs", results=tmp_path / "results", python="python")
+    for row, execution in (("forcevla2", {"replan_every": 5, "temporal_ensemble": True, "transition_threshold": 0.85}),
+                           ("pi0", {"replan_every": 5, "temporal_ensemble": False})):
+        out = tmp_path / "results/main_table/eval" / row
+        out.mkdir(parents=True)
+        (out / "summary.json").write_text(json.dumps({
+            "per_task": {"press_bottle": {"trials": 20, "successes": 10, "success_rate": 0.5, "failures": {}}},
+            "average_success_rate": 0.5, "trials_per_task": 20, "overload_failures": 0, "execution": execution}))
+    s.report(["main_table"])
+    table = (tmp_path / "results/main_table/table.md").read_text()
+    assert "| ForceVLA2 | ACT temporal ensemble (a chunk every step), s_t threshold 0.85 |" in table
+    assert "| π0 | a chunk every 5 steps |" in table
