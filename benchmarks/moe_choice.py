@@ -5,12 +5,14 @@
         [--workers 2] [--parallel-trainings 2] [--threads N] [--front-end DIR [--front-end-set KEY=VALUE ...]]
         [--runs runs/moe_choice] [--out results/moe_choice] [--plan]
 
-Each arm is ForceVLA2 with one setting of its MoE changed from the default (sparse top-1 gating,
-the Switch load-balancing loss at 0.01, a gate that reads each token alone):
+Each arm is ForceVLA2 with one setting of its MoE changed from `base`, the settings before this
+choice (sparse top-1 gating, the Switch load-balancing loss at 0.01, a gate that reads each token
+alone); every arm passes all three settings explicitly. The choice made with it (2026-12-24:
+`no_balance`, now PolicyConfig's default) is in results/moe_choice and docs/policy.md.
 
 | arm | change | the question |
 |---|---|---|
-| base | none | the reference |
+| base | none (`moe_gating="topk"`, `moe_aux_loss_weight=0.01`, `moe_phase_gate=false`) | the reference |
 | no_balance | `moe_aux_loss_weight=0` | the paper has no balance term; ours sends most visual tokens to the other experts |
 | phase_gate | `moe_phase_gate=true` | a gate that also sees the sample's phase (wrench, pose, prompt clock) |
 | dense | `moe_gating="softmax"` | every expert on every token, weighted |
@@ -55,14 +57,17 @@ from fvla_drake.policy.configuration import make_config
 from fvla_drake.seeds import DEV_SEED_START
 from fvla_drake.utils.significance import interval_text, rate_intervals
 
+_BEFORE = {"moe_gating": "topk", "moe_aux_loss_weight": 0.01, "moe_phase_gate": False}
+"""The MoE's settings before this choice (the `base` arm); each arm gives all three explicitly,
+so an arm's run is the same whatever PolicyConfig's defaults are now."""
 ARMS: dict[str, dict] = {
-    "base": {},
-    "no_balance": {"moe_aux_loss_weight": 0.0},
-    "phase_gate": {"moe_phase_gate": True},
-    "dense": {"moe_gating": "softmax"},
-    "dense_no_balance": {"moe_gating": "softmax", "moe_aux_loss_weight": 0.0},
+    "base": dict(_BEFORE),
+    "no_balance": {**_BEFORE, "moe_aux_loss_weight": 0.0},
+    "phase_gate": {**_BEFORE, "moe_phase_gate": True},
+    "dense": {**_BEFORE, "moe_gating": "softmax"},
+    "dense_no_balance": {**_BEFORE, "moe_gating": "softmax", "moe_aux_loss_weight": 0.0},
 }
-"""Each arm's PolicyConfig overrides of ForceVLA2 (one MoE setting each, or two)."""
+"""Each arm's PolicyConfig settings of the MoE (one changed from `base`, or two)."""
 CHOICE_RULE = "lowest development flow loss (task mean, fvla_drake.dev_loss, paired noise)"
 
 
@@ -205,7 +210,7 @@ def report(args: argparse.Namespace, arms: list[str]) -> dict:
     for arm, r in rows.items():
         cells = [f"{100 * r['per_task'][t]:.0f} [{interval_text(r['ci95']['per_task'].get(t))}]" if t in r["per_task"]
                  else "-" for t in tasks]
-        change = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "-"
+        change = ", ".join(f"{k}={v}" for k, v in r["overrides"].items() if _BEFORE.get(k) != v) or "-"
         loss = f"{r['final_loss']:.4f}" if r["final_loss"] is not None else "-"
         dev = " | ".join(f"{r[k]:.4f}" if r.get(k) is not None else "-" for k in ("dev_flow_loss", "dev_transition_loss"))
         name = f"**{arm}** (chosen)" if arm == chosen else arm

@@ -1,4 +1,4 @@
-"""benchmarks/moe_choice.py: each arm is ForceVLA2 with one MoE setting changed, trained, calibrated
+"""benchmarks/moe_choice.py: each arm is ForceVLA2 with one MoE setting changed (all given explicitly), trained, calibrated
 and evaluated on development seeds; the report tabulates success and the routing claim."""
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def test_the_plan_changes_one_moe_setting_per_arm_and_evaluates_on_development_s
     lines = capsys.readouterr().out.splitlines()
     trains = {l.split("]")[0][1:]: l for l in lines if "fvla_drake.train" in l}
     assert set(trains) == set(mc.ARMS)
-    assert "--set" not in trains["base"]
+    assert "--set moe_aux_loss_weight=0.01" in trains["base"] and "--set moe_phase_gate=false" in trains["base"]
     assert "--set moe_aux_loss_weight=0.0" in trains["no_balance"]
     assert "--set moe_phase_gate=true" in trains["phase_gate"]
     assert "--set 'moe_gating=\"softmax\"'" in trains["dense"]

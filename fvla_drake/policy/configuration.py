@@ -211,9 +211,13 @@ class PolicyConfig:
     """Initial gate-logit bonus of the expert that matches a token's group (E -> visual,
     E'_state -> state, E_F -> force); learnable. It is what makes the three experts
     modality-specific from the start; 0 gives a purely content-based gate."""
-    moe_aux_loss_weight: float = 0.01
-    """Weight of the Switch load-balancing loss. The paper gives none; without it a top-1
-    router on small data collapses onto one expert and the routing weights say nothing."""
+    moe_aux_loss_weight: float = 0.0
+    """Weight of the Switch load-balancing loss (computed and logged as ``moe_aux_loss`` either
+    way). 0, as in the paper, which names no balance term: chosen on development data
+    (`benchmarks/moe_choice.py`, results/moe_choice, docs/policy.md "The MoE's settings"); with
+    eq. 6 as written the task loss trains the gate, and the term's pull towards equal use over
+    all tokens (~97 % of them visual or text) raised the development flow loss. Checkpoints
+    before the choice were trained with 0.01 and keep it in their config."""
 
     # --- ForceVLA's LIMoE fusion ----------------------------------------------------------
     limoe_num_experts: int = 4
