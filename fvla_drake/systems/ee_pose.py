@@ -15,10 +15,15 @@ class EndEffectorPoseSensor(LeafSystem):
     input_ports:
     - robot_state  (14: arm q rad, v rad/s)
     output_ports:
-    - ee_pose      (7: p_WE m, q_WE [w, x, y, z] with w >= 0)
+    - ee_pose      (7: p_WE m, q_WE [w, x, y, z] in the reference hemisphere, q_WE . REF >= 0)
     @endsystem
 
     Rate: none of its own; computed when read (the policy reads it at the frame rate).
+
+    q and -q are one rotation: q_WE is the one with q_WE . REF >= 0, REF =
+    `config.ORIENTATION_HEMISPHERE_REF` (the tool pointing straight down), not the usual w >= 0,
+    which would put every downward tool (w ~ 0) on the sign boundary and flip it from frame to
+    frame (`RizonModel.ee_pose`).
     """
 
     def __init__(self, model: RizonModel):
