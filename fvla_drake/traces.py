@@ -12,7 +12,8 @@ parameters, same sensor noise) in the closed loop. Written to DIR:
   for policies with a cross-scale MoE, the routing weights (visual, state, force);
 - `force_traces.png`: per task, |f| and |f_cmd| of each policy over time, subtask switches marked;
 - `routing_episode.png`: per task, the routing weights of the first policy that logs them, over
-  the same time axis, with the frames in contact (|f| > `runner.CONTACT_FORCE_N`) shaded.
+  the same time axis, with the frames in contact (|f| > `runner.CONTACT_FORCE_N`) shaded;
+- `routing_subtasks.md`: that policy's mean expert weights on each token group in each subtask.
 
 Trial seeds default to the first evaluation seed (`fvla_drake.seeds.EVAL_SEED_START`): a trace
 shows an evaluation trial, never a training episode. Rerunning writes the same files (the
@@ -160,6 +161,55 @@ def plot_routing(data: dict, path: Path, contact_force_N: float) -> bool:
     return True
 
 
+def routing_by_subtask(tr: dict) -> dict[int, dict[str, dict[str, float | None]]] | None:
+    """{subtask index: {token group: {expert: mean weight over that subtask's frames}}} of one
+    trial's trace (each routing frame assigned the subtask of the nearest action step); None
+    without per-group routing."""
+    r = tr.get("routing")
+    if not r or "groups" not in r:
+        return None
+    t, sub = np.asarray(tr["t_s"]), np.asarray(tr["subtask_index"])
+    rt = np.asarray(r["t_s"])
+    at = sub[np.clip(np.searchsorted(t, rt), 0, len(t) - 1)] if len(t) else np.zeros(len(rt), int)
+    out = {}
+    for k in sorted(set(at.tolist())):
+        m = at == k
+        out[int(k)] = {grp: {e: (None if not np.isfinite(w := np.nanmean(
+                                 np.array([np.nan if x is None else x for x in ws], float)[m]))
+                                 else round(float(w), 4)) if m.any() else None
+                             for e, ws in per.items()}
+                       for grp, per in r["groups"].items()}
+    return out
+
+
+def routing_subtasks_markdown(data: dict) -> str | None:
+    """Markdown: per task, the first routing policy's mean expert weights on each token group in
+    each subtask (named by the task's subtask list) of its traced trial; None when none logs them."""
+    from fvla_drake.tasks import get_task
+    lines = []
+    for task, per in data["tasks"].items():
+        for name, tr in per.items():
+            table = routing_by_subtask(tr)
+            if table is None:
+                continue
+            if not lines:
+                lines = [f"# Routing by subtask ({name}, seed {data['seed']})", "",
+                         "Mean weight of the visual / state / force expert on each token group over the frames of "
+                         "each subtask of the traced trial (`fvla_drake.traces`; `traces.json`).", "",
+                         "| task | subtask | " + " | ".join(f"{g} tokens (V / S / F)" for g in ROUTING_GROUPS) + " |",
+                         "|---|---|" + "---|" * len(ROUTING_GROUPS)]
+            names = [st.name for st in get_task(task).subtasks]
+            for k, groups in table.items():
+                cells = []
+                for g in ROUTING_GROUPS:
+                    w = groups.get(g, {})
+                    cells.append(" / ".join("-" if w.get(e) is None else f"{w[e]:.2f}" for e in ROUTING_EXPERTS))
+                label = names[k] if k < len(names) else "done"
+                lines.append(f"| {task} | {label} | " + " | ".join(cells) + " |")
+            break
+    return "\n".join(lines) + "\n" if lines else None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m fvla_drake.traces", description=__doc__.split("\n")[0])
     p.add_argument("--policy", action="append", required=True,
@@ -210,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     data["tasks"] = {t: data["tasks"][t] for t in TASKS if t in data["tasks"]}
     plot_force_traces(data, args.out / "force_traces.png")
     plot_routing(data, args.out / "routing_episode.png", CONTACT_FORCE_N)
+    by_subtask = routing_subtasks_markdown(data)
+    if by_subtask is not None:
+        atomic_write_bytes(args.out / "routing_subtasks.md", by_subtask.encode())
     print(f"wrote {out_json}, {args.out / 'force_traces.png'}", flush=True)
     return 0
 

@@ -48,3 +48,20 @@ def test_traces_of_two_demonstrators_on_one_seed(tmp_path, capsys):
 def test_bad_arguments_exit_2(tmp_path, capsys, argv, message):
     assert main(argv + ["--out", str(tmp_path)]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_routing_by_subtask_averages_each_subtasks_frames():
+    from fvla_drake.traces import routing_by_subtask, routing_subtasks_markdown
+
+    groups = {g: {e: [0.0] * 4 for e in ("visual", "state", "force")} for g in ("visual", "text", "state", "force")}
+    groups["state"]["force"] = [0.0, 0.0, 0.4, 0.2]           # the force expert takes state tokens in subtask 1
+    groups["force"]["force"] = [0.7, 0.7, 0.7, None]           # a frame without the token: left out of the mean
+    tr = {"t_s": [0.1, 0.2, 0.3, 0.4], "subtask_index": [0, 0, 1, 1],
+          "routing": {"t_s": [0.1, 0.2, 0.3, 0.4], "groups": groups}}
+    r = routing_by_subtask(tr)
+    assert set(r) == {0, 1}
+    assert r[0]["state"]["force"] == 0.0 and r[1]["state"]["force"] == 0.3
+    assert r[1]["force"]["force"] == 0.7
+    assert routing_by_subtask({"t_s": [0.1], "subtask_index": [0]}) is None
+    md = routing_subtasks_markdown({"seed": 7, "tasks": {"press_bottle": {"P": tr}}})
+    assert "| press_bottle | approach |" in md and "| press_bottle | touch |" in md and "0.00 / 0.00 / 0.30" in md
