@@ -17,8 +17,8 @@ The rule (`CHOICE_RULE`): the highest mean success over the tasks; a tie keeps t
 candidate (the default). The paired comparison on the same development seeds (trials only one
 candidate solved, and the exact sign test) is reported beside it, so a reader sees when the
 choice rests on trial noise. `--write` merges the chosen settings into CKPT/execution.json (the
-calibrated threshold and its record kept) with an "execution_choice" entry per setting saying how
-it was chosen, which `fvla_drake.ship` carries into the model card; `DIR/choice.json` (written
+calibrated threshold and its record kept) with an "execution_choice" entry for each setting the
+candidates differ in (`CHOSEN_FIELDS`: the temporal ensemble) saying how it was chosen, which `fvla_drake.ship` carries into the model card; `DIR/choice.json` (written
 atomically) holds the table. The last line printed is the choice as JSON.
 """
 
@@ -40,6 +40,9 @@ EXECUTION_CANDIDATES: dict[str, dict] = {
 }
 """Candidate name -> the PolicyExecutionConfig fields it sets (the default first: it wins ties)."""
 CHOICE_RULE = "the highest mean success over the tasks on the development seeds; a tie keeps the default"
+CHOSEN_FIELDS = tuple(k for k in dict.fromkeys(k for c in EXECUTION_CANDIDATES.values() for k in c)
+                      if len({c.get(k) for c in EXECUTION_CANDIDATES.values()}) > 1)
+"""The settings the candidates differ in: what the choice decides (and records how)."""
 CHOICE_FILE = "choice.json"
 
 
@@ -59,7 +62,7 @@ def candidate_flags(name: str) -> list[str]:
 
 
 def _read_candidate(folder: Path, name: str, trials: int) -> tuple[dict, list[dict]]:
-    summary_path, log = folder / "summary.json", folder / "episodes.jsonl"
+    summary_path, log, run = folder / "summary.json", folder / "episodes.jsonl", folder / "run.json"
     if not summary_path.is_file() or not log.is_file():
         raise ExecutionChoiceError(f"{folder}: no finished evaluation of candidate {name!r}; run "
                                    f"python -m fvla_drake.eval --policy CKPT --trials {trials} --seed-start "
@@ -72,6 +75,13 @@ def _read_candidate(folder: Path, name: str, trials: int) -> tuple[dict, list[di
     if summary.get("seed_start") != DEV_SEED_START:
         raise ExecutionChoiceError(f"{folder}: evaluated from seed {summary.get('seed_start')}, not the development "
                                    f"seeds ({DEV_SEED_START}+): an execution is never chosen on evaluation seeds")
+    try:
+        time_limit = json.loads(run.read_text()).get("time_limit") if run.is_file() else None
+    except json.JSONDecodeError:
+        time_limit = None
+    if time_limit is not None:
+        raise ExecutionChoiceError(f"{folder}: evaluated with --time-limit {time_limit} (a smoke test); the choice "
+                                   "needs the tasks' own time limits")
     if summary.get("perturb") is not None:
         raise ExecutionChoiceError(f"{folder}: evaluated under perturbation {summary['perturb']!r}; "
                                    "the choice is made on the unperturbed tasks")
@@ -114,7 +124,7 @@ def choose(evals: Path, trials: int) -> dict:
     first, last = DEV_SEED_START, DEV_SEED_START + trials - 1
     others = "; ".join(f"{n} {100 * rates[n]:.0f} % (+{p['a_only']} −{p['b_only']} trials, sign test p {p_text(p['p'])})"
                        for n, p in paired.items())
-    text = (f"chosen on the development seeds {first:,}-{last:,} ({trials} trials per task, "
+    text = (f"chosen on the development seeds {first:,}-{last:,} ({trials} trial{'s' if trials != 1 else ''} per task, "
             f"{evals.as_posix()}): {chosen} {100 * rates[chosen]:.0f} % against {others}; rule: {CHOICE_RULE}")
     return {"chosen": chosen, "execution": dict(EXECUTION_CANDIDATES[chosen]), "rule": CHOICE_RULE,
             "trials_per_task": trials, "seed_start": DEV_SEED_START, "tasks": tasks[0],
@@ -138,14 +148,14 @@ def write_choice(checkpoint: Path, result: dict) -> Path:
     doc.setdefault("execution", {}).update(result["execution"])
     check_execution(doc["execution"], str(path))
     choice = doc.setdefault("execution_choice", {})
-    for k in result["execution"]:
+    for k in CHOSEN_FIELDS:
         choice[k] = result["text"]
     atomic_write_bytes(path, (json.dumps(doc, indent=1) + "\n").encode())
     return path
 
 
 def is_chosen(checkpoint: Path) -> bool:
-    """Whether CHECKPOINT/execution.json records a choice of every candidate field."""
+    """Whether CHECKPOINT/execution.json records the choice (of every field in `CHOSEN_FIELDS`)."""
     path = Path(checkpoint) / EXECUTION_FILE
     if not path.is_file():
         return False
@@ -153,8 +163,7 @@ def is_chosen(checkpoint: Path) -> bool:
         choice = json.loads(path.read_text()).get("execution_choice", {})
     except json.JSONDecodeError:
         return False
-    fields = {k for c in EXECUTION_CANDIDATES.values() for k in c}
-    return isinstance(choice, dict) and fields <= set(choice)
+    return isinstance(choice, dict) and set(CHOSEN_FIELDS) <= set(choice)
 
 
 def main(argv: list[str] | None = None) -> int:

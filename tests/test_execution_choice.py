@@ -65,7 +65,7 @@ def test_the_best_candidate_is_chosen_and_merged_into_execution_json(tmp_path):
     write_choice(ck, r)
     doc = json.loads((ck / "execution.json").read_text())
     assert doc["execution"] == {"transition_threshold": 0.85, "replan_every": 5, "temporal_ensemble": True}
-    assert doc["calibration"] == {"data": "data/dev"} and set(doc["execution_choice"]) == {"replan_every", "temporal_ensemble"}
+    assert doc["calibration"] == {"data": "data/dev"} and set(doc["execution_choice"]) == {"temporal_ensemble"}
     assert is_chosen(ck)
 
 
@@ -94,6 +94,10 @@ def test_evaluation_seeds_unfinished_runs_and_wrong_settings_are_refused(tmp_pat
         choose(evals, trials=3)
     fake_candidate(evals / "ensemble", "ensemble", ok, policy="runs/other/final")
     with pytest.raises(ExecutionChoiceError, match="different checkpoints"):
+        choose(evals, trials=2)
+    fake_candidate(evals / "ensemble", "ensemble", ok)
+    (evals / "ensemble" / "run.json").write_text(json.dumps({"time_limit": 4.0}))
+    with pytest.raises(ExecutionChoiceError, match="smoke test"):
         choose(evals, trials=2)
 
 
