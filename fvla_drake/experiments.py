@@ -221,6 +221,15 @@ def training_threads(threads: int | None, parallel_trainings: int) -> int | None
     return threads or (max(1, CORES // parallel_trainings) if parallel_trainings > 1 else None)
 
 
+def evaluation_finished(out: Path, trials: int) -> bool:
+    """Whether the `fvla_drake.eval` output OUT holds `trials` finished trials of every task."""
+    summary = out / "summary.json"
+    if not summary.is_file():
+        return False
+    s = json.loads(summary.read_text())
+    return s.get("trials_per_task") == trials and all(v["trials"] == trials for v in s["per_task"].values())
+
+
 def append_command_log(path: Path, cmd: list[str], rc: int, seconds: float) -> None:
     """Append a command with its time, exit code and wall time to a commands.sh."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -441,12 +450,8 @@ class Sweep:
         cmds = []
         for name in EXECUTION_CANDIDATES:
             out = folder / name
-            summary = out / "summary.json"
-            if summary.is_file():
-                s = json.loads(summary.read_text())
-                if s.get("trials_per_task") == self.execution_trials and all(
-                        v["trials"] == self.execution_trials for v in s["per_task"].values()):
-                    continue
+            if evaluation_finished(out, self.execution_trials):
+                continue
             cmds.append([self.python, "-m", "fvla_drake.eval", "--policy", str(final),
                          "--trials", str(self.execution_trials), "--seed-start", str(DEV_SEED_START),
                          "--workers", str(self.workers), "--name", f"{ROW_NAMES.get(variant, variant)}, {name}",
@@ -458,12 +463,8 @@ class Sweep:
     def eval_command(self, experiment: Experiment, ev: Evaluation) -> list[str] | None:
         """The evaluation command, or None when its summary holds the asked trials."""
         out = self.eval_dir(experiment, ev)
-        summary = out / "summary.json"
-        if summary.is_file():
-            s = json.loads(summary.read_text())
-            if s.get("trials_per_task") == self.trials and all(
-                    v["trials"] == self.trials for v in s["per_task"].values()):
-                return None
+        if evaluation_finished(out, self.trials):
+            return None
         cmd = [self.python, "-m", "fvla_drake.eval",
                "--policy", str(self.policy_dir(ev.variant, self.steps(experiment), experiment.data)),
                "--trials", str(self.trials), "--seed-start", str(EVAL_SEED_START),

@@ -163,22 +163,22 @@ def plot_routing(data: dict, path: Path, contact_force_N: float) -> bool:
 
 def routing_by_subtask(tr: dict) -> dict[int, dict[str, dict[str, float | None]]] | None:
     """{subtask index: {token group: {expert: mean weight over that subtask's frames}}} of one
-    trial's trace (each routing frame assigned the subtask of the nearest action step); None
-    without per-group routing."""
+    trial's trace (each routing frame in the subtask of the last action step at or before it;
+    None where the group has no token); None without per-group routing."""
     r = tr.get("routing")
-    if not r or "groups" not in r:
+    if not r or "groups" not in r or not tr["t_s"]:
         return None
     t, sub = np.asarray(tr["t_s"]), np.asarray(tr["subtask_index"])
-    rt = np.asarray(r["t_s"])
-    at = sub[np.clip(np.searchsorted(t, rt), 0, len(t) - 1)] if len(t) else np.zeros(len(rt), int)
+    at = sub[np.clip(np.searchsorted(t, np.asarray(r["t_s"]), side="right") - 1, 0, len(t) - 1)]
+    weights = {grp: {e: np.array([np.nan if x is None else x for x in ws], float) for e, ws in per.items()}
+               for grp, per in r["groups"].items()}
     out = {}
     for k in sorted(set(at.tolist())):
         m = at == k
-        out[int(k)] = {grp: {e: (None if not np.isfinite(w := np.nanmean(
-                                 np.array([np.nan if x is None else x for x in ws], float)[m]))
-                                 else round(float(w), 4)) if m.any() else None
-                             for e, ws in per.items()}
-                       for grp, per in r["groups"].items()}
+        out[int(k)] = {}
+        for grp, per in weights.items():
+            means = {e: w[m][np.isfinite(w[m])] for e, w in per.items()}
+            out[int(k)][grp] = {e: round(float(v.mean()), 4) if v.size else None for e, v in means.items()}
     return out
 
 
