@@ -594,6 +594,7 @@ class Sweep:
                 path = self.eval_dir(exp, ev) / "summary.json"
                 if path.is_file():
                     rows.append((ev, json.loads(path.read_text())))
+                    self.check_evaluated_run(exp, ev, rows[-1][1], path)
                     log = path.parent / "episodes.jsonl"
                     if log.is_file():
                         episodes[ev.row] = read_trials(log)
@@ -604,6 +605,23 @@ class Sweep:
             for ev, _ in rows:
                 self.keep_weights(ev.variant, self.steps(exp), exp.data)
         return out
+
+    def check_evaluated_run(self, exp: Experiment, ev: Evaluation, summary: dict, path: Path) -> None:
+        """ExperimentError unless the evaluation at PATH ran the run these settings name (its
+        RUN/final or its kept copy): a report must not label a row with another budget, nor copy
+        the configs and keep the weights of a run that row did not evaluate."""
+        policy = summary.get("policy")
+        if not policy:
+            return                                   # (a summary of an older code: nothing to check)
+        run = self.run_dir(ev.variant, self.steps(exp), exp.data)
+        p = Path(policy)
+        if (p.name == "final" and p.parent.name == run.name) or p.name == run.name:
+            return
+        flag = "--main-steps" if exp.budget == "main" else "--ablation-steps"
+        raise ExperimentError(
+            f"{path} evaluated {policy}, not the run these settings name ({run.name}: "
+            f"{flag} {self.steps(exp)}, front end {self.front_end_tag() or 'none'}); report it with the "
+            f"settings of the sweep that made it (its commands.sh: e.g. the {flag} of that run)")
 
     def copy_configs(self, exp: Experiment, evaluations: list[Evaluation]) -> list[Path]:
         """RESULTS/<experiment>/configs/<run>/: each evaluated run's training config (`train.json`:
@@ -738,7 +756,7 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
         text += ["", "The last column is the paper's real-robot average (Tab. 1), for comparison only."]
     failures = failure_table(rows)
     if failures:
-        text += failures
+        text += failures + failure_by_task_lines(rows, tasks)
     paired = paired_against_reference(rows, episodes or {})
     if paired:
         summary["paired"] = paired
@@ -832,6 +850,26 @@ def failure_table(rows: list[tuple[Evaluation, dict]]) -> list[str]:
     for name, counts in per_row:
         lines.append(f"| {name} | " + " | ".join(str(counts.get(c, 0)) for c in classes)
                      + f" | {sum(counts.values())} |")
+    return lines
+
+
+def failure_by_task_lines(rows: list[tuple[Evaluation, dict]], tasks: list[str]) -> list[str]:
+    """Markdown lines: the failed trials of each task by class, one column per method ("-": none
+    failed; a task a method did not run is left blank), so a reader sees where each method fails."""
+    names = [row_name(ev) for ev, _ in rows]
+    lines = ["", "Per task (failed trials by class):", "",
+             "| Task | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for t in tasks:
+        cells = []
+        for _, s in rows:
+            r = s["per_task"].get(t)
+            if r is None:
+                cells.append("")
+                continue
+            counts = sorted(((int(n), c) for c, n in (r.get("failures") or {}).items() if int(n)),
+                            key=lambda nc: (-nc[0], nc[1]))
+            cells.append(", ".join(f"{c} {n}" for n, c in counts) or "-")
+        lines.append(f"| {TASK_COLUMNS[t]} | " + " | ".join(cells) + " |")
     return lines
 
 

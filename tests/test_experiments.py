@@ -244,6 +244,36 @@ def test_failure_table_sums_classes_over_tasks_most_common_first():
     assert failure_table([(Evaluation("pi0", "pi0"), b | {"per_task": {}})]) == []
 
 
+def test_failure_lines_per_task_name_each_methods_classes_most_common_first():
+    from fvla_drake.experiments import Evaluation, failure_by_task_lines
+    a = {"per_task": {"press_bottle": {"failures": {"overload": 1, "timeout": 2}},
+                      "clean_board": {"failures": {}}}}
+    b = {"per_task": {"press_bottle": {"failures": {"timeout": 0}}}}
+    lines = failure_by_task_lines([(Evaluation("forcevla2", "forcevla2"), a), (Evaluation("pi0", "pi0"), b)],
+                                  ["press_bottle", "clean_board"])
+    assert "| Task | ForceVLA2 | π0 |" in lines
+    assert "| Press bottle | timeout 2, overload 1 | - |" in lines
+    assert "| Clean board | - |  |" in lines
+
+
+def test_report_refuses_an_evaluation_of_another_run_than_its_settings_name(tmp_path, capsys):
+    out = tmp_path / "results/main_table_short/eval/forcevla2"
+    fake_summary(out, ["press_bottle"], 0.5)
+    summary = json.loads((out / "summary.json").read_text())
+    (out / "summary.json").write_text(json.dumps(summary | {"policy": "runs/forcevla2-100/final"}))
+    args = ["report", "--only", "main_table_short", "--results", str(tmp_path / "results"),
+            "--runs", str(tmp_path / "runs"), "--readme", str(tmp_path / "R.md")]
+    assert main(args) == 2                                    # the default --ablation-steps: 30000
+    err = capsys.readouterr().err
+    assert "evaluated runs/forcevla2-100/final" in err and "--ablation-steps 30000" in err
+    assert not (tmp_path / "results/main_table_short/table.md").exists()
+    assert main(args + ["--ablation-steps", "100"]) == 0
+    assert "100 training steps" in (tmp_path / "results/main_table_short/table.md").read_text()
+    # a row evaluated from the run's kept float16 copy is the same run
+    (out / "summary.json").write_text(json.dumps(summary | {"policy": "results/checkpoints/v2/forcevla2-100"}))
+    assert main(args + ["--ablation-steps", "100"]) == 0
+
+
 def test_corrective_data_is_generated_first_then_trained_on_in_its_own_runs(tmp_path):
     s = sweep(tmp_path, main_steps=300, corrective_data=tmp_path / "dart")
     plan = [c for _, c in s.plan(["corrective_data"])]
