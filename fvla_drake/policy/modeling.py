@@ -499,7 +499,7 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         return self.__dict__.get("_compiled_velocity") or self.model.velocity
 
     # --- inference ------------------------------------------------------------------------
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_action_chunk(
         self, batch: Mapping[str, Any], generator: torch.Generator | None = None, noise: Tensor | None = None
     ) -> dict[str, Any]:
@@ -542,7 +542,7 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         out.update(self._heads(cond, bsz, device))
         return out
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_transition(self, batch: Mapping[str, Any]) -> dict[str, Any]:
         """The transition head and the routing weights alone: the conditioning, no flow steps.
 
