@@ -506,7 +506,8 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         """One chunk of H actions for each sample of `batch` (observation keys only).
 
         The conditioning is computed once; ``num_inference_steps`` Euler steps integrate the
-        velocity from t = 1 (x = noise) to t = 0.
+        velocity from t = 1 (x = noise) to t = 0. Runs under `torch.inference_mode()`: the
+        returned tensors are inference tensors (read or copy them; autograd cannot use them).
 
         Args:
             batch: observation keys of the data contract (processor.py).
