@@ -128,12 +128,17 @@ README_TABLES = ("main_table", "main_table_short")
 """The experiments whose table `report` writes into the README (the paper's Tab. 1 layout)."""
 
 
-def readme_markers(name: str) -> tuple[str, str]:
-    """`report` rewrites the README between these two lines (and nothing else) with the table."""
-    return f"<!-- experiments:{name} -->", f"<!-- /experiments:{name} -->"
+def readme_markers(name: str, version: int | None = None) -> tuple[str, str]:
+    """`report` rewrites a README between these two lines (and nothing else) with the table of
+    experiment `name`. With `version`, the block of that benchmark version's table (the project's
+    README keeps one block per version, side by side); without, the block of a README that
+    belongs to one results folder, whatever its version."""
+    tag = name if version is None else f"{name} v{version}"
+    return f"<!-- experiments:{tag} -->", f"<!-- /experiments:{tag} -->"
 
 
 README_BEGIN, README_END = readme_markers("main_table")
+"""The version-less main-table block (a results folder's own README)."""
 ROW_NAMES = {
     "pi0": "π0", "pi05": "π0.5", "acp": "ACP", "pi0_f": "π0 w/ F", "forcevla": "ForceVLA",
     "forcevla2": "ForceVLA2", "fp": "FP", "fp_me": "FP + ME", "fp_me_cm": "FP + ME + CM",
@@ -644,13 +649,18 @@ class Sweep:
         return written
 
     def update_readme(self, readme: Path, summary: dict, name: str = "main_table") -> bool:
-        """Rewrites the README's block of experiment `name` (between its `readme_markers`) from
-        its summary; False (README untouched) when the README has no such block."""
+        """Rewrites the README's block of experiment `name` from its summary: the block of the
+        summary's benchmark version (`readme_markers(name, version)`) when the README has one,
+        else its version-less block; False (README untouched) when it has neither, so a table of
+        one version never overwrites another version's."""
         if not readme.is_file():
             return False
         text = readme.read_text()
-        begin, end = readme_markers(name)
-        if begin not in text or end not in text:
+        version = int(summary.get("benchmark_version", BENCHMARK_VERSION))
+        for begin, end in (readme_markers(name, version), readme_markers(name)):
+            if begin in text and end in text:
+                break
+        else:
             return False
         head, rest = text.split(begin, 1)
         _, tail = rest.split(end, 1)
@@ -1095,8 +1105,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--execution-trials", type=int, default=10,
                    help="trials per task of each execution candidate on the development seeds (default 10)")
     p.add_argument("--readme", type=Path, default=Path("README.md"),
-                   help="README whose main-table block the report rewrites (default README.md; "
-                        "untouched without the block's markers)")
+                   help="README whose main-table blocks the report rewrites (default README.md): "
+                        "'<!-- experiments:NAME vV -->' ... '<!-- /experiments:NAME vV -->' for the table "
+                        "of benchmark version V, else the version-less '<!-- experiments:NAME -->' pair; "
+                        "untouched without them")
     args = p.parse_args(argv)
     try:
         names = _names(args.only)
@@ -1142,7 +1154,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{name}: {len(s['rows'])} rows -> {args.results / name / 'table.md'}")
             for name in README_TABLES:
                 if name in reports and args.readme is not None and sweep.update_readme(args.readme, reports[name], name):
-                    print(f"{name} -> {args.readme} (between {' and '.join(readme_markers(name))})")
+                    print(f"{name} (benchmark v{reports[name]['benchmark_version']}) -> {args.readme}")
     except ExperimentError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -340,6 +340,26 @@ def test_rows_of_one_task_each_get_no_average_column(tmp_path):
     assert "Avg." not in table
 
 
+def test_report_fills_only_the_readme_block_of_its_benchmark_version(tmp_path):
+    from fvla_drake.experiments import readme_markers
+    out = tmp_path / "results/main_table/eval/forcevla2"
+    fake_summary(out, ["press_bottle"], 0.9)
+    summary = json.loads((out / "summary.json").read_text())
+    (b1, e1), (b2, e2) = readme_markers("main_table", 1), readme_markers("main_table", 2)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{b1}\nthe v1 table\n{e1}\nbetween\n{b2}\nold\n{e2}\n")
+    args = ["report", "--only", "main_table", "--results", str(tmp_path / "results"), "--readme", str(readme)]
+    (out / "summary.json").write_text(json.dumps(summary | {"benchmark_version": 2}))
+    assert main(args) == 0
+    text = readme.read_text()
+    assert "the v1 table" in text and "old" not in text
+    assert "benchmark v2" in text.split(b2)[1] and "| ForceVLA2 | 90.0 [70–97] (80.0) |" in text.split(b2)[1]
+    # a version the README has no block for leaves it untouched
+    (out / "summary.json").write_text(json.dumps(summary | {"benchmark_version": 3}))
+    before = readme.read_text()
+    assert main(args) == 0 and readme.read_text() == before
+
+
 def test_report_fills_the_readme_block_of_each_main_table_with_its_own_rows(tmp_path):
     from fvla_drake.experiments import readme_markers
     fake_summary(tmp_path / "results/main_table/eval/forcevla2", ["press_bottle"], 0.9)

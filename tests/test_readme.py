@@ -26,11 +26,12 @@ def broken_links(path: Path) -> list[str]:
 
 
 def marker_problems(text: str, names) -> list[str]:
-    """Each experiment's begin marker once, then its end marker once after it."""
+    """Each experiment's begin marker once, then its end marker once after it (`names`: experiment
+    names, or (name, benchmark version) pairs for the blocks of one version)."""
     from fvla_drake.experiments import readme_markers
     problems = []
     for name in names:
-        begin, end = readme_markers(name)
+        begin, end = readme_markers(*name) if isinstance(name, tuple) else readme_markers(name)
         if text.count(begin) != 1 or text.count(end) != 1:
             problems.append(f"{name}: {text.count(begin)} begin and {text.count(end)} end markers")
         elif text.index(begin) > text.index(end):
@@ -56,7 +57,8 @@ def test_a_broken_link_is_found(tmp_path):
 
 def test_the_readme_holds_each_main_table_block_once():
     from fvla_drake.experiments import README_TABLES
-    assert marker_problems((ROOT / "README.md").read_text(), README_TABLES) == []
+    blocks = [(name, 1) for name in README_TABLES] + [("main_table", 2)]     # v1's tables and v2's beside them
+    assert marker_problems((ROOT / "README.md").read_text(), blocks) == []
     assert marker_problems("<!-- /experiments:main_table -->\n<!-- experiments:main_table -->\n",
                            ["main_table"]) == ["main_table: end marker before begin marker"]
     assert marker_problems("", ["main_table"]) == ["main_table: 0 begin and 0 end markers"]
