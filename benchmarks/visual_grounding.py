@@ -18,7 +18,11 @@ chunk's step L is the policy's target (state + delta, m, in 3-D). Figures per le
 - `swap_slope`: the frame's images are replaced by those of the next episode of the task
   (another scene; state, force, prompt kept) and the target's shift is regressed on the shift
   of the demonstrator's event position: 1 = the target follows the images, 0 = they are ignored;
-- `swap_error_mm`: median distance of the swapped target from the other episode's event position.
+- `swap_error_mm`: median distance of the swapped target from the other episode's event position;
+- `state_swap_slope`: the complement, the frame's own images with the next episode's state (its
+  TCP at the same lead) and the target taken from that state: 1 = the target follows the state
+  (the policy goes where its proprioception says the approach leads, whatever it sees), 0 = the
+  images place it.
 
 A policy that uses the images for where, and the state for how, has slopes near 1 at every
 lead. The frames are the dataset's: use development demonstrations (`--data`), not training
@@ -116,18 +120,23 @@ def main(argv: list[str] | None = None) -> int:
                 s[k] = samples[nxt[j]][k]
             swapped.append(s)
         sw = targets(swapped, starts, steps)
-        dg, dp = goal[nxt] - goal, sw - own
+        # the complement: this scene's images with the other scene's state (its TCP at the same
+        # lead); the target is where the policy means to go from the state it was given
+        state_swapped = [dict(s, **{STATE_KEY: samples[nxt[j]][STATE_KEY]}) for j, s in enumerate(samples)]
+        st = targets(state_swapped, starts[nxt], steps)
+        dg, dp, ds_ = goal[nxt] - goal, sw - own, st - own
         row = {
             "episodes": len(episodes),
             "travel_mm": round(float(np.median(np.linalg.norm(goal - starts, axis=1))) * 1e3, 1),
             "error_mm": round(float(np.median(np.linalg.norm(own - goal, axis=1))) * 1e3, 1),
             "swap_slope": round(float((dp * dg).sum() / (dg * dg).sum()), 3),
             "swap_error_mm": round(float(np.median(np.linalg.norm(sw - goal[nxt], axis=1))) * 1e3, 1),
+            "state_swap_slope": round(float((ds_ * dg).sum() / (dg * dg).sum()), 3),
         }
         per_lead[str(lead)] = row
         print(f"lead {lead:2d} steps ({lead / 10:.1f} s, TCP {row['travel_mm']} mm from the {EVENTS[args.task]}): target error "
               f"{row['error_mm']} mm, image-swap slope {row['swap_slope']}, error vs the swapped scene's target "
-              f"{row['swap_error_mm']} mm", flush=True)
+              f"{row['swap_error_mm']} mm; state-swap slope {row['state_swap_slope']}", flush=True)
     result = {"checkpoint": str(args.front_end) if args.front_end is not None else args.checkpoint, "task": args.task, "event": EVENTS[args.task], "data": str(args.data),
               "per_lead": per_lead}
     if args.probe_data is not None:
@@ -174,6 +183,9 @@ def front_end_policy(front_end: Path, data: Path, parser: argparse.ArgumentParse
         parser.error(f"--front-end {front_end}: {e}")
     return policy.eval()
 
+
+STATE_KEY = "observation.state"
+"""The proprioceptive input the state swap replaces (the TCP pose and the gripper, processor.py)."""
 
 EVENTS = {"assemble_gears": "grasp", "press_bottle": "contact", "clean_board": "contact", "clean_vase": "contact"}
 """The event whose TCP position is each task's first visual target."""

@@ -42,6 +42,7 @@ def test_probe_reports_each_lead(checkpoint_and_data, capsys):
     for row in out["per_lead"].values():
         assert row["episodes"] == 10 and row["error_mm"] >= 0 and row["swap_error_mm"] >= 0
         assert row["travel_mm"] >= 0 and isinstance(row["swap_slope"], float)
+        assert isinstance(row["state_swap_slope"], float)
 
 
 def test_the_feature_probe_can_be_tested_on_held_out_scenes(checkpoint_and_data, capsys):
