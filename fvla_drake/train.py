@@ -63,7 +63,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from fvla_drake.data.augment import ImageAugmentation
+from fvla_drake.data.augment import ImageAugmentation, StateShift, Transforms
 from fvla_drake.data.lerobot_v3 import DatasetError
 from fvla_drake.data.reader import LeRobotV3Dataset
 from fvla_drake.policy.checkpoint import CheckpointError, read_config
@@ -117,9 +117,9 @@ ACP_STATS_MAX_CHUNKS = 20_000
 chunk start frames (they need the chunks themselves, not the reader's exact moments)."""
 
 TRAJECTORY_FIELDS: tuple[str, ...] = ("batch_size", "seed", "decay_steps", "final_lr_ratio", "augment",
-                                      "vision_cache")
+                                      "vision_cache", "state_shift_m")
 """Run settings besides the policy config that a resumed run must share with its checkpoint."""
-TRAJECTORY_DEFAULTS: dict[str, Any] = {"vision_cache": False}
+TRAJECTORY_DEFAULTS: dict[str, Any] = {"vision_cache": False, "state_shift_m": 0.0}
 """What a checkpoint written before a trajectory field existed trained with."""
 
 
@@ -179,6 +179,10 @@ class TrainConfig:
     """Train on the frozen conv encoder's feature maps, computed once per dataset
     (`fvla_drake.policy.feature_cache`) instead of on the images: needs ``vision_frozen``; no
     image augmentation (``augment`` is set False)."""
+    state_shift_m: float = 0.0
+    """Radius (m) of the horizontal shift of the proprioceptive position in training, with the
+    action chunk re-expressed so its targets stay put (`fvla_drake.data.augment.StateShift`); 0
+    (the default) trains on the states as recorded. Works with or without the feature cache."""
     compile: bool = False
     """Run the network through `torch.compile` (`ForceVLA2Policy.compile_network`): the first
     step compiles (about a minute or two on the CPU); numerically close to eager, not bit-equal."""
@@ -198,6 +202,8 @@ class TrainConfig:
             (self.steps >= 1, "--steps must be >= 1"),
             (self.batch_size >= 1, "--batch-size must be >= 1"),
             (self.save_every >= 1, "--save-every must be >= 1"),
+            (math.isfinite(self.state_shift_m) and self.state_shift_m >= 0.0,
+             f"--state-shift must be a distance >= 0 in m, got {self.state_shift_m}"),
             (self.log_every >= 1, "--log-every must be >= 1"),
             (self.num_workers >= 0, "--num-workers must be >= 0"),
             (self.keep_last >= 0, "--keep-last must be >= 0"),
@@ -495,7 +501,9 @@ def _resume_point(cfg: TrainConfig, wanted: PolicyConfig, fingerprint: str) -> t
 
 
 def _open_dataset(cfg: TrainConfig, wanted: PolicyConfig) -> LeRobotV3Dataset:
-    transform = ImageAugmentation() if cfg.augment else None
+    transforms = ([ImageAugmentation()] if cfg.augment else []) + ([StateShift(cfg.state_shift_m)]
+                                                                 if cfg.state_shift_m > 0 else [])
+    transform = None if not transforms else transforms[0] if len(transforms) == 1 else Transforms(tuple(transforms))
     # --vision-cache reads each frame once, to build the feature maps: decoded episode by episode,
     # without the memmap frame cache (13 GB for the 1,000-episode dataset)
     frame_cache = "lru" if cfg.vision_cache else cfg.frame_cache
@@ -800,6 +808,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", type=_parse_override, default=[],
                    metavar="KEY=VALUE", help="override a PolicyConfig field (JSON value), repeatable")
     p.add_argument("--no-augment", dest="augment", action="store_false", help="train without image augmentation")
+    p.add_argument("--state-shift", dest="state_shift_m", type=float, default=0.0, metavar="M",
+                   help="shift the state's TCP position by up to M m horizontally in training, the action's "
+                        "targets kept in place (StateShift; default 0: off)")
     p.add_argument("--frame-cache", default="memmap", choices=("memmap", "lru"), help="the reader's frame cache")
     p.add_argument("--cache-dir", type=Path, default=None, help="memmap cache folder (default DATA/.cache/frames)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="log lines instead of a progress bar")
@@ -821,7 +832,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         num_workers=args.num_workers, device=args.device, threads=args.threads, resume=args.resume,
         stop_after=args.stop_after, tiny=args.tiny, overrides=dict(args.overrides), augment=args.augment,
         frame_cache=args.frame_cache, cache_dir=args.cache_dir, progress=args.progress, compile=args.compile,
-        vision_init=args.vision_init, vision_cache=args.vision_cache,
+        vision_init=args.vision_init, vision_cache=args.vision_cache, state_shift_m=args.state_shift_m,
     )
 
 

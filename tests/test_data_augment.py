@@ -113,3 +113,64 @@ def test_a_batch_is_augmented_as_its_samples_one_by_one():
                 assert torch.equal(a[k], b[k])
     with pytest.raises(ValueError, match="generators"):
         aug.batch(samples, [g])
+
+
+# ----------------------------------------------------------------------------- the state shift
+def _training_sample(seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    state = torch.cat([torch.rand(3, generator=g), torch.tensor([1.0, 0.0, 0.0, 0.0]), torch.tensor([0.05])])
+    return {"observation.state": state.float(), "action": torch.randn(30, 14, generator=g),
+            "observation.images.left": torch.randint(0, 256, (3, 16, 16), dtype=torch.uint8, generator=g),
+            "task": "assemble the gears"}
+
+
+def test_state_shift_moves_the_position_and_keeps_every_absolute_target():
+    from fvla_drake.data.augment import StateShift
+    shift = StateShift(0.02)
+    shifts = []
+    for seed in range(200):
+        s = _training_sample(seed)
+        kept = {k: s[k].clone() for k in ("observation.state", "action")}
+        out = shift(s, generator=torch.Generator().manual_seed(seed))
+        assert all(torch.equal(s[k], v) for k, v in kept.items())                 # the input untouched
+        delta = out["observation.state"][:3] - s["observation.state"][:3]
+        shifts.append(delta)
+        assert float(delta[2]) == 0.0 and float(delta[:2].norm()) <= 0.02 + 1e-6
+        # p_WE + dp is where the chunk goes: unchanged to float32 rounding
+        before = s["observation.state"][:3] + s["action"][:, :3]
+        after = out["observation.state"][:3] + out["action"][:, :3]
+        assert torch.allclose(before, after, atol=1e-6)
+        assert torch.equal(out["observation.state"][3:], s["observation.state"][3:])
+        assert torch.equal(out["action"][:, 3:], s["action"][:, 3:])
+        assert out["observation.images.left"] is s["observation.images.left"] and out["task"] == s["task"]
+        assert not torch.equal(out["observation.state"], s["observation.state"])
+    r = torch.stack(shifts)[:, :2].norm(dim=1)
+    assert float(r.max()) > 0.018 and float(r.min()) < 0.005      # the whole disc is drawn
+    assert float((r < 0.02 / math.sqrt(2)).float().mean()) == pytest.approx(0.5, abs=0.1)   # uniform in area
+    # the same generator gives the same bytes, and batch = one by one
+    a = shift(_training_sample(3), generator=torch.Generator().manual_seed(9))
+    b = shift.batch([_training_sample(3)], [torch.Generator().manual_seed(9)])[0]
+    assert torch.equal(a["observation.state"], b["observation.state"]) and torch.equal(a["action"], b["action"])
+
+
+def test_state_shift_refuses_a_radius_that_is_not_a_positive_distance_and_a_sample_without_state():
+    from fvla_drake.data.augment import StateShift
+    for bad in (0.0, -0.01, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="max_shift_m must be a positive distance"):
+            StateShift(bad)
+    with pytest.raises(KeyError, match="observation.state"):
+        StateShift(0.01)({"action": torch.zeros(30, 14)}, generator=torch.Generator())
+
+
+def test_a_transform_added_after_the_image_augmentation_leaves_its_draws_as_they_were():
+    from fvla_drake.data.augment import StateShift, Transforms
+    samples = [_training_sample(i) for i in range(4)]
+    alone = ImageAugmentation(cameras=("left",)).batch(samples, [torch.Generator().manual_seed(i) for i in range(4)])
+    both = Transforms((ImageAugmentation(cameras=("left",)), StateShift(0.02))).batch(
+        samples, [torch.Generator().manual_seed(i) for i in range(4)])
+    one_by_one = [Transforms((ImageAugmentation(cameras=("left",)), StateShift(0.02)))(s, torch.Generator().manual_seed(i))
+                  for i, s in enumerate(samples)]
+    for x, y, z in zip(alone, both, one_by_one):
+        assert torch.equal(x["observation.images.left"], y["observation.images.left"])
+        assert torch.equal(y["observation.state"], z["observation.state"]) and torch.equal(y["action"], z["action"])
+        assert not torch.equal(y["observation.state"], x["observation.state"])

@@ -215,6 +215,29 @@ def test_resume_refuses_what_is_not_a_continuation(dataset, tmp_path):
     assert rc == 2
 
 
+def test_the_state_shift_is_a_setting_of_the_run_off_by_default(dataset, tmp_path):
+    from fvla_drake.data.augment import StateShift, Transforms
+    assert T.TrainConfig(variant="forcevla2", data=dataset, out=tmp_path / "x").state_shift_m == 0.0
+    cfg = make_cfg(dataset, tmp_path / "x", state_shift_m=0.015)
+    ds = T._open_dataset(cfg, cfg.policy_config())
+    assert isinstance(ds.transform, Transforms)
+    assert isinstance(ds.transform.transforms[0], ImageAugmentation) and ds.transform.transforms[1] == StateShift(0.015)
+    cfg = make_cfg(dataset, tmp_path / "x", state_shift_m=0.015, augment=False)
+    assert T._open_dataset(cfg, cfg.policy_config()).transform == StateShift(0.015)
+    with pytest.raises(T.TrainingError, match="--state-shift must be a distance >= 0"):
+        make_cfg(dataset, tmp_path / "x", state_shift_m=-0.01)
+    # a run resumes only with its own shift; a checkpoint from before the setting resumes with 0
+    out = tmp_path / "run"
+    T.train(make_cfg(dataset, out, steps=2, save_every=2, state_shift_m=0.01))
+    with pytest.raises(T.TrainingError, match=r"state_shift_m: checkpoint 0.01, now 0.0"):
+        T.train(make_cfg(dataset, out, steps=3, decay_steps=2, save_every=2, resume=True))
+    assert T.TRAJECTORY_DEFAULTS["state_shift_m"] == 0.0
+    # and it changes what the run learns from (the loss), not how much
+    T.train(make_cfg(dataset, tmp_path / "plain", steps=2, save_every=2))
+    shifted, plain = read_csv(out / T.LOSS_CSV), read_csv(tmp_path / "plain" / T.LOSS_CSV)
+    assert len(shifted) == len(plain) == 2 and shifted[0]["loss"] != plain[0]["loss"]
+
+
 # ----------------------------------------------------------------------------- DDP
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

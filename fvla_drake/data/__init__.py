@@ -23,6 +23,8 @@ _EXPORTS = {
     "collate_samples": "fvla_drake.data.reader",
     "ImageAugmentation": "fvla_drake.data.augment",
     "augment_images": "fvla_drake.data.augment",
+    "StateShift": "fvla_drake.data.augment",
+    "Transforms": "fvla_drake.data.augment",
     "segment_skills": "fvla_drake.data.stats",
     "compute_statistics": "fvla_drake.data.stats",
     "quat_canonical": "fvla_drake.data.quaternion",

@@ -223,3 +223,75 @@ def augment_images(
                              saturation=saturation)
     x = apply_parameters(x, params, crop_fraction)
     return x[0] if single else x
+
+
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+
+
+@dataclass
+class StateShift:
+    """A training-time shift of the proprioceptive position, with the action re-expressed so that
+    the chunk's targets stay where they were; `shift(sample, generator=g)` returns a new sample.
+
+    Each sample's TCP position p_WE in ``observation.state`` (its first three entries, m, in W) is
+    moved by a horizontal offset drawn uniformly in a disc of radius `max_shift_m`, and the
+    position deltas of its ``action`` chunk ([H, 14], `target_pos - p_WE`) by minus that offset:
+    the absolute targets p_WE + dp are unchanged, so the state no longer says where over the table
+    the targets are, only the images do (the cameras see the arm where it really is). Orientation,
+    gripper, forces and every other key are untouched. This is a measured lever against a policy
+    that places its grasp where its proprioception leads (`results/v2_main/diagnostics`), not a
+    model of sensor error: at inference the state is the measured one. Draws two uniforms per
+    sample from the sample's generator, after any transform before it (`Transforms`).
+    """
+
+    max_shift_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.max_shift_m) and self.max_shift_m > 0.0):
+            raise ValueError(f"StateShift: max_shift_m must be a positive distance in m, got {self.max_shift_m!r} "
+                             "(0 means no shift: leave the transform out)")
+
+    def draw(self, generator: torch.Generator) -> torch.Tensor:
+        """[3] the offset (m, in W; z = 0): radius max * sqrt(u), angle 2 pi u', uniform over the disc."""
+        u = torch.rand(2, generator=generator, dtype=torch.float64)
+        r, a = self.max_shift_m * math.sqrt(float(u[0])), 2.0 * math.pi * float(u[1])
+        return torch.tensor([r * math.cos(a), r * math.sin(a), 0.0], dtype=torch.float64)
+
+    def __call__(self, sample: dict, generator: torch.Generator) -> dict:
+        for key in (STATE_KEY, ACTION_KEY):
+            if key not in sample:
+                raise KeyError(f"StateShift needs {key!r} in the sample (a training sample of the data contract)")
+        delta = self.draw(generator)
+        out = dict(sample)
+        state = sample[STATE_KEY].clone()
+        state[:3] = (state[:3].double() + delta).to(state.dtype)
+        action = sample[ACTION_KEY].clone()
+        action[..., :3] = (action[..., :3].double() - delta).to(action.dtype)
+        out[STATE_KEY], out[ACTION_KEY] = state, action
+        return out
+
+    def batch(self, samples: list[dict], generators: list[torch.Generator]) -> list[dict]:
+        if len(samples) != len(generators):
+            raise ValueError(f"StateShift.batch: {len(samples)} samples but {len(generators)} generators")
+        return [self(s, g) for s, g in zip(samples, generators)]
+
+
+@dataclass
+class Transforms:
+    """Several sample transforms in order, each drawing from the sample's generator after the one
+    before it (so adding a transform at the end leaves the earlier ones' draws, and bytes, as they
+    were); `batch` runs each transform's own `batch` over the whole batch."""
+
+    transforms: tuple
+
+    def __call__(self, sample: dict, generator: torch.Generator) -> dict:
+        for t in self.transforms:
+            sample = t(sample, generator=generator)
+        return sample
+
+    def batch(self, samples: list[dict], generators: list[torch.Generator]) -> list[dict]:
+        for t in self.transforms:
+            fn = getattr(t, "batch", None)
+            samples = fn(samples, generators) if fn is not None else [t(s, generator=g) for s, g in zip(samples, generators)]
+        return samples
