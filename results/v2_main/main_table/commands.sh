@@ -1,0 +1,6 @@
+# 2026-12-25T03:01:53  exit 0  8746 s
+python -m fvla_drake.train --config pi0 --data data/forcevla2_sim --out runs/pi0-feaadad330-30000 --steps 30000 --no-progress --vision-init fvla_drake/front_ends/v2_kp8 --set 'vision_readout="keypoints"' --set vision_keypoints=8 --set vision_frozen=true --vision-cache --threads 1 --resume
+# 2026-12-25T03:24:58  exit 0  10132 s
+python -m fvla_drake.train --config forcevla2 --data data/forcevla2_sim --out runs/forcevla2-feaadad330-30000 --steps 30000 --no-progress --vision-init fvla_drake/front_ends/v2_kp8 --set 'vision_readout="keypoints"' --set vision_keypoints=8 --set vision_frozen=true --vision-cache --threads 1 --resume
+# 2026-12-25T03:25:58  exit 0  60 s
+python -m fvla_drake.calibrate runs/forcevla2-feaadad330-30000/final --data data/forcevla2_dev --write --out runs/forcevla2-feaadad330-30000/calibration.json --no-progress
