@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
+import gc
 import hashlib
 import json
 import logging
@@ -475,9 +476,18 @@ def train(cfg: TrainConfig, command: Sequence[str] | None = None) -> Path:
     try:
         info, device = init_distributed(cfg.device)
         try:
-            return _train(cfg, info, device, list(command or []))
+            result = _train(cfg, info, device, list(command or []))
+            if info.enabled:
+                # The DDP wrapper's reducer holds the group and sits in reference cycles: every rank
+                # frees it while the group is alive, and closes the group only once all have (a rank
+                # once aborted with "terminate called without an active exception" after a
+                # finished run, its peer still holding the connection).
+                gc.collect()
+                dist.barrier()
+            return result
         finally:
             if info.enabled and dist.is_initialized():
+                gc.collect()
                 dist.destroy_process_group()
     finally:
         if lock is not None:
