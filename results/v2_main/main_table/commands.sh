@@ -4,3 +4,5 @@ python -m fvla_drake.train --config pi0 --data data/forcevla2_sim --out runs/pi0
 python -m fvla_drake.train --config forcevla2 --data data/forcevla2_sim --out runs/forcevla2-feaadad330-30000 --steps 30000 --no-progress --vision-init fvla_drake/front_ends/v2_kp8 --set 'vision_readout="keypoints"' --set vision_keypoints=8 --set vision_frozen=true --vision-cache --threads 1 --resume
 # 2026-12-25T03:25:58  exit 0  60 s
 python -m fvla_drake.calibrate runs/forcevla2-feaadad330-30000/final --data data/forcevla2_dev --write --out runs/forcevla2-feaadad330-30000/calibration.json --no-progress
+# 2026-12-25T03:47:49  exit 0  725 s
+python -m fvla_drake.eval --policy runs/forcevla2-feaadad330-30000/final --trials 10 --seed-start 2000000 --workers 2 --name 'ForceVLA2, replan5' --out results/v2_main/execution_dev/forcevla2-feaadad330-30000/replan5 --resume --replan-every 5 --no-temporal-ensemble
