@@ -6,3 +6,7 @@ python -m fvla_drake.train --config forcevla2 --data data/forcevla2_sim --out ru
 python -m fvla_drake.calibrate runs/forcevla2-feaadad330-30000/final --data data/forcevla2_dev --write --out runs/forcevla2-feaadad330-30000/calibration.json --no-progress
 # 2026-12-25T03:47:49  exit 0  725 s
 python -m fvla_drake.eval --policy runs/forcevla2-feaadad330-30000/final --trials 10 --seed-start 2000000 --workers 2 --name 'ForceVLA2, replan5' --out results/v2_main/execution_dev/forcevla2-feaadad330-30000/replan5 --resume --replan-every 5 --no-temporal-ensemble
+# 2026-12-25T03:59:27  exit 0  698 s
+python -m fvla_drake.eval --policy runs/forcevla2-feaadad330-30000/final --trials 10 --seed-start 2000000 --workers 2 --name 'ForceVLA2, ensemble' --out results/v2_main/execution_dev/forcevla2-feaadad330-30000/ensemble --resume --replan-every 5 --temporal-ensemble
+# 2026-12-25T03:59:27  exit 0  1 s
+python -m fvla_drake.execution_choice runs/forcevla2-feaadad330-30000/final --evals results/v2_main/execution_dev/forcevla2-feaadad330-30000 --trials 10 --write
