@@ -19,14 +19,15 @@ SHIPPED = CHECKPOINTS_DIR / SHIPPED_DEFAULT
 
 
 # Development-seed trials with the checkpoint's own execution settings (execution.json: the
-# temporal ensemble, threshold 0.9), measured with this code (results/execution_dev/ensemble holds
-# the same numbers): success, subtasks completed, peak contact force (N), time of decision (s).
-# press_bottle re-measured in benchmark v2: its first images differ from v1's in 7-43 pixels (the
-# 0.1 mm visual gaps between coplanar faces), the closed loop with them peaks at 31.58 N at 8.4 s
-# (v1's images: 24.54 N at 8.2 s); clean_vase's numbers did not move.
+# temporal ensemble, threshold 0.9), measured with this code: the trials of
+# results/v2_main/execution_dev/forcevla2-feaadad330-30000/ensemble, from which these weights were
+# shipped (the v2 ForceVLA2, results/v2_main/ship_choice): success, subtasks completed, peak
+# contact force (N), the trial's end (s). Not here: assemble_gears 2,000,006, the development scene
+# where it seats the gear, since a long contact-rich trial is the one whose trajectory differs
+# between Intel and AMD machines (docs/reproducibility.md).
 KNOWN_OUTCOMES = [
-    ("press_bottle", 2_000_000, True, 2, 31.581, 8.4),
-    ("clean_vase", 2_000_002, True, 2, 14.29, 9.5),
+    ("press_bottle", 2_000_000, True, 3, 36.731, 7.5),
+    ("clean_vase", 2_000_002, True, 3, 14.495, 10.5),
 ]
 PEAK_FORCE_TOLERANCE_N = 1.0
 """Peak forces differ across machines by ~0.2 N (docs/performance.md); an overload (60 N) or a
