@@ -27,7 +27,8 @@ so nothing is ever chosen by looking at the seeds a table reports."""
 SCENARIO_DEFAULT_SEED = EVAL_SEED_START
 """The scenario commands' default scene (`python -m fvla_drake.scenarios.<task>` without `--seed`):
 the first evaluation scene, so a newcomer's first trial is never one the shipped checkpoint trained
-on, and its outcome is the committed evaluation's trial of that seed (results/execution_eval)."""
+on, and its outcome is the committed evaluation's trial of that seed (for the shipped v2 checkpoint:
+results/v2_main/main_table/eval/forcevla2)."""
 
 
 def evaluation_seed_episodes(episodes) -> list[int]:

@@ -132,13 +132,13 @@ def test_execution_settings_come_from_the_input_not_a_hand_edit(tmp_path, run, c
          "calibration": doc["calibration"]}, indent=1) + "\n")
     # ... and the setting chosen on development seeds afterwards, with how it was chosen
     chosen = tmp_path / "chosen.json"
-    chosen.write_text(json.dumps({"execution": {"temporal_ensemble": True},
+    chosen.write_text(json.dumps({"execution": {k: v for k, v in doc["execution"].items() if k != "transition_threshold"},
                                   "execution_choice": doc["execution_choice"]}))
     to = tmp_path / "pkg/forcevla2"
     assert main(["--run", str(path), "--to", str(to), "--execution", str(chosen)]) == 0
     assert (to / EXECUTION_FILE).read_bytes() == shipped           # today's execution.json, regenerated
     card = (to / "MODEL_CARD.md").read_text()
-    assert '`{"transition_threshold": 0.9, "temporal_ensemble": true}`' in card
+    assert f"`{json.dumps(doc['execution'])}`" in card
     assert "development seeds 2,000,000-2,000,009" in card and "data/forcevla2_dev" in card
     # the package's own file as the input reproduces it too (a run without execution.json)
     (path / "final" / EXECUTION_FILE).unlink()
