@@ -16,3 +16,5 @@ python -m fvla_drake.eval --policy runs/forcevla2-feaadad330-30000/final --trial
 python -m fvla_drake.eval --policy runs/pi0-feaadad330-30000/final --trials 10 --seed-start 2000000 --workers 2 --name 'π0, ensemble' --out results/v2_main/execution_dev/pi0-feaadad330-30000/ensemble --resume --replan-every 5 --temporal-ensemble
 # 2026-12-25T04:50:44  exit 0  1 s
 python -m fvla_drake.execution_choice runs/pi0-feaadad330-30000/final --evals results/v2_main/execution_dev/pi0-feaadad330-30000 --trials 10 --write
+# 2026-12-25T05:27:56  exit 0  2233 s
+python -m fvla_drake.eval --policy runs/pi0-feaadad330-30000/final --trials 20 --seed-start 1000000 --workers 2 --name 'π0' --out results/v2_main/main_table/eval/pi0 --resume
