@@ -18,3 +18,5 @@ python -m fvla_drake.eval --policy runs/pi0-feaadad330-30000/final --trials 10 -
 python -m fvla_drake.execution_choice runs/pi0-feaadad330-30000/final --evals results/v2_main/execution_dev/pi0-feaadad330-30000 --trials 10 --write
 # 2026-12-25T05:27:56  exit 0  2233 s
 python -m fvla_drake.eval --policy runs/pi0-feaadad330-30000/final --trials 20 --seed-start 1000000 --workers 2 --name 'π0' --out results/v2_main/main_table/eval/pi0 --resume
+# 2026-12-25T05:34:03  exit 0  366 s
+python -m fvla_drake.traces --policy ForceVLA2=runs/forcevla2-feaadad330-30000/final --policy 'π0=runs/pi0-feaadad330-30000/final' --seed 1000000 --out results/v2_main/main_table/traces
