@@ -88,6 +88,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import shlex
 import shutil
 import subprocess
@@ -664,7 +665,9 @@ class Sweep:
             return False
         head, rest = text.split(begin, 1)
         _, tail = rest.split(end, 1)
-        block = readme_block(summary, (self.results / name).as_posix(), name)
+        folder = self.results / name
+        link = Path(os.path.relpath(folder.resolve(), readme.resolve().parent)).as_posix()
+        block = readme_block(summary, folder.as_posix(), name, link)
         readme.write_text(head + begin + "\n" + block + end + tail)
         return True
 
@@ -893,16 +896,17 @@ def benchmark_version_of(summaries) -> int:
     return versions[0] if versions else BENCHMARK_VERSION
 
 
-def readme_block(summary: dict, folder: str, name: str = "main_table") -> str:
+def readme_block(summary: dict, folder: str, name: str = "main_table", link: str | None = None) -> str:
     """The README's main table (of experiment `name`: the paper's budget or the common short
     one): our simulation success per task with the paper's real-robot number in parentheses, the
-    averages side by side, and the overload failures."""
+    averages side by side, and the overload failures. `folder` is named as the repository's path,
+    `link` (default: `folder`) is the table's folder relative to the README that shows it."""
     tasks = list(TASK_COLUMNS)
     version = summary.get("benchmark_version", 1)
     lines = [f"Simulation, benchmark v{version}: {summary['trials_per_task']} trials per task on held-out seeds, "
              f"{summary['steps']} training steps per method, written by "
              "`python -m fvla_drake.experiments report` from "
-             f"[`{folder}`]({folder}/table.md). In brackets: the 95 % Wilson interval of our rate. "
+             f"[`{folder}`]({link or folder}/table.md). In brackets: the 95 % Wilson interval of our rate. "
              "In parentheses: the paper's real-robot Table 1 "
              "(another robot, another world: for orientation, not a like-for-like comparison).", "",
              "| Method | " + " | ".join(TASK_COLUMNS[t] for t in tasks)

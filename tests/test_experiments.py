@@ -5,6 +5,7 @@ evaluation summaries (with the routing weights) without inventing rows."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
 import numpy as np
@@ -354,6 +355,13 @@ def test_report_fills_only_the_readme_block_of_its_benchmark_version(tmp_path):
     text = readme.read_text()
     assert "the v1 table" in text and "old" not in text
     assert "benchmark v2" in text.split(b2)[1] and "| ForceVLA2 | 90.0 [70–97] (80.0) |" in text.split(b2)[1]
+    # the table's link is relative to the README that shows it (the repository's root, or the
+    # results folder's own README)
+    assert f"]({os.path.relpath(tmp_path / 'results/main_table', tmp_path)}/table.md)" in text.split(b2)[1]
+    inner = tmp_path / "results/README.md"
+    inner.write_text(f"{b2}\n{e2}\n")
+    assert main([*args[:-1], str(inner)]) == 0
+    assert "[`" in inner.read_text() and "](main_table/table.md)" in inner.read_text()
     # a version the README has no block for leaves it untouched
     (out / "summary.json").write_text(json.dumps(summary | {"benchmark_version": 3}))
     before = readme.read_text()
