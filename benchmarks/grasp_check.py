@@ -51,15 +51,18 @@ def check_trial(seed: int, policy, time_limit_s: float, noise_sigma_m: float = 0
     from fvla_drake.tasks import get_task
     from fvla_drake.tasks.runner import run_episode
 
-    task = get_task("assemble_gears")
-    cfg = task.cfg
-    p_WS = np.asarray(task.sample(seed).params["shaft_xy"], dtype=float)   # privileged: a measurement
-    state = {"close": None, "rest_z": None, "closest": None, "release": None}
+    cfg = get_task("assemble_gears").cfg
+    state = {"close": None, "rest_z": None, "closest": None, "release": None, "p_WS": None}
 
     def on_step(t: float, parts: dict) -> None:
         st, ctx, station = parts["station_system"], parts["context"], parts["station"]
         sc = st.GetMyContextFromRoot(ctx)
-        p_WG = st.GetOutputPort("body_poses").Eval(sc)[int(station.plant.GetBodyByName("gear").index())].translation()
+        if state["rest_z"] is None:                       # the first step: what stays fixed in the trial
+            state["gear"] = int(station.plant.GetBodyByName("gear").index())
+            # privileged: a measurement, never a policy input
+            state["p_WS"] = np.asarray(parts["instance"].params["shaft_xy"], dtype=float)
+        p_WG = st.GetOutputPort("body_poses").Eval(sc)[state["gear"]].translation()
+        p_WS = state["p_WS"]
         if state["rest_z"] is None:
             state["rest_z"] = float(p_WG[2])
         closing = float(st.GetInputPort("gripper_command").Eval(sc)[0]) < cfg.grip_open_m / 2
@@ -93,7 +96,7 @@ def check_trial(seed: int, policy, time_limit_s: float, noise_sigma_m: float = 0
         "lifted": lifted,
         "overload": r.summary["failure"] == "overload",
         "failure": r.summary["failure"],
-        "p_WS_xy": p_WS.round(4).tolist(),                        # where the shaft stood (m)
+        "p_WS_xy": state["p_WS"].round(4).tolist(),               # where the shaft stood (m)
         "closest_to_shaft_mm": None if state["closest"] is None else round(state["closest"] * 1e3, 1),
         "released": state["release"] is not None,
         "release_t_s": round(release[0], 2) if placed else None,

@@ -310,7 +310,8 @@ def simulate_episode(sim: EpisodeSim, progress: Callable[[float, int, str], None
         sim: a trial not yet run (each `EpisodeSim` runs once).
         progress: called after each step as `progress(t, subtask_index, "")`.
         on_step: called after each step as `on_step(t, parts)`, parts naming the context, the
-            station, its subsystem, the agent, monitor, supervisor and action noise.
+            station, its subsystem, the agent, monitor, supervisor, action noise and the trial's
+            `TaskInstance` (privileged: for measurements, never a policy input).
         write_html: write the replay to `sim.html` at the end (when the trial records one);
             False leaves that to the caller (`sim.write_html()`).
 
@@ -350,7 +351,8 @@ def simulate_episode(sim: EpisodeSim, progress: Callable[[float, int, str], None
             gates_trace.append((t, f, *map(float, g), *map(float, gg)))
         if on_step is not None:
             on_step(t, {"context": context, "station": station, "station_system": st, "agent": agent,
-                        "monitor": monitor, "supervisor": supervisor, "action_noise": sim.action_noise})
+                        "monitor": monitor, "supervisor": supervisor, "action_noise": sim.action_noise,
+                        "instance": sim.instance})
         if monitor.decided(monitor_ctx):
             out = monitor.outcome(monitor_ctx)
             if not out.success:
