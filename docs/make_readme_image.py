@@ -1,10 +1,11 @@
 """The README's picture: one frame of a Meshcat replay, screenshotted by headless Chromium.
 
     python docs/make_readme_image.py [--task press_bottle] [--seed 0] [--time 5.5]
-        [--out docs/images/press_bottle_replay.png] [--chromium chromium]
+        [--policy expert] [--out docs/images/press_bottle_replay.png] [--chromium chromium]
 
-Runs the scenario command with the hybrid demonstrator (`python -m fvla_drake.scenarios.<task>
---policy expert --seed S --html ...`), adds a script to a copy of its replay that pauses the
+Runs the scenario command with the hybrid demonstrator, or `--policy` (a checkpoint name or
+directory: the scenarios' own option; `python -m fvla_drake.scenarios.<task> --policy P --seed S
+--html ...`), adds a script to a copy of its replay that pauses the
 animation at `--time` seconds of simulated time (press_bottle seed 0: inside the press subtask,
 from about 4.2 s to 7.0 s), hides the grid and the control panel and sets the camera, and
 saves a 1280 x 720 screenshot of that copy with headless Chromium (Debian:
@@ -49,13 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--time", type=float, default=5.5, help="simulated time of the frame, s")
     p.add_argument("--out", type=Path, default=Path("docs/images/press_bottle_replay.png"))
     p.add_argument("--chromium", default="chromium")
+    p.add_argument("--policy", default="expert", help="the scenario's --policy (default: the demonstrator)")
     args = p.parse_args(argv)
     if shutil.which(args.chromium) is None:
         p.error(f"no '{args.chromium}' on PATH (Debian: apt-get install chromium; or pass --chromium PATH)")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         replay = tmp / "replay.html"
-        done = subprocess.run([sys.executable, "-m", f"fvla_drake.scenarios.{args.task}", "--policy", "expert",
+        done = subprocess.run([sys.executable, "-m", f"fvla_drake.scenarios.{args.task}", "--policy", args.policy,
                                "--seed", str(args.seed), "--html", str(replay), "--quiet"],
                               check=True, capture_output=True, text=True)
         print(done.stdout.strip().splitlines()[-1])
