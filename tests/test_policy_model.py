@@ -297,6 +297,7 @@ def test_samples_are_independent_of_batch_mates(variant):
 def test_sampler():
     policy, batch = make_policy("forcevla2")
     policy.eval()
+    policy.traced_inference = False      # the calls of the algorithm itself (tracing calls them once more)
     calls = {"encode": 0, "velocity": 0}
     encode, velocity = policy.model.encode, policy.model.velocity
 
@@ -567,3 +568,91 @@ def test_every_variant_runs_on_keypoint_tokens(variant):
     assert all(torch.isfinite(v).all() for v in out.values() if torch.is_tensor(v))
     with pytest.raises(ValueError, match="vision_keypoints"):
         tiny_config(variant, vision_readout="keypoints", vision_keypoints=0)
+
+
+def _chunk(policy: ForceVLA2Policy, batch: dict, traced: bool) -> dict:
+    policy.traced_inference = traced
+    return policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(3))
+
+
+def _assert_same_bytes(a: dict, b: dict) -> None:
+    exact = dict(rtol=0.0, atol=0.0, equal_nan=True)
+    for key in ("action", "transition"):
+        torch.testing.assert_close(a[key], b[key], **exact)
+    for group in ("gates", "group_gates"):
+        for name in a[group]:
+            torch.testing.assert_close(a[group][name], b[group][name], **exact)
+
+
+def _traces(policy: ForceVLA2Policy) -> list[str]:
+    return sorted(key[0][0] for key, graph in policy.__dict__.get("_graphs", {}).items() if graph is not None)
+
+
+@pytest.mark.parametrize("variant", ALL_VARIANTS)
+def test_traced_inference_gives_the_eager_bytes(variant):
+    policy, batch = make_policy(variant)
+    open_gates(policy)
+    policy.eval()
+    eager = _chunk(policy, batch, traced=False)
+    assert _traces(policy) == []
+    first = _chunk(policy, batch, traced=True)           # eager, and traced
+    later = _chunk(policy, batch, traced=True)           # the traces
+    assert _traces(policy) == ["flow", "vlm"]
+    _assert_same_bytes(eager, first)
+    _assert_same_bytes(eager, later)
+    other = synthetic_batch(policy.config, 2, torch.Generator().manual_seed(9))   # same shapes, other data
+    _assert_same_bytes(_chunk(policy, other, traced=False), _chunk(policy, other, traced=True))
+    transition = policy.predict_transition(other)
+    torch.testing.assert_close(transition["transition"], _chunk(policy, other, traced=True)["transition"],
+                               rtol=0.0, atol=0.0)
+
+
+def test_later_chunks_replay_the_trace_without_python():
+    policy, batch = make_policy("forcevla2")
+    policy.eval()
+    expected = _chunk(policy, batch, traced=True)
+
+    def boom(*args, **kwargs):
+        raise AssertionError("the eager network ran")
+
+    policy.model.velocity = boom                     # what FlowLoop and PrefixVLM call when eager
+    policy.model.run_vlm = boom
+    _assert_same_bytes(expected, _chunk(policy, batch, traced=True))
+    with pytest.raises(AssertionError, match="eager network ran"):
+        _chunk(policy, batch, traced=False)
+    with pytest.raises(AssertionError, match="eager network ran"):       # a new signature: eager first
+        _chunk(policy, synthetic_batch(policy.config, 3, torch.Generator().manual_seed(0)), traced=True)
+
+
+def test_traces_follow_the_weights_and_are_not_copied():
+    policy, batch = make_policy("forcevla2")
+    policy.eval()
+    _chunk(policy, batch, traced=True)
+    with torch.no_grad():                            # what an optimizer step between evaluations does
+        for p in policy.parameters():
+            p.mul_(1.05)
+    _chunk(policy, batch, traced=True)
+    assert _traces(policy) == ["flow", "vlm"]
+    _assert_same_bytes(_chunk(policy, batch, traced=False), _chunk(policy, batch, traced=True))
+    import copy
+    import pickle
+
+    assert "_graphs" not in copy.deepcopy(policy).__dict__          # EMA copies, worker processes
+    assert "_graphs" not in pickle.loads(pickle.dumps(policy)).__dict__
+    policy.to(torch.float32)                         # .to / .half / .cuda may replace the parameters
+    assert _traces(policy) == []
+
+
+def test_a_trace_that_differs_from_eager_is_not_used():
+    from fvla_drake.policy.modeling import FlowLoop, trace_exactly
+
+    policy, batch = make_policy("forcevla2")
+    policy.eval()
+    with torch.inference_mode():
+        cond = policy.model.encode(policy.processor.prepare_inputs(batch))
+        loop = FlowLoop(policy.model, policy.config.num_inference_steps)
+        args = loop.arguments(fixed_noise(policy, 2), cond)
+        out = loop(*args)
+        assert trace_exactly(loop, args, out) is not None
+        assert trace_exactly(loop, args, out + 1e-7) is None
+        assert trace_exactly(loop, args, out.double()) is None

@@ -237,10 +237,12 @@ class FlowMatchingVLA(nn.Module):
             x = block(x, mask)
         return self.vlm_norm(x), valid
 
-    def encode(self, inputs: PolicyInputs, train: bool = False) -> Conditioning:
-        """The conditioning of the flow: VLM, multimodal encoder, MoE, K/V, transition."""
+    def encode(self, inputs: PolicyInputs, train: bool = False,
+               prefix: tuple[Tensor, Tensor] | None = None) -> Conditioning:
+        """The conditioning of the flow: VLM, multimodal encoder, MoE, K/V, transition.
+        `prefix`: ``run_vlm(inputs)`` when the caller has computed it already."""
         cfg = self.config
-        E, valid = self.run_vlm(inputs)
+        E, valid = self.run_vlm(inputs) if prefix is None else prefix
         bsz = E.shape[0]
         all_valid = _text_all_valid(inputs)          # E's validity: its text tokens' (a Python bool)
         e_report = self._prefix_report_groups(E.shape[1])
@@ -358,6 +360,104 @@ class FlowMatchingVLA(nn.Module):
         return self.action_out(out)
 
 
+MAX_TRACED_GRAPHS = 8
+"""Traced signatures kept per policy (a closed loop uses two: its VLM and its flow, at batch 1)."""
+
+
+def _signature(args: tuple[Tensor, ...]) -> tuple:
+    return tuple((tuple(a.shape), a.dtype, a.device, a.is_contiguous()) for a in args)
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, Tensor):
+        return isinstance(b, Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    return isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b) and all(map(_same, a, b))
+
+
+def trace_exactly(module: nn.Module, args: tuple[Tensor, ...], expected: Any):
+    """`module` traced on `args` (`torch.jit.trace`; its parameters shared, not copied), or None
+    when tracing fails or the trace does not reproduce `expected`, the eager output on `args`,
+    bit for bit (dtype and every element)."""
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")          # torch.jit's deprecation notice and tracer notes
+            graph = torch.jit.trace(module, args, check_trace=False)
+            out = graph(*args)
+    except Exception:                                # an operator or a branch the tracer cannot record
+        return None
+    return graph if _same(out, expected) else None
+
+
+class PrefixVLM(nn.Module):
+    """`FlowMatchingVLA.run_vlm` as a module of tensors only, so that inference can trace it.
+
+    ``forward(*tensors) -> (E, valid)`` takes the `PolicyInputs` fields the VLM reads (the images
+    or cached feature maps, the tokens and their validity, the force inputs a variant's VLM
+    reads), in the order of `names`; whether the text holds padding is fixed per instance.
+    """
+
+    FIELDS = ("images", "image_features", "tokens", "text_valid", "force", "force_history")
+
+    def __init__(self, model: "FlowMatchingVLA", inputs: PolicyInputs):
+        super().__init__()
+        self.model = model
+        self.names = tuple(n for n in self.FIELDS if getattr(inputs, n) is not None)
+        self.all_valid = _text_all_valid(inputs)
+
+    def key(self) -> tuple:
+        return ("vlm", self.names, self.all_valid)
+
+    def arguments(self, inputs: PolicyInputs) -> tuple[Tensor, ...]:
+        return tuple(getattr(inputs, n) for n in self.names)
+
+    def forward(self, *tensors: Tensor) -> tuple[Tensor, Tensor]:
+        f = dict(zip(self.names, tensors))
+        inputs = PolicyInputs(images=f.get("images"), tokens=f["tokens"], text_valid=f["text_valid"], state=None,
+                              force=f.get("force"), force_history=f.get("force_history"),
+                              text_all_valid=self.all_valid, image_features=f.get("image_features"))
+        return self.model.run_vlm(inputs)
+
+
+class FlowLoop(nn.Module):
+    """Inference's Euler integration of the flow as one module, so that inference can trace it.
+
+    ``forward(x, *conditioning)`` runs `steps` Euler steps of ``velocity`` from t = 1 to t = 0
+    on x [B, H, A]; the conditioning tensors (the key mask, pi0's state token and ForceVLA's
+    fusion output where they exist, then each action-expert layer's K and V) are arguments,
+    not captured, so one trace serves every observation of the same shapes.
+    """
+
+    def __init__(self, model: "FlowMatchingVLA", steps: int, velocity=None):
+        super().__init__()
+        self.model = model
+        self.steps = steps
+        self.velocity = velocity or model.velocity
+        self.layout: tuple[bool, ...] = (False, False, False)
+
+    def key(self) -> tuple:
+        return ("flow", self.layout)
+
+    def arguments(self, x: Tensor, cond: Conditioning) -> tuple[Tensor, ...]:
+        """(x, [cond_mask], [state_token], [fused_add], K_1, V_1, ...); sets `layout`."""
+        extra = (cond.cond_mask, cond.state_token, cond.fused_add)
+        self.layout = tuple(e is not None for e in extra)
+        return (x, *(e for e in extra if e is not None), *(t for kv in cond.kv for t in kv))
+
+    def forward(self, x: Tensor, *tensors: Tensor) -> Tensor:
+        it = iter(tensors)
+        mask, state_token, fused_add = (next(it) if has else None for has in self.layout)
+        rest = list(it)
+        kv = [(rest[i], rest[i + 1]) for i in range(0, len(rest), 2)]
+        cond = Conditioning(kv, mask, state_token, fused_add, None, None, None)
+        dt = -1.0 / self.steps
+        for k in range(self.steps):
+            t = torch.full((x.shape[0],), 1.0 - k / self.steps, device=x.device)
+            x = x + dt * self.velocity(x, t, cond)
+        return x
+
+
 class ForceVLA2Policy(PretrainedPolicy, nn.Module):
     """A policy of one variant: processor (normalisation, tokenizer) + `FlowMatchingVLA`.
 
@@ -377,6 +477,20 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         self.config = config.validate()
         self.processor = PolicyProcessor(self.config, tokenizer, stats)
         self.model = FlowMatchingVLA(self.config)
+        self.traced_inference = True
+        """Run inference's VLM and flow steps as traced graphs on a CPU (`_traced`: the same bytes
+        as eager, checked on the first call of each signature). False: eager at every call."""
+
+    def _apply(self, fn, recurse=True):
+        # .to() / .half() / .cuda() may give the parameters new tensors: traces are rebuilt.
+        self.__dict__.pop("_graphs", None)
+        return super()._apply(fn, recurse)
+
+    def __getstate__(self):
+        # Pickling and deepcopy (EMA, worker processes) leave the traces behind.
+        state = self.__dict__.copy()
+        state.pop("_graphs", None)
+        return state
 
     @property
     def tokenizer(self) -> WordTokenizer:
@@ -498,6 +612,38 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
     def _velocity_fn(self):
         return self.__dict__.get("_compiled_velocity") or self.model.velocity
 
+    def _traced(self, module: nn.Module, args: tuple[Tensor, ...]) -> Any:
+        """``module(*args)`` (a `PrefixVLM` or a `FlowLoop`), through its trace where one exists.
+
+        At inference a batch-1 network is ~60 small operator calls a flow step (30 tokens of width
+        128), so Python's dispatch, not arithmetic, sets its time; a trace replays the same aten
+        operators without Python (docs/performance.md). Eager the first time a signature (the
+        module's kind and layout, every argument's shape, dtype, device) is seen, which also traces
+        it; the trace serves the later calls only if it gave the eager bytes exactly. Eager always
+        with `traced_inference` off, under `compile_network`, or off the CPU.
+        """
+        if (not self.traced_inference or "_compiled_velocity" in self.__dict__
+                or args[0].device.type != "cpu"):
+            return module(*args)
+        graphs = self.__dict__.setdefault("_graphs", {})
+        key = (module.key(), _signature(args))
+        if graphs.get(key) is not None:
+            return graphs[key](*args)
+        out = module(*args)
+        if key not in graphs and len(graphs) < MAX_TRACED_GRAPHS:
+            graphs[key] = trace_exactly(module, args, out)
+        return out
+
+    def _condition(self, inputs: PolicyInputs) -> Conditioning:
+        """Inference's conditioning: `FlowMatchingVLA.encode` on the (traced) VLM's output."""
+        vlm = PrefixVLM(self.model, inputs)
+        return self.model.encode(inputs, train=False, prefix=self._traced(vlm, vlm.arguments(inputs)))
+
+    def _integrate(self, x: Tensor, cond: Conditioning) -> Tensor:
+        """The flow from t = 1 (x = noise) to t = 0: `num_inference_steps` (traced) Euler steps."""
+        loop = FlowLoop(self.model, self.config.num_inference_steps, self._velocity_fn)
+        return self._traced(loop, loop.arguments(x, cond))
+
     # --- inference ------------------------------------------------------------------------
     @torch.inference_mode()
     def predict_action_chunk(
@@ -525,7 +671,7 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         """
         cfg = self.config
         inputs = self.processor.prepare_inputs(batch)
-        cond = self.model.encode(inputs, train=False)
+        cond = self._condition(inputs)
         bsz = inputs.batch_size
         shape = (bsz, cfg.chunk_size, cfg.model_action_dim)
         device = self.processor.device
@@ -533,12 +679,7 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
             noise = torch.randn(shape, generator=generator, device=device)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise must be {shape}, got {tuple(noise.shape)}")
-        x = noise.to(device=device, dtype=torch.float32)
-        steps = cfg.num_inference_steps
-        dt = -1.0 / steps
-        for k in range(steps):
-            t = torch.full((bsz,), 1.0 - k / steps, device=device)
-            x = x + dt * self._velocity_fn(x, t, cond)
+        x = self._integrate(noise.to(device=device, dtype=torch.float32), cond)
         out = self.processor.postprocess_actions(x)
         out.update(self._heads(cond, bsz, device))
         return out
@@ -552,7 +693,7 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         loop evaluates it at every action step between chunks.
         """
         inputs = self.processor.prepare_inputs(batch)
-        cond = self.model.encode(inputs, train=False)
+        cond = self._condition(inputs)
         return self._heads(cond, inputs.batch_size, self.processor.device)
 
     @staticmethod
