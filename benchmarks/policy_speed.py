@@ -27,7 +27,7 @@ its loader and augmentation, and the v1 code's on a v1 dataset of the same task 
 
 Usage:
     python benchmarks/policy_speed.py [--variant forcevla2] [--set KEY=JSON ...] [--repeats 30]
-        [--train-repeats 10] [--compile] [--sdpa default|math|flash] [--channels-last] [--cached-features]
+        [--train-repeats 10] [--compile] [--sdpa auto|default|math|flash] [--channels-last] [--cached-features]
         [--baseline-code DIR | --no-baseline] [--rounds 2] [--data DIR [--baseline-data DIR]]
 """
 
@@ -74,8 +74,19 @@ def matmul_gflops(n: int = 1024, repeats: int = 20) -> float:
     return 2 * n ** 3 / best / 1e9
 
 
+def resolved_sdpa(kind: str) -> str:
+    """`kind`, with "auto" made the kernel `fvla_drake.train` trains with on this CPU
+    (`train.auto_attention_kernel`)."""
+    if kind != "auto":
+        return kind
+    from fvla_drake.train import auto_attention_kernel
+    return auto_attention_kernel(torch.device("cpu"))
+
+
 def sdpa_context(kind: str):
-    """A context that holds scaled_dot_product_attention to one CPU kernel ("default": torch's choice)."""
+    """A context that holds scaled_dot_product_attention to one CPU kernel ("default": torch's choice;
+    "auto": see `resolved_sdpa`)."""
+    kind = resolved_sdpa(kind)
     if kind == "default":
         return contextlib.nullcontext()
     from torch.nn.attention import SDPBackend, sdpa_kernel
@@ -166,7 +177,7 @@ def measure(args: argparse.Namespace, overrides: dict) -> dict:
         "train_step_gflops_per_s": round(step_flops / 1e9 / step_s, 1),
         "matmul_fp32_gflops_per_s": round(peak, 1),
         "fraction_of_matmul_peak": round(step_flops / 1e9 / step_s / peak, 3),
-        "levers": {"compile": args.compile, "sdpa": args.sdpa, "channels_last": args.channels_last,
+        "levers": {"compile": args.compile, "sdpa": resolved_sdpa(args.sdpa), "channels_last": args.channels_last,
                    "cached_features": args.cached_features},
     }
 
@@ -234,8 +245,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=4, help="untimed runs first (page faults)")
     parser.add_argument("--compile", action="store_true",
                         help="torch.compile the network (ForceVLA2Policy.compile_network; the compile is untimed)")
-    parser.add_argument("--sdpa", choices=("default", "math", "flash"), default="default",
-                        help="the attention kernel (default: torch's choice)")
+    parser.add_argument("--sdpa", choices=("auto", "default", "math", "flash"), default="auto",
+                        help="the training step's attention kernel (auto: what fvla_drake.train chooses on this CPU; "
+                             "default: torch's choice)")
     parser.add_argument("--channels-last", action="store_true", help="images in channels-last memory layout")
     parser.add_argument("--cached-features", action="store_true",
                         help="the training step on a frozen encoder's cached feature maps (train --vision-cache; "

@@ -42,6 +42,7 @@ step, and with them the schedule, do not depend on W.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime as _dt
 import gc
@@ -117,10 +118,12 @@ ACP_STATS_MAX_CHUNKS = 20_000
 """ACP's label statistics (``acp_target``) are taken over at most this many evenly strided
 chunk start frames (they need the chunks themselves, not the reader's exact moments)."""
 
+ATTENTION_KERNELS: tuple[str, ...] = ("auto", "default", "math")
+"""--attention choices (TrainConfig.attention)."""
 TRAJECTORY_FIELDS: tuple[str, ...] = ("batch_size", "seed", "decay_steps", "final_lr_ratio", "augment",
-                                      "vision_cache", "state_shift_m")
+                                      "vision_cache", "state_shift_m", "attention")
 """Run settings besides the policy config that a resumed run must share with its checkpoint."""
-TRAJECTORY_DEFAULTS: dict[str, Any] = {"vision_cache": False, "state_shift_m": 0.0}
+TRAJECTORY_DEFAULTS: dict[str, Any] = {"vision_cache": False, "state_shift_m": 0.0, "attention": "default"}
 """What a checkpoint written before a trajectory field existed trained with."""
 
 
@@ -187,6 +190,11 @@ class TrainConfig:
     compile: bool = False
     """Run the network through `torch.compile` (`ForceVLA2Policy.compile_network`): the first
     step compiles (about a minute or two on the CPU); numerically close to eager, not bit-equal."""
+    attention: str = "auto"
+    """The training step's attention kernel (`F.scaled_dot_product_attention`'s backend):
+    ``"default"`` (torch's choice: its fused flash kernel on the CPU), ``"math"`` (its matrix
+    products and softmax), or ``"auto"``: `auto_attention_kernel` for a fresh run, the
+    checkpoint's kernel for a resumed one. Inference always uses the default kernel."""
 
     def __post_init__(self) -> None:
         self.data = Path(self.data)
@@ -217,6 +225,7 @@ class TrainConfig:
             (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:"),
              "--device must be auto, cpu, cuda or cuda:N"),
             (self.frame_cache in ("memmap", "lru"), "--frame-cache must be memmap or lru"),
+            (self.attention in ATTENTION_KERNELS, f"--attention must be one of {', '.join(ATTENTION_KERNELS)}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -351,6 +360,38 @@ def dataset_fingerprint(root: Path) -> str:
 def _config_differences(saved: PolicyConfig, wanted: PolicyConfig) -> list[str]:
     a, b = saved.to_dict(), wanted.to_dict()
     return [f"{k}: checkpoint {a[k]!r}, now {b[k]!r}" for k in a if k != "vocab_size" and a[k] != b[k]]
+
+
+def auto_attention_kernel(device: torch.device) -> str:
+    """The faster attention kernel of the training step on `device`, by what the processor can do.
+
+    On a CPU without AVX-512 (AVX2 only: the AMD EPYC machines) the math path's batched matrix
+    products beat torch's fused flash kernel at these sequence lengths (30-59 tokens; the cached
+    keypoint step 5-8 % faster, docs/performance.md); with AVX-512 (the Intel machines) the flash
+    kernel was the faster; on a GPU torch's own choice. Decided by the CPU, not by timing, so
+    that the same command on the same kind of machine trains the same bytes.
+    """
+    if device.type != "cpu":
+        return "default"
+    return "default" if torch.backends.cpu.get_cpu_capability().startswith("AVX512") else "math"
+
+
+def attention_context(kernel: str):
+    """The context a training step runs in for `kernel` ("default" or "math")."""
+    if kernel == "math":
+        from torch.nn.attention import SDPBackend, sdpa_kernel
+        return sdpa_kernel(SDPBackend.MATH)
+    return contextlib.nullcontext()
+
+
+def resolve_attention(cfg: TrainConfig, state: Mapping[str, Any] | None, device: torch.device) -> str:
+    """`cfg.attention` made concrete: as given, else the resumed checkpoint's (checkpoints from
+    before the setting trained with "default"), else `auto_attention_kernel(device)`."""
+    if cfg.attention != "auto":
+        return cfg.attention
+    if state is not None:
+        return str(dict(state.get("run", {})).get("attention", TRAJECTORY_DEFAULTS["attention"]))
+    return auto_attention_kernel(device)
 
 
 def check_resume(step_dir: Path, state: Mapping[str, Any], cfg: TrainConfig, wanted: PolicyConfig, fingerprint: str) -> PolicyConfig:
@@ -494,8 +535,10 @@ def train(cfg: TrainConfig, command: Sequence[str] | None = None) -> Path:
             lock.release()
 
 
-def _resume_point(cfg: TrainConfig, wanted: PolicyConfig, fingerprint: str) -> tuple[Path | None, dict[str, Any] | None]:
-    """The checkpoint to continue and its training state, or (None, None) for a fresh run."""
+def _resume_point(cfg: TrainConfig, wanted: PolicyConfig, fingerprint: str,
+                  device: torch.device) -> tuple[Path | None, dict[str, Any] | None]:
+    """The checkpoint to continue and its training state, or (None, None) for a fresh run; sets
+    ``cfg.attention`` to the kernel the run trains with (`resolve_attention`)."""
     out = cfg.out
     step_dir = last_checkpoint(out)
     if cfg.resume:
@@ -503,10 +546,12 @@ def _resume_point(cfg: TrainConfig, wanted: PolicyConfig, fingerprint: str) -> t
             raise TrainingError(f"--resume: no checkpoint to resume in {out / CHECKPOINTS_DIR} "
                                 f"(no '{LAST_LINK}' link); run without --resume to start")
         state = load_training_state(step_dir)
+        cfg.attention = resolve_attention(cfg, state, device)
         check_resume(step_dir, state, cfg, wanted, fingerprint)
         return step_dir, state
     if step_dir is not None or (out / FINAL_DIR).exists() or list_checkpoints(out):
         raise TrainingError(f"--out {out} already holds a run; pass --resume to continue it, or choose another --out")
+    cfg.attention = resolve_attention(cfg, None, device)
     return None, None
 
 
@@ -649,10 +694,11 @@ class _Run:
         torch.manual_seed(derive_seed(cfg.seed, STREAM_TORCH, step, info.rank))
         noise, t = flow_sample(policy, self.plan, step, self.device)
         lr = optimizer.param_groups[0]["lr"]
-        loss, values = self.model(batch, noise=noise, time=t)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"step {step + 1}: the loss is {float(loss)} ({values})")
-        loss.backward()
+        with attention_context(cfg.attention):
+            loss, values = self.model(batch, noise=noise, time=t)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"step {step + 1}: the loss is {float(loss)} ({values})")
+            loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), policy.config.optimizer_grad_clip_norm)
         optimizer.step()
         self.scheduler.step()
@@ -705,7 +751,7 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, command: list
         raise TrainingError("--vision-cache trains on a frozen encoder's feature maps: add --set vision_frozen=true "
                             "(usually with --vision-init DIR, a pretrained front end)")
     fingerprint = dataset_fingerprint(cfg.data)
-    step_dir, state = _resume_point(cfg, wanted, fingerprint)
+    step_dir, state = _resume_point(cfg, wanted, fingerprint, device)
     if info.is_main:
         remove_stale_temporaries(out)
     ds = _open_dataset(cfg, wanted)
@@ -825,6 +871,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", type=Path, default=None, help="memmap cache folder (default DATA/.cache/frames)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="log lines instead of a progress bar")
     p.add_argument("--compile", action="store_true", help="torch.compile the network (the first step compiles)")
+    p.add_argument("--attention", default="auto", choices=ATTENTION_KERNELS,
+                   help="the training step's attention kernel: auto (by the CPU: math on AVX2-only CPUs, else "
+                        "torch's default; a resumed run keeps its checkpoint's), default or math")
     p.add_argument("--vision-init", type=Path, default=None, metavar="DIR",
                    help="start the encoder from a pretrained front end (python -m fvla_drake.policy.pretrain's --out); "
                         "--set vision_frozen=true keeps it fixed")
@@ -843,6 +892,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         stop_after=args.stop_after, tiny=args.tiny, overrides=dict(args.overrides), augment=args.augment,
         frame_cache=args.frame_cache, cache_dir=args.cache_dir, progress=args.progress, compile=args.compile,
         vision_init=args.vision_init, vision_cache=args.vision_cache, state_shift_m=args.state_shift_m,
+        attention=args.attention,
     )
 
 

@@ -305,3 +305,30 @@ def test_vision_init_starts_the_encoder_from_a_front_end_and_frozen_keeps_it(dat
         assert torch.equal(trained[f"model.{k}"], v), k
     with pytest.raises(T.TrainingError, match="vision-init"):
         T.train(make_cfg(dataset, tmp_path / "run2", tiny=True, steps=1, vision_init=fe))   # tiny: other sizes
+
+
+def test_the_attention_kernel_is_chosen_by_the_cpu_and_kept_on_resume(dataset, tmp_path, monkeypatch):
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+    assert T.auto_attention_kernel(cpu) == "math"
+    assert T.auto_attention_kernel(torch.device("cuda")) == "default"
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+    assert T.auto_attention_kernel(cpu) == "default"
+    with pytest.raises(T.TrainingError, match="--attention must be one of auto, default, math"):
+        make_cfg(dataset, tmp_path / "x", attention="flash")
+    out = tmp_path / "math"
+    T.train(make_cfg(dataset, out, steps=2, save_every=2, attention="math"))
+    assert json.loads((out / T.RUN_CONFIG_FILE).read_text())["train"]["attention"] == "math"
+    # auto on a resume keeps the checkpoint's kernel, whatever this CPU would choose
+    T.train(make_cfg(dataset, out, steps=3, decay_steps=2, save_every=2, resume=True))
+    assert json.loads((out / T.RUN_CONFIG_FILE).read_text())["train"]["attention"] == "math"
+    with pytest.raises(T.TrainingError, match=r"attention: checkpoint 'math', now 'default'"):
+        T.train(make_cfg(dataset, out, steps=4, decay_steps=2, save_every=2, resume=True, attention="default"))
+    assert T.TRAJECTORY_DEFAULTS["attention"] == "default"      # what checkpoints from before the setting used
+    # a fresh auto run on this (patched) AVX-512 CPU takes the default kernel
+    T.train(make_cfg(dataset, tmp_path / "auto", steps=2, save_every=2))
+    assert json.loads((tmp_path / "auto" / T.RUN_CONFIG_FILE).read_text())["train"]["attention"] == "default"
+    # the kernel changes the rounding, not what is learnt
+    m, d = read_csv(out / T.LOSS_CSV)[:2], read_csv(tmp_path / "auto" / T.LOSS_CSV)
+    for a, b in zip(m, d):
+        assert abs(float(a["loss"]) - float(b["loss"])) <= 1e-4 * abs(float(b["loss"]))
