@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 import warnings
 
 import torch
@@ -23,7 +22,7 @@ import torch
 from fvla_drake.policy.modeling import ForceVLA2Policy, load_pretrained
 from fvla_drake.policy.testing import synthetic_batch
 
-from common import cpu_name
+from common import cpu_name, interleaved_rounds
 
 
 def main() -> None:
@@ -37,6 +36,7 @@ def main() -> None:
     warnings.simplefilter("ignore")
     policy = load_pretrained(args.checkpoint)
     policy.eval()
+    policy.traced_inference = False      # the eager network under each mode (traces: traced_inference.py)
     inner = ForceVLA2Policy.predict_action_chunk.__wrapped__       # the method without its decorator
     obs = synthetic_batch(policy.config, 1, torch.Generator().manual_seed(0))
 
@@ -47,15 +47,7 @@ def main() -> None:
     a, b = chunk(torch.no_grad), chunk(torch.inference_mode)
     same = all(torch.equal(a[k], b[k]) for k in ("action", "transition"))
     modes = {"no_grad": torch.no_grad, "inference_mode": torch.inference_mode}
-    rounds: dict[str, list[float]] = {k: [] for k in modes}
-    for _ in range(args.rounds):
-        for name, mode in modes.items():
-            times = []
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                chunk(mode)
-                times.append(time.perf_counter() - t0)
-            rounds[name].append(sorted(times)[len(times) // 2] * 1e3)
+    rounds = interleaved_rounds(lambda name: chunk(modes[name]), modes, args.rounds, args.repeats)
     best = {k: min(v) for k, v in rounds.items()}
     ratio = best["no_grad"] / best["inference_mode"]
     for k, v in rounds.items():

@@ -58,3 +58,20 @@ def env_for(code: Path) -> dict:
     env["PYTHONPATH"] = str(code)
     env.setdefault("OMP_NUM_THREADS", "1")
     return env
+
+
+def interleaved_rounds(run, modes, rounds: int, repeats: int) -> dict[str, list[float]]:
+    """Each mode's median time (ms) of `repeats` calls ``run(mode)``, per round, the modes taking
+    turns for `rounds` rounds in this process (the machine's speed drifts over minutes)."""
+    import time
+
+    medians: dict[str, list[float]] = {m: [] for m in modes}
+    for _ in range(rounds):
+        for mode in modes:
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                run(mode)
+                times.append(time.perf_counter() - t0)
+            medians[mode].append(sorted(times)[len(times) // 2] * 1e3)
+    return medians

@@ -27,7 +27,7 @@ import torch
 from fvla_drake.policy.modeling import load_pretrained
 from fvla_drake.policy.testing import synthetic_batch
 
-from common import cpu_name
+from common import cpu_name, interleaved_rounds
 
 
 def _flatten(out: dict) -> list[torch.Tensor]:
@@ -74,15 +74,7 @@ def main(argv: list[str] | None = None) -> int:
                for out in (*first.values(), *again.values()))
     graphs = policy.__dict__.get("_graphs", {})
     used = sorted(str(k[0]) for k, g in graphs.items() if g is not None)
-    rounds: dict[str, list[float]] = {m: [] for m in modes}
-    for _ in range(args.rounds):
-        for mode in modes:
-            times = []
-            for _ in range(args.repeats):
-                t = time.perf_counter()
-                chunk(mode)
-                times.append(time.perf_counter() - t)
-            rounds[mode].append(sorted(times)[len(times) // 2] * 1e3)
+    rounds = interleaved_rounds(chunk, modes, args.rounds, args.repeats)
     best = {m: min(v) for m, v in rounds.items()}
     for m, v in rounds.items():
         print(f"{m:>7}: rounds {', '.join(f'{x:.1f}' for x in v)} ms; best {best[m]:.2f} ms")

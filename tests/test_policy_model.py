@@ -596,10 +596,11 @@ def test_traced_inference_gives_the_eager_bytes(variant):
     eager = _chunk(policy, batch, traced=False)
     assert _traces(policy) == []
     first = _chunk(policy, batch, traced=True)           # eager, and traced
-    later = _chunk(policy, batch, traced=True)           # the traces
+    later = [_chunk(policy, batch, traced=True) for _ in range(3)]   # the traces (profiled, then optimised)
     assert _traces(policy) == ["flow", "vlm"]
     _assert_same_bytes(eager, first)
-    _assert_same_bytes(eager, later)
+    for out in later:
+        _assert_same_bytes(eager, out)
     other = synthetic_batch(policy.config, 2, torch.Generator().manual_seed(9))   # same shapes, other data
     _assert_same_bytes(_chunk(policy, other, traced=False), _chunk(policy, other, traced=True))
     transition = policy.predict_transition(other)

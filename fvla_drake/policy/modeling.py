@@ -377,17 +377,18 @@ def _same(a: Any, b: Any) -> bool:
 def trace_exactly(module: nn.Module, args: tuple[Tensor, ...], expected: Any):
     """`module` traced on `args` (`torch.jit.trace`; its parameters shared, not copied), or None
     when tracing fails or the trace does not reproduce `expected`, the eager output on `args`,
-    bit for bit (dtype and every element)."""
+    bit for bit (dtype and every element). TorchScript's executor profiles a graph's first run and
+    runs an optimised plan from the second on, so both runs are checked."""
     import warnings
 
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")          # torch.jit's deprecation notice and tracer notes
             graph = torch.jit.trace(module, args, check_trace=False)
-            out = graph(*args)
+            outs = [graph(*args) for _ in range(1 + max(1, torch._C._jit_get_num_profiled_runs()))]
     except Exception:                                # an operator or a branch the tracer cannot record
         return None
-    return graph if _same(out, expected) else None
+    return graph if all(_same(out, expected) for out in outs) else None
 
 
 class PrefixVLM(nn.Module):
