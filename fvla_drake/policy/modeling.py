@@ -616,8 +616,8 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
     def _traced(self, module: nn.Module, args: tuple[Tensor, ...]) -> Any:
         """``module(*args)`` (a `PrefixVLM` or a `FlowLoop`), through its trace where one exists.
 
-        At inference a batch-1 network is ~60 small operator calls a flow step (30 tokens of width
-        128), so Python's dispatch, not arithmetic, sets its time; a trace replays the same aten
+        At inference a batch-1 flow step is ~750 aten calls, ~60 of them kernels that compute (30
+        tokens of width 128), so Python's dispatch, not arithmetic, sets its time; a trace replays the same aten
         operators without Python (docs/performance.md). Eager the first time a signature (the
         module's kind and layout, every argument's shape, dtype, device) is seen, which also traces
         it; the trace serves the later calls only if it gave the eager bytes exactly. Eager always
