@@ -657,3 +657,25 @@ def test_a_trace_that_differs_from_eager_is_not_used():
         assert trace_exactly(loop, args, out) is not None
         assert trace_exactly(loop, args, out + 1e-7) is None
         assert trace_exactly(loop, args, out.double()) is None
+
+
+def test_the_residual_moe_passes_its_input_through():
+    from fvla_drake.policy.layers import CrossScaleMoE
+
+    torch.manual_seed(0)
+    x = torch.randn(2, 5, 16)
+    groups = torch.tensor([0, 0, 1, 2, 2])
+    valid = torch.ones(2, 5, dtype=torch.bool)
+    plain = CrossScaleMoE(16, 32, "topk", 1, 1.0, 1e-6, "layernorm")
+    residual = CrossScaleMoE(16, 32, "topk", 1, 1.0, 1e-6, "layernorm", residual=True)
+    residual.load_state_dict(plain.state_dict())
+    out_plain, w_plain, _ = plain(x, groups, valid)
+    out_res, w_res, _ = residual(x, groups, valid)
+    torch.testing.assert_close(out_res, x + out_plain)
+    torch.testing.assert_close(w_res, w_plain)
+    # the router still learns from the task loss: the expert part is scaled by its weight
+    policy, batch = make_policy("forcevla2", moe_residual=True)
+    loss, _ = policy(batch)
+    loss.backward()
+    assert policy.model.moe.residual and policy.model.moe.gate.weight.grad.abs().sum() > 0
+    assert tiny_config("forcevla2").moe_residual is False        # eq. 6 as written is the default

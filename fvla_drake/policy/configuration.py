@@ -207,6 +207,11 @@ class PolicyConfig:
     """Let the gate of every token also read the sample's phase (the mean of its proprioceptive
     tokens: wrench, pose, prompt clock): the paper's MoE "determines the dominant modality at
     each phase"; False: each token's gate reads that token only."""
+    moe_residual: bool = False
+    """Add the MoE's input back to its output, E_MoE = E_cond + sum_m w_m Expert_m(E_cond), as the
+    MoE layers of the Switch Transformer and ForceVLA's LIMoE sit on a residual stream; False: eq. 6
+    as written, where every conditioning token reaches the action expert only through its expert's
+    MLP, scaled by its routing weight."""
     moe_modality_prior: float = 1.0
     """Initial gate-logit bonus of the expert that matches a token's group (E -> visual,
     E'_state -> state, E_F -> force); learnable. It is what makes the three experts
@@ -482,6 +487,7 @@ ADDED_FIELDS: dict[str, Any] = {
     "transition_head_input": "pooled",
     "moe_output": "normed",
     "moe_phase_gate": False,
+    "moe_residual": False,
     "vision_readout": "grid",
     "gelu_approximate": "tanh",
     "vision_frozen": False,

@@ -315,6 +315,8 @@ class CrossScaleMoE(nn.Module):
     mean of its normed proprioceptive tokens (E'_state, E_F: the wrench, the pose and the prompt
     clock), zero-initialised: a gate that can see free space vs contact for every token.
 
+    With ``residual`` the output is x + that sum (a MoE layer on a residual stream).
+
     Gating: ``"softmax"`` (dense: w = softmax(logits)); ``"topk"`` with k = 1 (w = softmax
     probability of the arg-max expert, 0 elsewhere, as in the Switch Transformer) or k > 1
     (softmax over the k largest logits). The gate learns from the task loss only if what reads
@@ -326,9 +328,10 @@ class CrossScaleMoE(nn.Module):
     num_experts = 3
 
     def __init__(self, dim: int, hidden: int, gating: str, top_k: int, prior: float, eps: float, norm: str,
-                 phase_gate: bool = False):
+                 phase_gate: bool = False, residual: bool = False):
         super().__init__()
         self.gating = gating
+        self.residual = residual
         self.top_k = top_k
         self.norm = make_norm(dim, eps, norm)
         self.experts = nn.ModuleList([MLP(dim, hidden, dim) for _ in range(self.num_experts)])
@@ -367,6 +370,8 @@ class CrossScaleMoE(nn.Module):
             out = sum(weights[..., m : m + 1] * expert(h) for m, expert in enumerate(self.experts))
         else:
             out = dispatch_experts(h, weights, self.experts)
+        if self.residual:
+            out = x + out
         return out, weights, load_balancing_loss(probs, valid)
 
 

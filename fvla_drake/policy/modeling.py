@@ -155,6 +155,7 @@ class FlowMatchingVLA(nn.Module):
                 cfg.norm_eps,
                 cfg.norm_type,
                 phase_gate=cfg.moe_phase_gate,
+                residual=cfg.moe_residual,
             )
         # eq. 6's weighted sum reaches the projection unnormalised, so its weights matter
         out_norm = (nn.Identity() if cfg.cross_moe and cfg.moe_output == "weighted_sum"
