@@ -227,6 +227,13 @@ def training_threads(threads: int | None, parallel_trainings: int) -> int | None
     return threads or (max(1, CORES // parallel_trainings) if parallel_trainings > 1 else None)
 
 
+def evaluated_run_name(policy: str | Path) -> str:
+    """The run an evaluation's `--policy` names: RUN for RUN/final, or the kept copy's folder name
+    (results/checkpoints/vV/RUN)."""
+    p = Path(policy)
+    return p.parent.name if p.name == "final" else p.name
+
+
 def evaluation_finished(out: Path, trials: int) -> bool:
     """Whether the `fvla_drake.eval` output OUT holds `trials` finished trials of every task."""
     summary = out / "summary.json"
@@ -415,6 +422,38 @@ class Sweep:
     def eval_dir(self, experiment: Experiment, ev: Evaluation) -> Path:
         return self.results / experiment.name / "eval" / ev.row.replace("@", "-")
 
+    def shared_evaluation(self, experiment: Experiment, ev: Evaluation) -> tuple[str, Path] | None:
+        """(experiment, folder) of a finished evaluation of another experiment that is this row's
+        evaluation already: the same run (trained variant, budget, data), tasks, perturbation,
+        trials and evaluation seeds, executed as the run's `execution.json` now says. Tab. 2's π0
+        and FP + ME + CM rows are Tab. 1's π0 and ForceVLA2 when the budgets agree: the evaluation
+        seeds are run once, and the tables read the same trials. None when this row has its own
+        evaluation folder (one started here is finished here) or no other experiment ran it."""
+        if (self.eval_dir(experiment, ev) / "summary.json").is_file():
+            return None
+        steps, run = self.steps(experiment), self.trained_variant(ev.variant)
+        policy = self.policy_dir(ev.variant, steps, experiment.data)
+        try:
+            execution = json.loads((policy / EXECUTION_FILE).read_text()).get("execution", {})
+        except (OSError, json.JSONDecodeError):
+            execution = {}
+        for other in EXPERIMENTS.values():
+            if other.name == experiment.name or other.data != experiment.data or self.steps(other) != steps:
+                continue
+            for ev2 in other.evaluations:
+                if (self.trained_variant(ev2.variant) != run or ev2.tasks != ev.tasks
+                        or ev2.perturb != ev.perturb):
+                    continue
+                folder = self.eval_dir(other, ev2)
+                if not evaluation_finished(folder, self.trials):
+                    continue
+                s = json.loads((folder / "summary.json").read_text())
+                same_run = bool(s.get("policy")) and evaluated_run_name(s["policy"]) == evaluated_run_name(policy)
+                same_execution = all(s.get("execution", {}).get(k) == v for k, v in execution.items())
+                if same_run and same_execution and s.get("seed_start", EVAL_SEED_START) == EVAL_SEED_START:
+                    return other.name, folder
+        return None
+
     # ------------------------------------------------------------------ the plan
     def train_command(self, variant: str, steps: int, data: str = "reference") -> list[str] | None:
         """The training command, or None when the run is finished."""
@@ -469,7 +508,7 @@ class Sweep:
     def eval_command(self, experiment: Experiment, ev: Evaluation) -> list[str] | None:
         """The evaluation command, or None when its summary holds the asked trials."""
         out = self.eval_dir(experiment, ev)
-        if evaluation_finished(out, self.trials):
+        if evaluation_finished(out, self.trials) or self.shared_evaluation(experiment, ev) is not None:
             return None
         cmd = [self.python, "-m", "fvla_drake.eval",
                "--policy", str(self.policy_dir(ev.variant, self.steps(experiment), experiment.data)),
@@ -595,9 +634,13 @@ class Sweep:
         out = {}
         for name in names:
             exp = EXPERIMENTS[name]
-            rows, episodes = [], {}
+            rows, episodes, shared = [], {}, {}
             for ev in exp.evaluations:
                 path = self.eval_dir(exp, ev) / "summary.json"
+                found = self.shared_evaluation(exp, ev)
+                if found is not None:
+                    shared[ev.row] = f"{found[0]}/eval/{found[1].name}"
+                    path = found[1] / "summary.json"
                 if path.is_file():
                     rows.append((ev, json.loads(path.read_text())))
                     self.check_evaluated_run(exp, ev, rows[-1][1], path)
@@ -606,7 +649,8 @@ class Sweep:
                         episodes[ev.row] = read_trials(log)
             if not rows:
                 continue
-            out[name] = write_report(self.results / name, exp, rows, self.steps(exp), self.trials, episodes)
+            out[name] = write_report(self.results / name, exp, rows, self.steps(exp), self.trials, episodes,
+                                     shared)
             self.copy_configs(exp, [ev for ev, _ in rows])
             for ev, _ in rows:
                 self.keep_weights(ev.variant, self.steps(exp), exp.data)
@@ -620,8 +664,7 @@ class Sweep:
         if not policy:
             return                                   # (a summary of an older code: nothing to check)
         run = self.run_dir(ev.variant, self.steps(exp), exp.data)
-        p = Path(policy)
-        if (p.name == "final" and p.parent.name == run.name) or p.name == run.name:
+        if evaluated_run_name(policy) == run.name:
             return
         flag = "--main-steps" if exp.budget == "main" else "--ablation-steps"
         raise ExperimentError(
@@ -731,9 +774,11 @@ def paired_lines(rows: list[tuple[Evaluation, dict]], paired: dict[str, dict], t
 
 
 def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dict]], steps: int,
-                 trials: int, episodes: dict[str, list[dict]] | None = None) -> dict:
+                 trials: int, episodes: dict[str, list[dict]] | None = None,
+                 shared: dict[str, str] | None = None) -> dict:
     """table.md, summary.json and success.png of one experiment from its evaluations (and, with
-    `episodes` {row: trial summaries}, the paired tests between its rows)."""
+    `episodes` {row: trial summaries}, the paired tests between its rows; with `shared` {row:
+    "experiment/eval/folder"}, the rows read from another experiment's evaluation, said so)."""
     tasks = [t for t in TASK_COLUMNS if any(t in s["per_task"] for _, s in rows)]
     main = exp.paper == "Tab. 1"          # the paper's real-robot numbers beside ours
     # an average only where the experiment defines rows over several tasks (the robustness rows
@@ -767,6 +812,11 @@ def write_report(folder: Path, exp: Experiment, rows: list[tuple[Evaluation, dic
             "(18 of 20 is 70–97 %); overload = trials ended by the arm-overload guard.", ""] + lines
     if main:
         text += ["", "The last column is the paper's real-robot average (Tab. 1), for comparison only."]
+    if shared:
+        summary["shared_evaluations"] = dict(shared)
+        named = {ev.row: row_name(ev) for ev, _ in rows}
+        text += ["", "Rows evaluated once for another table and read from it (the same run, seeds, trials "
+                 "and execution): " + "; ".join(f"{named.get(r, r)}: `{where}`" for r, where in shared.items()) + "."]
     failures = failure_table(rows)
     if failures:
         text += failures + failure_by_task_lines(rows, tasks)

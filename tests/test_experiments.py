@@ -616,3 +616,36 @@ def test_run_parallel_runs_every_job_and_names_the_failures(tmp_path):
     assert sorted(logged) == [("a", 0), ("b", 3), ("c", 0)]
     assert (tmp_path / "a").is_file() and (tmp_path / "c").is_file()
     assert len(failed) == 1 and failed[0].startswith("[b] exit 3")
+
+
+def test_a_row_that_another_table_evaluated_is_read_from_it_not_run_again(tmp_path):
+    # Tab. 2's pi0 and FP + ME + CM rows at the main budget are Tab. 1's pi0 and ForceVLA2
+    s = sweep(tmp_path, main_steps=300, ablation_steps=300)
+    tasks = ["press_bottle", "clean_board"]
+    chosen = {"transition_threshold": 0.9, "replan_every": 5, "temporal_ensemble": True}
+    for variant, rate in (("forcevla2", 0.9), ("pi0", 0.25)):
+        final = tmp_path / f"runs/{variant}-300/final"
+        final.mkdir(parents=True)
+        execution = chosen if variant == "forcevla2" else {"temporal_ensemble": True}
+        (final / "execution.json").write_text(json.dumps({"execution": execution}))
+        out = tmp_path / f"results/main_table/eval/{variant}"
+        fake_summary(out, tasks, rate)
+        summary = json.loads((out / "summary.json").read_text())
+        summary.update(policy=f"runs/{variant}-300/final", seed_start=1_000_000,
+                       execution={**execution, "transition_every_step": True})
+        (out / "summary.json").write_text(json.dumps(summary))
+    evals = [c[c.index("--out") + 1] for _, c in s.plan(["fp_me_cm"]) if "fvla_drake.eval" in c]
+    assert sorted(Path(o).name for o in evals) == ["fp", "fp_me"]
+    out = s.report(["fp_me_cm"])["fp_me_cm"]
+    assert set(out["rows"]) == {"pi0", "fp_me_cm"} and out["rows"]["fp_me_cm"]["average_success_rate"] == 0.9
+    assert out["shared_evaluations"] == {"pi0": "main_table/eval/pi0", "fp_me_cm": "main_table/eval/forcevla2"}
+    table = (tmp_path / "results/fp_me_cm/table.md").read_text()
+    assert "FP + ME + CM: `main_table/eval/forcevla2`" in table
+    # executed otherwise since (another threshold in the run's execution.json): evaluated anew
+    (tmp_path / "runs/forcevla2-300/final/execution.json").write_text(
+        json.dumps({"execution": {**chosen, "transition_threshold": 0.8}}))
+    evals = [c[c.index("--out") + 1] for _, c in s.plan(["fp_me_cm"]) if "fvla_drake.eval" in c]
+    assert sorted(Path(o).name for o in evals) == ["fp", "fp_me", "fp_me_cm"]
+    # another budget is another run: nothing shared
+    s2 = sweep(tmp_path, main_steps=300, ablation_steps=100)
+    assert s2.shared_evaluation(EXPERIMENTS["fp_me_cm"], EXPERIMENTS["fp_me_cm"].evaluations[0]) is None
