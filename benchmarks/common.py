@@ -1,4 +1,5 @@
-"""Helpers shared by the benchmark scripts: the CPU's name and the v1 checkout to time against.
+"""Helpers shared by the benchmark scripts: the CPU's name, the v1 checkout to time against, and a
+checkpoint loaded for a closed-loop check.
 
 The scripts run as ``python benchmarks/NAME.py`` (this folder is then on sys.path).
 """
@@ -75,3 +76,28 @@ def interleaved_rounds(run, modes, rounds: int, repeats: int) -> dict[str, list[
                 times.append(time.perf_counter() - t0)
             medians[mode].append(sorted(times)[len(times) // 2] * 1e3)
     return medians
+
+
+def load_checked_policy(p, checkpoint: str, replan_every: int | None,
+                        temporal_ensemble: bool):
+    """(policy, execution settings) of `checkpoint` ('expert': the demonstrator, no settings), its
+    execution overridden by the flags given; a bad checkpoint or setting is a usage error."""
+    import dataclasses
+
+    if checkpoint == "expert":
+        return "expert", {}
+    from fvla_drake.policy_runtime import load_policy_for_scenarios
+    try:
+        policy = load_policy_for_scenarios(checkpoint)
+    except ValueError as e:
+        p.error(f"checkpoint {checkpoint!r}: {e}")
+    changes = {k: v for k, v in (("replan_every", replan_every),
+                                  ("temporal_ensemble", temporal_ensemble or None)) if v is not None}
+    try:
+        policy.execution = dataclasses.replace(policy.execution, **changes)
+        policy.execution.validate()
+    except ValueError as e:
+        p.error(str(e))
+    return policy, {"replan_every": policy.execution.replan_every,
+                    "temporal_ensemble": policy.execution.temporal_ensemble}
+

@@ -38,13 +38,14 @@ checkpoint's own execution settings (its execution.json); `--replan-every` and
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import statistics
 import sys
 import time
 
 import numpy as np
+
+from common import load_checked_policy
 
 
 def check_trial(seed: int, policy, time_limit_s: float, noise_sigma_m: float = 0.0) -> dict:
@@ -133,21 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.trials < 1 or args.time_limit <= 0 or args.action_noise < 0:
         p.error("--trials must be >= 1, --time-limit > 0 and --action-noise >= 0")
 
-    settings: dict = {}
-    if args.checkpoint == "expert":
-        policy = "expert"
-    else:
-        from fvla_drake.policy_runtime import load_policy_for_scenarios
-        try:
-            policy = load_policy_for_scenarios(args.checkpoint)
-        except ValueError as e:
-            p.error(f"checkpoint {args.checkpoint!r}: {e}")
-        changes = {k: v for k, v in (("replan_every", args.replan_every),
-                                      ("temporal_ensemble", args.temporal_ensemble or None)) if v is not None}
-        policy.execution = dataclasses.replace(policy.execution, **changes)
-        policy.execution.validate()
-        settings = {"replan_every": policy.execution.replan_every,
-                    "temporal_ensemble": policy.execution.temporal_ensemble}
+    policy, settings = load_checked_policy(p, args.checkpoint, args.replan_every, args.temporal_ensemble)
 
     rows = []
     t0 = time.perf_counter()

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import pytest
 
-_spec = importlib.util.spec_from_file_location(
-    "grasp_check", Path(__file__).resolve().parents[1] / "benchmarks" / "grasp_check.py")
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCH))          # the script imports its neighbour `common`
+_spec = importlib.util.spec_from_file_location("grasp_check", BENCH / "grasp_check.py")
 gc = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(gc)
 
