@@ -24,6 +24,7 @@ import argparse
 import json
 import math
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 from pydrake.geometry import Box, Cylinder, Role
 

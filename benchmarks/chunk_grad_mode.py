@@ -17,6 +17,7 @@ import argparse
 import json
 import warnings
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import torch
 
 from fvla_drake.policy.modeling import ForceVLA2Policy, load_pretrained

@@ -17,6 +17,7 @@ import hashlib
 import json
 import os
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 import torch
 

@@ -29,6 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 import torch
 

@@ -46,6 +46,7 @@ import statistics
 import sys
 import time
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 
 from common import load_checked_policy

@@ -22,6 +22,7 @@ import json
 import time
 import warnings
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import torch
 
 from fvla_drake.policy.modeling import load_pretrained

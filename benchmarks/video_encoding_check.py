@@ -10,6 +10,7 @@ Reads the v1 files with pyarrow directly (this code's reader refuses v1 datasets
 against the recorded chunk, for each encoding; and the difference between the two predictions)."""
 import json, sys, tempfile
 from pathlib import Path
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np, pyarrow.parquet as pq, torch
 from fvla_drake.data.episode import prompt_time
 from fvla_drake.data.lerobot_v3 import column_to_numpy
