@@ -11,20 +11,42 @@ import platform
 import subprocess
 from pathlib import Path
 
+from fvla_drake.cpu_dispatch import cpu_info
+
 REPO = Path(__file__).resolve().parents[1]
 
 
+def cpu_kind(info: dict[str, str] | None = None) -> str:
+    """The vector units the figures depend on: "AMX", "AVX-512 with BF16", "AVX-512" or "AVX2"
+    (what decides torch's kernels, OpenBLAS's and numpy's dispatch, and whether bf16 is native)."""
+    flags = set((cpu_info() if info is None else info).get("flags", "").split())
+    if "amx_bf16" in flags:
+        return "AMX"
+    if "avx512f" in flags:
+        return "AVX-512 with BF16" if "avx512_bf16" in flags else "AVX-512"
+    return "AVX2" if "avx2" in flags else "no AVX2"
+
+
 def cpu_name() -> str:
-    """lscpu's model name (platform.processor() says only x86_64 on Linux)."""
+    """lscpu's model name, with the family, model and vector units (`cpu_kind`) where
+    /proc/cpuinfo tells them: one model name ("AMD EPYC") covers CPU kinds whose figures differ,
+    e.g. "AMD EPYC (family 25 model 1, AVX2)" and "AMD EPYC (family 26 model 2, AVX-512 with BF16)".
+    (platform.processor() says only x86_64 on Linux.)"""
+    name = ""
     try:
         out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
         for line in out.splitlines():
             key, _, val = line.partition(":")
             if key.strip() == "Model name":
-                return val.strip()
+                name = val.strip()
+                break
     except (OSError, subprocess.SubprocessError):
         pass
-    return platform.processor() or platform.machine()
+    name = name or platform.processor() or platform.machine()
+    info = cpu_info()
+    if "cpu family" in info and "model" in info:
+        name += f" (family {info['cpu family']} model {info['model']}, {cpu_kind(info)})"
+    return name
 
 
 def default_baseline_dir() -> Path:

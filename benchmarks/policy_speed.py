@@ -11,10 +11,12 @@ Targets (issue 4): <= 30 ms per chunk, <= 0.4 s per training step. Also: the tra
 floating-point operations (torch's FlopCounterMode: matmuls, convolutions and attention, forward
 and backward), this machine's measured fp32 matmul rate on the same threads, and the fraction of
 it the step reaches (issue 21). Levers to measure, off by default: `--compile` (torch.compile of
-the network, `ForceVLA2Policy.compile_network`), `--sdpa math|flash` (the attention kernel), `--channels-last` (the images' memory
+the network, `ForceVLA2Policy.compile_network`), `--sdpa math|flash` (the attention kernel),
+`--precision bfloat16` (bf16 autocast of the forward, `fvla_drake.train --precision`), `--channels-last` (the images' memory
 layout for the convolutions), `--cached-features` (with `--set vision_frozen=true`: the step on the
 frozen conv stack's cached maps, as `fvla_drake.train --vision-cache` trains). Prints a
-human-readable summary, then one JSON object on the last line naming the CPU (lscpu's model name).
+human-readable summary, then one JSON object on the last line naming the CPU (lscpu's model name,
+family, model and vector units).
 
 Issue 21's figures against the v1 code in the same run: `--baseline-code DIR` (a checkout of
 `fvla_drake.benchmark.V1_COMMIT`; default: a worktree beside this repository, made when absent)
@@ -27,7 +29,8 @@ its loader and augmentation, and the v1 code's on a v1 dataset of the same task 
 
 Usage:
     python benchmarks/policy_speed.py [--variant forcevla2] [--set KEY=JSON ...] [--repeats 30]
-        [--train-repeats 10] [--compile] [--sdpa auto|default|math|flash] [--channels-last] [--cached-features]
+        [--train-repeats 10] [--compile] [--sdpa auto|default|math|flash] [--precision float32|bfloat16]
+        [--channels-last] [--cached-features]
         [--baseline-code DIR | --no-baseline] [--rounds 2] [--data DIR [--baseline-data DIR]]
 """
 
@@ -46,6 +49,7 @@ import time
 import warnings
 from pathlib import Path
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import torch
 
 from fvla_drake.policy.configuration import DEFAULT_VARIANT, make_config, parse_override
@@ -129,9 +133,13 @@ def measure(args: argparse.Namespace, overrides: dict) -> dict:
         batch = {k: (v.contiguous(memory_format=torch.channels_last) if torch.is_tensor(v) and v.dim() == 4 else v)
                  for k, v in batch.items()}
 
+    from fvla_drake.train import precision_context
+    precision = args.precision
+
     def train_step():
         opt.zero_grad(set_to_none=True)
-        loss, _ = policy(batch)
+        with precision_context(precision, torch.device("cpu")):
+            loss, _ = policy(batch)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm)
         opt.step()
@@ -177,7 +185,8 @@ def measure(args: argparse.Namespace, overrides: dict) -> dict:
         "train_step_gflops_per_s": round(step_flops / 1e9 / step_s, 1),
         "matmul_fp32_gflops_per_s": round(peak, 1),
         "fraction_of_matmul_peak": round(step_flops / 1e9 / step_s / peak, 3),
-        "levers": {"compile": args.compile, "sdpa": resolved_sdpa(args.sdpa), "channels_last": args.channels_last,
+        "levers": {"compile": args.compile, "sdpa": resolved_sdpa(args.sdpa), "precision": precision,
+                   "channels_last": args.channels_last,
                    "cached_features": args.cached_features},
     }
 
@@ -248,6 +257,8 @@ def main() -> None:
     parser.add_argument("--sdpa", choices=("auto", "default", "math", "flash"), default="auto",
                         help="the training step's attention kernel (auto: what fvla_drake.train chooses on this CPU; "
                              "default: torch's choice)")
+    parser.add_argument("--precision", choices=("float32", "bfloat16"), default="float32",
+                        help="the training step's forward arithmetic (fvla_drake.train --precision; bfloat16: autocast)")
     parser.add_argument("--channels-last", action="store_true", help="images in channels-last memory layout")
     parser.add_argument("--cached-features", action="store_true",
                         help="the training step on a frozen encoder's cached feature maps (train --vision-cache; "
@@ -290,7 +301,7 @@ def main() -> None:
         result["train_step_speedup_vs_v1"] = round(result["baseline_train_step_s"] / result["train_step_s"], 3)
         result["chunk_speedup_vs_v1"] = round(result["baseline_chunk_latency_ms"] / result["chunk_latency_ms"], 3)
     if args.data is not None:
-        extra = ("--vision-cache",) if args.cached_features else ()
+        extra = (("--vision-cache",) if args.cached_features else ()) + ("--precision", args.precision)
         real = [real_training(REPO, args.data, args.real_steps, overrides, extra) for _ in range(args.rounds)]
         result["real_train_step_s"] = min(r["step_s"] for r in real)
         result["real_runs"] = real

@@ -65,6 +65,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from fvla_drake.cpu_dispatch import cpu_flags
 from fvla_drake.data.augment import ImageAugmentation, StateShift, Transforms
 from fvla_drake.data.lerobot_v3 import DatasetError
 from fvla_drake.data.reader import LeRobotV3Dataset
@@ -120,10 +121,13 @@ chunk start frames (they need the chunks themselves, not the reader's exact mome
 
 ATTENTION_KERNELS: tuple[str, ...] = ("auto", "default", "math")
 """--attention choices (TrainConfig.attention)."""
+PRECISIONS: tuple[str, ...] = ("float32", "bfloat16")
+"""--precision choices (TrainConfig.precision)."""
 TRAJECTORY_FIELDS: tuple[str, ...] = ("batch_size", "seed", "decay_steps", "final_lr_ratio", "augment",
-                                      "vision_cache", "state_shift_m", "attention")
+                                      "vision_cache", "state_shift_m", "attention", "precision")
 """Run settings besides the policy config that a resumed run must share with its checkpoint."""
-TRAJECTORY_DEFAULTS: dict[str, Any] = {"vision_cache": False, "state_shift_m": 0.0, "attention": "default"}
+TRAJECTORY_DEFAULTS: dict[str, Any] = {"vision_cache": False, "state_shift_m": 0.0, "attention": "default",
+                                       "precision": "float32"}
 """What a checkpoint written before a trajectory field existed trained with."""
 
 
@@ -195,6 +199,11 @@ class TrainConfig:
     ``"default"`` (torch's choice: its fused flash kernel on the CPU), ``"math"`` (its matrix
     products and softmax), or ``"auto"``: `auto_attention_kernel` for a fresh run, the
     checkpoint's kernel for a resumed one. Inference always uses the default kernel."""
+    precision: str = "float32"
+    """The forward pass's arithmetic: ``"float32"`` (the default) or ``"bfloat16"`` (`torch.autocast`:
+    matrix products and attention in bf16; the weights, the optimiser, the norms and the loss in
+    float32), an option to measure by machine (docs/performance.md). A resumed run must use its
+    checkpoint's. Inference is float32 always."""
 
     def __post_init__(self) -> None:
         self.data = Path(self.data)
@@ -226,6 +235,7 @@ class TrainConfig:
              "--device must be auto, cpu, cuda or cuda:N"),
             (self.frame_cache in ("memmap", "lru"), "--frame-cache must be memmap or lru"),
             (self.attention in ATTENTION_KERNELS, f"--attention must be one of {', '.join(ATTENTION_KERNELS)}"),
+            (self.precision in PRECISIONS, f"--precision must be one of {', '.join(PRECISIONS)}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -381,6 +391,20 @@ def attention_context(kernel: str):
     if kernel == "math":
         from torch.nn.attention import SDPBackend, sdpa_kernel
         return sdpa_kernel(SDPBackend.MATH)
+    return contextlib.nullcontext()
+
+
+def native_bf16_cpu() -> bool:
+    """Whether this CPU computes bf16 products natively: AMX (Intel Sapphire Rapids and later) or
+    AVX512_BF16 (AMD Zen 4 and later, Intel Cooper Lake), as /proc/cpuinfo's flags say. Without
+    them torch emulates bf16 on the CPU, far slower than float32."""
+    return bool(cpu_flags() & {"amx_bf16", "avx512_bf16"})
+
+
+def precision_context(precision: str, device: torch.device):
+    """The context a training step's forward pass runs in for `precision` ("float32" or "bfloat16")."""
+    if precision == "bfloat16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 
@@ -552,6 +576,9 @@ def _resume_point(cfg: TrainConfig, wanted: PolicyConfig, fingerprint: str,
     if step_dir is not None or (out / FINAL_DIR).exists() or list_checkpoints(out):
         raise TrainingError(f"--out {out} already holds a run; pass --resume to continue it, or choose another --out")
     cfg.attention = resolve_attention(cfg, None, device)
+    if cfg.precision == "bfloat16" and device.type == "cpu" and not native_bf16_cpu():
+        logger.warning("--precision bfloat16 on a CPU without native bf16 (no AMX or AVX512_BF16): torch "
+                       "emulates it, far slower than float32")
     return None, None
 
 
@@ -695,7 +722,8 @@ class _Run:
         noise, t = flow_sample(policy, self.plan, step, self.device)
         lr = optimizer.param_groups[0]["lr"]
         with attention_context(cfg.attention):
-            loss, values = self.model(batch, noise=noise, time=t)
+            with precision_context(cfg.precision, self.device):
+                loss, values = self.model(batch, noise=noise, time=t)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"step {step + 1}: the loss is {float(loss)} ({values})")
             loss.backward()
@@ -874,6 +902,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--attention", default="auto", choices=ATTENTION_KERNELS,
                    help="the training step's attention kernel: auto (by the CPU: math on AVX2-only CPUs, else "
                         "torch's default; a resumed run keeps its checkpoint's), default or math")
+    p.add_argument("--precision", default="float32", choices=PRECISIONS,
+                   help="the forward pass's arithmetic: float32 (default) or bfloat16 (torch.autocast; weights, "
+                        "optimiser and loss stay float32; a resumed run must use its checkpoint's)")
     p.add_argument("--vision-init", type=Path, default=None, metavar="DIR",
                    help="start the encoder from a pretrained front end (python -m fvla_drake.policy.pretrain's --out); "
                         "--set vision_frozen=true keeps it fixed")
@@ -892,7 +923,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         stop_after=args.stop_after, tiny=args.tiny, overrides=dict(args.overrides), augment=args.augment,
         frame_cache=args.frame_cache, cache_dir=args.cache_dir, progress=args.progress, compile=args.compile,
         vision_init=args.vision_init, vision_cache=args.vision_cache, state_shift_m=args.state_shift_m,
-        attention=args.attention,
+        attention=args.attention, precision=args.precision,
     )
 
 

@@ -54,7 +54,7 @@ def dataset(tmp_path_factory) -> Path:
 
 def make_cfg(data: Path, out: Path, **kw) -> T.TrainConfig:
     base = dict(variant="forcevla2", data=data, out=out, tiny=True, steps=6, batch_size=BATCH, warmup=2,
-                save_every=3, log_every=1, num_workers=0, device="cpu", progress=False)
+                save_every=3, log_every=1, num_workers=0, device="cpu", progress=False, precision="float32")
     base.update(kw)
     return T.TrainConfig(**base)
 
@@ -168,13 +168,15 @@ def _assert_same_state(a: dict, b: dict) -> None:
     assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"]
 
 
-def test_resume_equals_uninterrupted_run_bit_for_bit(dataset, tmp_path):
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_resume_equals_uninterrupted_run_bit_for_bit(dataset, tmp_path, precision):
     steps = 10  # crosses the epoch boundary at step 7
-    T.train(make_cfg(dataset, tmp_path / "a", steps=steps, save_every=5))
-    T.train(make_cfg(dataset, tmp_path / "b", steps=steps, save_every=5, stop_after=4, num_workers=1))
+    T.train(make_cfg(dataset, tmp_path / "a", steps=steps, save_every=5, precision=precision))
+    T.train(make_cfg(dataset, tmp_path / "b", steps=steps, save_every=5, stop_after=4, num_workers=1,
+                     precision=precision))
     assert not (tmp_path / "b" / T.FINAL_DIR).exists()
     assert T.last_checkpoint(tmp_path / "b").name == "step_000004"
-    T.train(make_cfg(dataset, tmp_path / "b", steps=steps, save_every=5, resume=True))
+    T.train(make_cfg(dataset, tmp_path / "b", steps=steps, save_every=5, resume=True, precision=precision))
 
     name = T.step_dir_name(steps)
     sa, sb = (torch.load(tmp_path / r / T.CHECKPOINTS_DIR / name / T.TRAINING_STATE_FILE, weights_only=True)
@@ -305,6 +307,47 @@ def test_vision_init_starts_the_encoder_from_a_front_end_and_frozen_keeps_it(dat
         assert torch.equal(trained[f"model.{k}"], v), k
     with pytest.raises(T.TrainingError, match="vision-init"):
         T.train(make_cfg(dataset, tmp_path / "run2", tiny=True, steps=1, vision_init=fe))   # tiny: other sizes
+
+
+def test_the_precision_is_recorded_and_a_resume_must_keep_it(dataset, tmp_path):
+    with pytest.raises(T.TrainingError, match="--precision must be one of float32, bfloat16"):
+        make_cfg(dataset, tmp_path / "x", precision="fp16")
+    assert T.TrainConfig(variant="forcevla2", data=dataset, out=tmp_path / "x").precision == "float32"
+    assert T.TRAJECTORY_DEFAULTS["precision"] == "float32"      # what checkpoints from before the setting used
+    out, f32 = tmp_path / "bf16", tmp_path / "f32"
+    T.train(make_cfg(dataset, out, steps=2, save_every=2, precision="bfloat16"))
+    T.train(make_cfg(dataset, f32, steps=2, save_every=2))
+    assert json.loads((out / T.RUN_CONFIG_FILE).read_text())["train"]["precision"] == "bfloat16"
+    assert json.loads((f32 / T.RUN_CONFIG_FILE).read_text())["train"]["precision"] == "float32"
+    with pytest.raises(T.TrainingError, match=r"precision: checkpoint 'bfloat16', now 'float32'"):
+        T.train(make_cfg(dataset, out, steps=3, decay_steps=2, save_every=2, resume=True))
+    T.train(make_cfg(dataset, out, steps=3, decay_steps=2, save_every=2, resume=True, precision="bfloat16"))
+    # bf16 changes the rounding of the products, not the loss being learnt (kept in float32)
+    b, f = read_csv(out / T.LOSS_CSV)[:2], read_csv(f32 / T.LOSS_CSV)
+    for x, y in zip(b, f):
+        assert float(x["loss"]) != float(y["loss"])
+        assert abs(float(x["loss"]) - float(y["loss"])) <= 0.02 * abs(float(y["loss"]))
+
+
+def test_the_bf16_forward_is_bf16_where_it_should_be_and_its_loss_float32():
+    from fvla_drake.policy.configuration import make_config
+    from fvla_drake.policy.modeling import build_policy
+    from fvla_drake.policy.testing import SYNTHETIC_PROMPTS, synthetic_batch
+    cfg = make_config("forcevla2", vlm_width=32, expert_width=32, vlm_depth=1, expert_depth=1)
+    torch.manual_seed(0)
+    policy = build_policy(cfg, list(SYNTHETIC_PROMPTS)).train()
+    batch = synthetic_batch(cfg, 4, torch.Generator().manual_seed(0))
+    seen = []
+    hook = policy.model.action_out.register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+    with T.precision_context("bfloat16", torch.device("cpu")):
+        loss, info = policy(batch)
+    hook.remove()
+    assert seen == [torch.bfloat16] and loss.dtype == torch.float32 and np.isfinite(info["loss"])
+    loss.backward()
+    assert all(p.grad is None or p.grad.dtype == torch.float32 for p in policy.parameters())
+    with T.precision_context("float32", torch.device("cpu")):
+        loss32, _ = policy(batch)
+    assert loss32.dtype == torch.float32 and abs(float(loss32.detach()) - info["loss"]) <= 0.05 * float(loss32.detach())
 
 
 def test_the_attention_kernel_is_chosen_by_the_cpu_and_kept_on_resume(dataset, tmp_path, monkeypatch):

@@ -568,14 +568,14 @@ class ForceVLA2Policy(PretrainedPolicy, nn.Module):
         t = time[:, None, None]
         x_t = t * noise + (1.0 - t) * target
         u = noise - target
-        v = self.model.velocity(x_t, time, cond)
+        v = self.model.velocity(x_t, time, cond).float()    # under bf16 autocast: the loss in float32
         err = (v - u).square().mean(-1)
         vw = valid.to(err.dtype)
         flow_loss = (err * vw).sum() / vw.sum().clamp_min(1.0)
         loss = flow_loss
         terms: dict[str, Tensor] = {"flow_loss": flow_loss}
         if cfg.predict_transition:
-            logit = cond.transition_logit
+            logit = cond.transition_logit.float()
             if cfg.transition_loss == "bce":
                 bce = F.binary_cross_entropy_with_logits(logit, label, reduction="none")
                 p = label.clamp(1e-7, 1 - 1e-7)
