@@ -47,6 +47,7 @@ import sys
 import time
 from pathlib import Path
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]

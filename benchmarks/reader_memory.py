@@ -13,6 +13,7 @@ import argparse
 import json
 import time
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 
 

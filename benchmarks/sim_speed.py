@@ -16,6 +16,7 @@ import os
 import platform
 import time
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 
 

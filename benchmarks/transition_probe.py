@@ -22,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 
 INPUT_SETS = {"wrench+pose+clock": "fpt", "wrench+pose": "fp", "pose+clock": "pt"}

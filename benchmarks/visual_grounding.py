@@ -47,6 +47,7 @@ import json
 import sys
 from pathlib import Path
 
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 
 

@@ -75,3 +75,16 @@ def test_a_fresh_process_runs_the_avx2_kernels():
     assert not set(active["numpy_dispatch"]) & set(C.numpy_targets_above_avx2()), active
     assert active["openblas_core"] in (None, "Haswell"), active
     assert active["environment"]["OPENBLAS_CORETYPE"] == "Haswell"
+
+
+def test_every_benchmark_imports_fvla_drake_before_numpy():
+    """A benchmark that loads numpy first runs unpinned (and its workers with it)."""
+    import re
+    late = []
+    for path in sorted((REPO / "benchmarks").glob("*.py")):
+        lines = path.read_text().splitlines()
+        heavy = next((i for i, l in enumerate(lines) if re.match(r"^(import (numpy|torch|cv2)\b|from (numpy|torch|pydrake)\b)", l)), None)
+        pinned = next((i for i, l in enumerate(lines) if re.match(r"^(import fvla_drake\b|from fvla_drake\b|from common import|import common\b)", l)), None)
+        if heavy is not None and (pinned is None or pinned > heavy):
+            late.append(path.name)
+    assert late == []

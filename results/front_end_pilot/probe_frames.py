@@ -6,6 +6,7 @@ the gear's world position (environment_state gear.x/y/z), tested on the held-out
 import json, sys, warnings
 from pathlib import Path
 warnings.simplefilter("ignore")
+import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np, torch
 from fvla_drake.data.reader import LeRobotV3Dataset, collate_samples
 from fvla_drake.policy import load_pretrained
