@@ -42,12 +42,14 @@ class Recorder:
     """
 
     def __init__(self, meshcat: Meshcat, visualizer, frames_per_second: float = 30.0, task: str | None = None):
-        """`task`: open the replay framed on that task's work area (`replay_camera_pose`);
-        None keeps Meshcat's default camera."""
+        """`task`: open the replay framed on that task's work area (`replay_camera_pose`), Meshcat's
+        grid hidden (the table is the ground); None keeps Meshcat's default camera and grid."""
         if meshcat is None or visualizer is None:
             raise ValueError("Recorder needs a station built with meshcat=True")
         if task is not None:
             meshcat.SetCameraPose(*replay_camera_pose(task))
+            # the table top is the ground: Meshcat's grid at z = 0 only shows as streaks past its edge
+            meshcat.SetProperty("/Grid", "visible", False)
         self.meshcat = meshcat
         self.visualizer = visualizer
         self._fps = frames_per_second

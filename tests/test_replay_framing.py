@@ -25,3 +25,14 @@ def test_small_work_areas_are_seen_closer():
 def test_unknown_task_is_refused():
     with pytest.raises(ValueError, match="no replay framing"):
         replay_camera_pose("fold_laundry")
+
+
+def test_a_task_replay_hides_the_grid_and_a_plain_one_keeps_it():
+    from pydrake.geometry import Meshcat
+
+    from fvla_drake.replay import Recorder
+    framed, plain = Meshcat(), Meshcat()
+    Recorder(framed, object(), task="assemble_gears")
+    Recorder(plain, object())
+    assert len(framed._GetPackedProperty("/Grid", "visible")) > 0      # Drake's test hook: the property was set
+    assert len(plain._GetPackedProperty("/Grid", "visible")) == 0
