@@ -30,3 +30,6 @@ git worktree add --detach ../fvla_at_fe6480d fe6480d
 python benchmarks/eval_rerun.py results/cross_cpu/forcevla2_v2_main_as_shipped --tasks press_bottle --code ../fvla_at_fe6480d --out results/cross_cpu/forcevla2_v2_press_zen5_at_fe6480d --workers 2   # (policy given as an absolute path then)
 ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_CBWR=AVX2 NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR" \
     python benchmarks/eval_rerun.py results/cross_cpu/forcevla2_v2_main_as_shipped --tasks press_bottle --out results/cross_cpu/forcevla2_v2_press_zen5_pinned --workers 2
+# the training set on Zen 5 with the pin (interrupted after 802 of 1,000 episodes; --resume continues it), compared per episode
+python -m fvla_drake.data.generate --tasks all --episodes-per-task 200 --out data/forcevla2_sim --seed 0 --workers 2 --action-noise 0.012 --corrective-share 0.5
+python benchmarks/dataset_fingerprint.py data/forcevla2_sim --compare results/cross_cpu/train_set_v2_amd.fingerprint.json
