@@ -100,6 +100,18 @@ def interleaved_rounds(run, modes, rounds: int, repeats: int) -> dict[str, list[
     return medians
 
 
+def add_closed_loop_arguments(p, trials: int, time_limit_s: float, time_help: str) -> None:
+    """The arguments the closed-loop checks share: the checkpoint (or 'expert'), how many
+    development seeds from where, the trial length and the execution overrides."""
+    from fvla_drake.seeds import DEV_SEED_START
+    p.add_argument("checkpoint", nargs="?", default="forcevla2", help="checkpoint dir or name, or 'expert'")
+    p.add_argument("--trials", type=int, default=trials)
+    p.add_argument("--seed-start", type=int, default=DEV_SEED_START)
+    p.add_argument("--time-limit", type=float, default=time_limit_s, help=time_help)
+    p.add_argument("--replan-every", type=int, default=None)
+    p.add_argument("--temporal-ensemble", action="store_true")
+
+
 def load_checked_policy(p, checkpoint: str, replan_every: int | None,
                         temporal_ensemble: bool):
     """(policy, execution settings) of `checkpoint` ('expert': the demonstrator, no settings), its

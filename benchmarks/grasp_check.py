@@ -46,7 +46,7 @@ import time
 import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 
-from common import load_checked_policy
+from common import add_closed_loop_arguments, load_checked_policy
 
 
 def check_trial(seed: int, policy, time_limit_s: float, noise_sigma_m: float = 0.0) -> dict:
@@ -120,15 +120,8 @@ def place_slope(rows: list[dict]) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from fvla_drake.eval import DEV_SEED_START
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoint", nargs="?", default="forcevla2", help="checkpoint dir or name, or 'expert'")
-    p.add_argument("--trials", type=int, default=10)
-    p.add_argument("--seed-start", type=int, default=DEV_SEED_START)
-    p.add_argument("--time-limit", type=float, default=9.0, help="s of closed loop per trial")
-    p.add_argument("--replan-every", type=int, default=None)
-    p.add_argument("--temporal-ensemble", action="store_true")
+    add_closed_loop_arguments(p, trials=10, time_limit_s=9.0, time_help="s of closed loop per trial")
     p.add_argument("--action-noise", type=float, default=0.0, metavar="SIGMA_M",
                    help="DART-style noise on the executed motion (ActionNoiseConfig.sigma_m, m)")
     args = p.parse_args(argv)

@@ -49,7 +49,7 @@ import time
 import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
 import numpy as np
 
-from common import load_checked_policy
+from common import add_closed_loop_arguments, load_checked_policy
 
 GRASP_SUBTASK = 3
 """retrieve_plate's "grasp" subtask (its index in the task's subtasks, checked by the tests): the
@@ -173,15 +173,8 @@ def _median(rows: list[dict], key: str) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from fvla_drake.seeds import DEV_SEED_START
-
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoint", nargs="?", default="forcevla2", help="checkpoint dir or name, or 'expert'")
-    p.add_argument("--trials", type=int, default=12)
-    p.add_argument("--seed-start", type=int, default=DEV_SEED_START)
-    p.add_argument("--time-limit", type=float, default=30.0, help="s of closed loop per trial (the task's 30)")
-    p.add_argument("--replan-every", type=int, default=None)
-    p.add_argument("--temporal-ensemble", action="store_true")
+    add_closed_loop_arguments(p, trials=12, time_limit_s=30.0, time_help="s of closed loop per trial (the task's 30)")
     args = p.parse_args(argv)
     if args.trials < 1 or args.time_limit <= 0:
         p.error("--trials must be >= 1 and --time-limit > 0")

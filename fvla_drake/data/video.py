@@ -42,6 +42,8 @@ from pathlib import Path
 import av
 import numpy as np
 
+from fvla_drake.cpu_dispatch import cpu_flags
+
 
 class VideoDecodeError(RuntimeError):
     """A video file could not be decoded, or holds other frames than expected."""
@@ -143,14 +145,9 @@ def cpu_has_x264_avx2() -> bool:
     """Whether this CPU runs x264's "AVX2" flag set (AVX2, FMA3, BMI1, BMI2, LZCNT): from
     /proc/cpuinfo on Linux, else numpy's CPU features (AVX2 and FMA3); False off x86. Read once
     per process (every encode asks)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    return all(x in flags for x in _X264_AVX2_FLAGS)
-    except OSError:
-        pass
+    flags = cpu_flags()
+    if flags:
+        return all(x in flags for x in _X264_AVX2_FLAGS)
     try:
         from numpy._core._multiarray_umath import __cpu_features__ as features
     except ImportError:
