@@ -50,6 +50,11 @@ import warnings
 from pathlib import Path
 
 import fvla_drake  # noqa: F401  (first: pins numpy's CPU dispatch, fvla_drake.cpu_dispatch)
+from fvla_drake import mkl_dispatch
+
+if __name__ == "__main__":          # as the training command does: MKL's kernels chosen before torch loads
+    mkl_dispatch.enable_for_command(sys.argv[1:])
+
 import torch
 
 from fvla_drake.policy.configuration import DEFAULT_VARIANT, make_config, parse_override
@@ -186,16 +191,28 @@ def measure(args: argparse.Namespace, overrides: dict) -> dict:
         "matmul_fp32_gflops_per_s": round(peak, 1),
         "fraction_of_matmul_peak": round(step_flops / 1e9 / step_s / peak, 3),
         "levers": {"compile": args.compile, "sdpa": resolved_sdpa(args.sdpa), "precision": precision,
+                   "mkl_dispatch": mkl_dispatch.status(),
                    "channels_last": args.channels_last,
                    "cached_features": args.cached_features},
     }
+
+
+def baseline_env(code: Path, mkl: str) -> dict:
+    """`env_for(code)`, with MKL's kernels chosen by the CPU's features when `mkl` is "cpu-features"
+    (the shim preloaded, so the v1 code, which has no such choice, runs the same products as this
+    code's training: the code's own share of a speed-up)."""
+    env = env_for(code)
+    if mkl == mkl_dispatch.CPU_FEATURES and mkl_dispatch.applies_here():
+        env["LD_PRELOAD"] = " ".join(x for x in (env.get("LD_PRELOAD"), str(mkl_dispatch.build_shim())) if x)
+    return env
 
 
 def baseline_synthetic(code: Path, args: argparse.Namespace) -> dict:
     """The v1 code's own policy_speed.py (its default variant and sizes), in a subprocess."""
     cmd = [sys.executable, str(code / "benchmarks" / "policy_speed.py"), "--repeats", str(args.repeats),
            "--train-repeats", str(args.train_repeats)]
-    proc = subprocess.run(cmd, cwd=code, env=env_for(code), capture_output=True, text=True)
+    proc = subprocess.run(cmd, cwd=code, env=baseline_env(code, args.baseline_mkl_dispatch), capture_output=True,
+                          text=True)
     if proc.returncode != 0:
         raise SystemExit(f"the baseline's policy_speed.py failed ({proc.returncode}): {proc.stderr.strip()[-1500:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -212,7 +229,8 @@ def record_v1_dataset(code: Path, out: Path) -> Path:
     return out
 
 
-def real_training(code: Path, data: Path, steps: int, overrides: dict, extra: tuple[str, ...] = ()) -> dict:
+def real_training(code: Path, data: Path, steps: int, overrides: dict, extra: tuple[str, ...] = (),
+                  env: dict | None = None) -> dict:
     """`python -m fvla_drake.train` of `code` on `data` for `steps` steps at batch 32 on THREADS
     threads (one loader worker, augmentation on): the median of loss.csv's step_s over its windows
     after the first (start-up, first batches)."""
@@ -225,7 +243,8 @@ def real_training(code: Path, data: Path, steps: int, overrides: dict, extra: tu
         cmd += ["--set", f"{k}={json.dumps(v)}"]
     cmd += list(extra)
     try:
-        proc = subprocess.run(cmd, cwd=code, env=env_for(code), capture_output=True, text=True)
+        proc = subprocess.run(cmd, cwd=code, env=env_for(code) if env is None else env, capture_output=True,
+                              text=True)
         if proc.returncode != 0:
             raise SystemExit(f"training with {code} on {data} failed ({proc.returncode}): {proc.stderr.strip()[-1500:]}")
         rows = list(csv.DictReader((out / "loss.csv").open()))
@@ -263,6 +282,13 @@ def main() -> None:
     parser.add_argument("--cached-features", action="store_true",
                         help="the training step on a frozen encoder's cached feature maps (train --vision-cache; "
                              "needs --set vision_frozen=true); the chunk still renders from images")
+    parser.add_argument("--mkl-dispatch", choices=mkl_dispatch.CHOICES, default="auto",
+                        help="how MKL chooses its kernels in this process, as fvla_drake.train --mkl-dispatch (the "
+                             "chunk's figure too: evaluation runs MKL's own choice, so time it with library)")
+    parser.add_argument("--baseline-mkl-dispatch", choices=(mkl_dispatch.VENDOR_GENERIC, mkl_dispatch.CPU_FEATURES),
+                        default=mkl_dispatch.VENDOR_GENERIC,
+                        help="the v1 code's MKL kernels on a non-Intel CPU: vendor-generic (MKL's own choice, the v1 "
+                             "code as it is) or cpu-features (the shim preloaded: the code's own share of a speed-up)")
     parser.add_argument("--baseline-code", type=Path, default=None, metavar="DIR",
                         help="checkout of the v1 commit to time against (default: a worktree beside the repo)")
     parser.add_argument("--no-baseline", action="store_true", help="do not time the v1 code")
@@ -296,12 +322,15 @@ def main() -> None:
     result["rounds"] = args.rounds
     if baseline is not None:
         result["baseline_code"] = str(baseline)
+        result["baseline_mkl_dispatch"] = (args.baseline_mkl_dispatch if mkl_dispatch.applies_here()
+                                           else mkl_dispatch.status())
         result["baseline_train_step_s"] = min(r["train_step_s"] for r in theirs)
         result["baseline_chunk_latency_ms"] = min(r["chunk_latency_ms"] for r in theirs)
         result["train_step_speedup_vs_v1"] = round(result["baseline_train_step_s"] / result["train_step_s"], 3)
         result["chunk_speedup_vs_v1"] = round(result["baseline_chunk_latency_ms"] / result["chunk_latency_ms"], 3)
     if args.data is not None:
-        extra = (("--vision-cache",) if args.cached_features else ()) + ("--precision", args.precision)
+        extra = (("--vision-cache",) if args.cached_features else ()) + ("--precision", args.precision,
+                                                                          "--mkl-dispatch", args.mkl_dispatch)
         real = [real_training(REPO, args.data, args.real_steps, overrides, extra) for _ in range(args.rounds)]
         result["real_train_step_s"] = min(r["step_s"] for r in real)
         result["real_runs"] = real
@@ -312,7 +341,8 @@ def main() -> None:
                 tmp = Path(tempfile.mkdtemp(prefix="fvla_v1_data_"))
                 bdata = record_v1_dataset(baseline, tmp / "ds")
             try:
-                breal = [real_training(baseline, bdata, args.real_steps, {}) for _ in range(args.rounds)]
+                benv = baseline_env(baseline, args.baseline_mkl_dispatch)
+                breal = [real_training(baseline, bdata, args.real_steps, {}, env=benv) for _ in range(args.rounds)]
             finally:
                 if tmp is not None:
                     shutil.rmtree(tmp, ignore_errors=True)
@@ -339,7 +369,8 @@ def main() -> None:
             line += (f"; v1 code {result['baseline_real_train_step_s'] * 1e3:.0f} ms -> "
                      f"{result['real_train_step_speedup_vs_v1']}x")
         print(line)
-    print(f"CPU: {result['cpu']}")
+    print(f"CPU: {result['cpu']}; MKL's kernels: {result['levers']['mkl_dispatch']} (this code), "
+          f"{result.get('baseline_mkl_dispatch', '-')} (v1 code)")
     print(json.dumps(result))
 
 

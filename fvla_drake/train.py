@@ -41,6 +41,14 @@ step, and with them the schedule, do not depend on W.
 
 from __future__ import annotations
 
+import sys
+
+if __name__ == "__main__":
+    # The training command: MKL's kernels chosen by the CPU's instruction sets, before torch loads
+    # (fvla_drake.mkl_dispatch; --mkl-dispatch library keeps MKL's own choice).
+    from fvla_drake import mkl_dispatch as _mkl_dispatch
+    _mkl_dispatch.enable_for_command(sys.argv[1:])
+
 import argparse
 import contextlib
 import dataclasses
@@ -53,7 +61,6 @@ import math
 import os
 import platform
 import signal
-import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -65,6 +72,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from fvla_drake import mkl_dispatch
 from fvla_drake.cpu_dispatch import cpu_flags
 from fvla_drake.data.augment import ImageAugmentation, StateShift, Transforms
 from fvla_drake.data.lerobot_v3 import DatasetError
@@ -204,6 +212,12 @@ class TrainConfig:
     matrix products and attention in bf16; the weights, the optimiser, the norms and the loss in
     float32), an option to measure by machine (docs/performance.md). A resumed run must use its
     checkpoint's. Inference is float32 always."""
+    mkl_dispatch: str = "auto"
+    """How MKL chooses its matrix-product kernels in the training process (`fvla_drake.mkl_dispatch`):
+    ``"auto"`` (by the CPU's instruction sets, also on AMD CPUs: the command loads the shim before
+    torch) or ``"library"`` (MKL's own choice: a generic path on non-Intel CPUs). It takes effect
+    only when the training command starts (``python -m fvla_drake.train``, ``fvla-train``); a run
+    records the path it trained with (config.json's ``mkl_dispatch``)."""
 
     def __post_init__(self) -> None:
         self.data = Path(self.data)
@@ -236,6 +250,8 @@ class TrainConfig:
             (self.frame_cache in ("memmap", "lru"), "--frame-cache must be memmap or lru"),
             (self.attention in ATTENTION_KERNELS, f"--attention must be one of {', '.join(ATTENTION_KERNELS)}"),
             (self.precision in PRECISIONS, f"--precision must be one of {', '.join(PRECISIONS)}"),
+            (self.mkl_dispatch in mkl_dispatch.CHOICES,
+             f"--mkl-dispatch must be one of {', '.join(mkl_dispatch.CHOICES)}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -416,6 +432,25 @@ def resolve_attention(cfg: TrainConfig, state: Mapping[str, Any] | None, device:
     if state is not None:
         return str(dict(state.get("run", {})).get("attention", TRAJECTORY_DEFAULTS["attention"]))
     return auto_attention_kernel(device)
+
+
+def check_mkl_dispatch(cfg: TrainConfig, state: Mapping[str, Any] | None) -> str:
+    """The MKL kernels this training process runs (`mkl_dispatch.status`), checked and explained:
+    with the shim loaded, a product against float64 (`mkl_dispatch.check_products`); where ``auto``
+    could not take effect, why; on a resume, whether the checkpoint trained with other kernels
+    (the run continues; its products then differ in the last bits from an uninterrupted run's)."""
+    now = mkl_dispatch.status()
+    if mkl_dispatch.shim_loaded():
+        mkl_dispatch.check_products()
+    if cfg.mkl_dispatch == "auto" and now == mkl_dispatch.VENDOR_GENERIC and mkl_dispatch.applies_here():
+        logger.info("MKL runs its generic path for this CPU's vendor (%s); the training command "
+                    "(python -m fvla_drake.train) chooses its kernels by the CPU's instruction sets, a faster "
+                    "step (docs/performance.md)", mkl_dispatch.why_not() or "training started in-process")
+    was = None if state is None else state.get("mkl_dispatch")
+    if was is not None and was != now:
+        logger.warning("--resume: the checkpoint trained with MKL's %s kernels, this process runs %s: the run "
+                       "continues, its matrix products differ in the last bits from an uninterrupted run's", was, now)
+    return now
 
 
 def check_resume(step_dir: Path, state: Mapping[str, Any], cfg: TrainConfig, wanted: PolicyConfig, fingerprint: str) -> PolicyConfig:
@@ -680,6 +715,7 @@ class _Run:
                         "steps_per_epoch": self.plan.steps_per_epoch},
             "world_size": self.info.world_size,
             "device": str(self.device),
+            "mkl_dispatch": mkl_dispatch.status(),
             "resumed_from_step": self.start_step if self.resumed else None,
             "versions": {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__},
             "started": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
@@ -693,6 +729,7 @@ class _Run:
             "format_version": TRAINING_STATE_VERSION,
             "step": step,
             "run": cfg.trajectory(),
+            "mkl_dispatch": mkl_dispatch.status(),
             "dataset_fingerprint": self.fingerprint,
             "world_size": self.info.world_size,
             "model": {k: v.detach().cpu() for k, v in self.policy.state_dict().items()},
@@ -780,6 +817,8 @@ def _train(cfg: TrainConfig, info: DistInfo, device: torch.device, command: list
                             "(usually with --vision-init DIR, a pretrained front end)")
     fingerprint = dataset_fingerprint(cfg.data)
     step_dir, state = _resume_point(cfg, wanted, fingerprint, device)
+    if device.type == "cpu":
+        check_mkl_dispatch(cfg, state)
     if info.is_main:
         remove_stale_temporaries(out)
     ds = _open_dataset(cfg, wanted)
@@ -905,6 +944,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default="float32", choices=PRECISIONS,
                    help="the forward pass's arithmetic: float32 (default) or bfloat16 (torch.autocast; weights, "
                         "optimiser and loss stay float32; a resumed run must use its checkpoint's)")
+    p.add_argument("--mkl-dispatch", default="auto", choices=mkl_dispatch.CHOICES,
+                   help="how MKL chooses its float32 matrix-product kernels: auto (by the CPU's instruction sets, "
+                        "also on AMD CPUs, where MKL's own choice is a generic path; fvla_drake.mkl_dispatch) or "
+                        "library (MKL's own choice). Also FVLA_MKL_DISPATCH")
     p.add_argument("--vision-init", type=Path, default=None, metavar="DIR",
                    help="start the encoder from a pretrained front end (python -m fvla_drake.policy.pretrain's --out); "
                         "--set vision_frozen=true keeps it fixed")
@@ -923,7 +966,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         stop_after=args.stop_after, tiny=args.tiny, overrides=dict(args.overrides), augment=args.augment,
         frame_cache=args.frame_cache, cache_dir=args.cache_dir, progress=args.progress, compile=args.compile,
         vision_init=args.vision_init, vision_cache=args.vision_cache, state_shift_m=args.state_shift_m,
-        attention=args.attention, precision=args.precision,
+        attention=args.attention, precision=args.precision, mkl_dispatch=args.mkl_dispatch,
     )
 
 

@@ -329,6 +329,44 @@ def test_the_precision_is_recorded_and_a_resume_must_keep_it(dataset, tmp_path):
         assert abs(float(x["loss"]) - float(y["loss"])) <= 0.02 * abs(float(y["loss"]))
 
 
+def test_the_training_command_chooses_mkl_s_kernels_before_torch_and_records_them(dataset, tmp_path):
+    from fvla_drake import mkl_dispatch as M
+    runs = {}
+    for choice in M.CHOICES:
+        out = tmp_path / choice
+        cmd = [sys.executable, "-m", "fvla_drake.train", "--config", "forcevla2", "--tiny", "--data", str(dataset),
+               "--out", str(out), "--steps", "2", "--batch-size", str(BATCH), "--warmup", "1", "--save-every", "2",
+               "--num-workers", "0", "--device", "cpu", "--no-progress", "--mkl-dispatch", choice]
+        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        doc = json.loads((out / T.RUN_CONFIG_FILE).read_text())
+        state = torch.load(out / "checkpoints" / "step_000002" / "training_state.pt", weights_only=False)
+        assert doc["train"]["mkl_dispatch"] == choice and doc["mkl_dispatch"] == state["mkl_dispatch"]
+        runs[choice] = (doc["mkl_dispatch"], read_csv(out / T.LOSS_CSV))
+    if M.applies_here() and M.compiler() is not None:
+        assert runs["auto"][0] == M.CPU_FEATURES and runs["library"][0] == M.VENDOR_GENERIC
+    else:
+        assert runs["auto"][0] == runs["library"][0]
+    # other kernels round the products differently, they do not train another model
+    for a, b in zip(runs["auto"][1], runs["library"][1]):
+        assert abs(float(a["loss"]) - float(b["loss"])) <= 1e-4 * abs(float(b["loss"]))
+    bad = subprocess.run([sys.executable, "-m", "fvla_drake.train", "--config", "forcevla2", "--data", str(dataset),
+                          "--out", str(tmp_path / "bad"), "--mkl-dispatch", "fast"], cwd=REPO, capture_output=True,
+                         text=True, timeout=300)
+    assert bad.returncode == 2 and "--mkl-dispatch: invalid choice: 'fast'" in bad.stderr
+
+
+def test_a_resume_on_other_mkl_kernels_continues_and_says_so(dataset, tmp_path, caplog):
+    from fvla_drake import mkl_dispatch as M
+    cfg = make_cfg(dataset, tmp_path / "x")
+    other = M.CPU_FEATURES if M.status() != M.CPU_FEATURES else M.VENDOR_GENERIC
+    with caplog.at_level("WARNING", logger="fvla_drake.train"):
+        assert T.check_mkl_dispatch(cfg, {"mkl_dispatch": M.status()}) == M.status()
+        assert not caplog.records
+        T.check_mkl_dispatch(cfg, {"mkl_dispatch": other})
+    assert f"trained with MKL's {other} kernels" in caplog.text
+
+
 def test_the_bf16_forward_is_bf16_where_it_should_be_and_its_loss_float32():
     from fvla_drake.policy.configuration import make_config
     from fvla_drake.policy.modeling import build_policy
