@@ -84,3 +84,20 @@ def test_after_torch_is_imported_it_is_too_late_and_says_so():
     assert not late["loaded"]
     if late["applies"]:
         assert late["status"] == M.VENDOR_GENERIC and "torch was imported" in late["why_not"]
+
+
+def test_the_fvla_train_console_script_chooses_the_kernels_before_torch_as_the_module_does():
+    code = """
+import json, sys
+sys.argv = ["fvla-train", "--help"]
+from fvla_drake.cli import train
+try:
+    train()
+except SystemExit:
+    pass
+import fvla_drake.mkl_dispatch as M
+print(json.dumps({"status": M.status(), "applies": M.applies_here(), "compiler": M.compiler() is not None}))
+"""
+    got = _status_in_a_fresh_process(code)
+    if got["applies"] and got["compiler"]:
+        assert got["status"] == M.CPU_FEATURES

@@ -179,7 +179,7 @@ def test_console_entry_points_are_declared_and_the_scenario_one_dispatches(capsy
     import tomllib
     from fvla_drake.scenarios import common
     scripts = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]["scripts"]
-    assert scripts == {"fvla-generate": "fvla_drake.data.generate:main", "fvla-train": "fvla_drake.train:main",
+    assert scripts == {"fvla-generate": "fvla_drake.data.generate:main", "fvla-train": "fvla_drake.cli:train",
                        "fvla-eval": "fvla_drake.eval:main", "fvla-scenario": "fvla_drake.scenarios.common:scenario_cli"}
     for target in scripts.values():
         module, func = target.split(":")
