@@ -944,7 +944,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", default="float32", choices=PRECISIONS,
                    help="the forward pass's arithmetic: float32 (default) or bfloat16 (torch.autocast; weights, "
                         "optimiser and loss stay float32; a resumed run must use its checkpoint's)")
-    p.add_argument("--mkl-dispatch", default="auto", choices=mkl_dispatch.CHOICES,
+    p.add_argument("--mkl-dispatch", default=mkl_dispatch.choice_from([]), choices=mkl_dispatch.CHOICES,
                    help="how MKL chooses its float32 matrix-product kernels: auto (by the CPU's instruction sets, "
                         "also on AMD CPUs, where MKL's own choice is a generic path; fvla_drake.mkl_dispatch) or "
                         "library (MKL's own choice). Also FVLA_MKL_DISPATCH")

@@ -356,6 +356,17 @@ def test_the_training_command_chooses_mkl_s_kernels_before_torch_and_records_the
     assert bad.returncode == 2 and "--mkl-dispatch: invalid choice: 'fast'" in bad.stderr
 
 
+def test_the_mkl_choice_of_the_environment_is_the_command_s_default(dataset, tmp_path, monkeypatch):
+    from fvla_drake import mkl_dispatch as M
+    argv = ["--config", "forcevla2", "--data", str(dataset), "--out", str(tmp_path / "x")]
+    monkeypatch.setenv(M.VARIABLE, "library")
+    assert T.build_parser().parse_args(argv).mkl_dispatch == "library"
+    assert T.build_parser().parse_args(argv + ["--mkl-dispatch", "auto"]).mkl_dispatch == "auto"
+    monkeypatch.setenv(M.VARIABLE, "fast")               # refused by the run's settings, naming the option
+    with pytest.raises(T.TrainingError, match="--mkl-dispatch must be one of auto, library"):
+        T.config_from_args(T.build_parser().parse_args(argv))
+
+
 def test_a_resume_on_other_mkl_kernels_continues_and_says_so(dataset, tmp_path, caplog):
     from fvla_drake import mkl_dispatch as M
     cfg = make_cfg(dataset, tmp_path / "x")

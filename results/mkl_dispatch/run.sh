@@ -13,3 +13,15 @@ for spec in "auto 42" "library 42" "auto 43"; do
     > runs/mkl_check/$1_$2.log 2>&1
   cp runs/mkl_check/$1_$2/loss.csv results/mkl_dispatch/loss_$1_$2.csv
 done
+# the three loss curves (loss.png)
+python - <<'PY'
+import csv, matplotlib
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+fig, ax = plt.subplots(figsize=(6, 3.5))
+for n, st in [("auto_42", "-"), ("library_42", "--"), ("auto_43", ":")]:
+    r = list(csv.DictReader(open(f"results/mkl_dispatch/loss_{n}.csv")))
+    ax.plot([int(x["step"]) for x in r], [float(x["loss"]) for x in r], st, label=n.replace("_", ", seed "))
+ax.set_xlabel("step"); ax.set_ylabel("training loss"); ax.legend(); ax.set_title("MKL kernels: auto vs library (Zen 5)")
+fig.tight_layout(); fig.savefig("results/mkl_dispatch/loss.png", dpi=100)
+PY
